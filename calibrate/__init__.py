@@ -1,0 +1,1 @@
+"""unlight calibrate stage."""

@@ -1,0 +1,1 @@
+"""unlight sim stage."""

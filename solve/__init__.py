@@ -1,0 +1,1 @@
+"""unlight solve stage."""

@@ -1,0 +1,75 @@
+"""The ``unlight`` entry point: it only dispatches to the sub-commands each stage owns.
+
+Each stage has a ``cli`` module with ``register(subparsers)``, which adds its sub-commands
+and sets ``func`` (a callable taking the parsed ``argparse.Namespace`` and returning an exit
+code) on each. Errors derived from :class:`rigs.errors.UnlightError` (and plain ``OSError``
+on files the user named) are printed as one line, ``unlight: error: ...``, exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+# (module, help) in the order `unlight --help` lists them. Each module owns its commands.
+STAGES = (
+    "rigs.cli",
+    "capture.cli",
+    "calibrate.cli",
+    "solve.cli",
+    "sim.cli",
+    "sim.demo",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="unlight",
+        description="Recover the true surface colours of a building from photographs "
+        "under natural light (Debevec et al. 2004): capture, calibrate, solve.",
+    )
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in STAGES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return "unlight " + version("unlight")
+    except Exception:  # not installed (running from a checkout)
+        return "unlight (uninstalled checkout)"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rigs.errors import UnlightError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except UnlightError as exc:
+        print(f"unlight: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("unlight: interrupted", file=sys.stderr)
+        return 130
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
+        name = exc.filename or ""
+        print(f"unlight: error: {name}: {exc.strerror}", file=sys.stderr)
+        return 1
+    except BrokenPipeError:
+        return 0
+    if os.environ.get("UNLIGHT_DEBUG_EXIT"):
+        print(f"exit {code}", file=sys.stderr)
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
