@@ -1,12 +1,17 @@
-"""``unlight calibrate …`` (placeholder until the calibrate stage is built)."""
+"""``unlight calibrate …``: hdr and session (HDR merge code), lighting (probe code)."""
 
-from rigs.stub import not_built
+from __future__ import annotations
+
+import importlib
+
+OWNERS = ("calibrate.hdr_cli", "calibrate.lighting_cli")
 
 
 def register(sub):
-    p = sub.add_parser("calibrate", help="RAW brackets to HDR; sky and sun from the probe")
+    p = sub.add_parser("calibrate", help="RAW brackets to HDR; sky and sun from the probe",
+                       description="Offline calibration: RAW brackets to linear HDR OpenEXR, and "
+                       "the sky and sun from the probe spheres.")
     s = p.add_subparsers(dest="calibrate_command", metavar="SUBCOMMAND")
     s.required = True
-    for name, h in (("hdr", "merge one bracket into an HDR EXR"), ("session", "calibrate a whole session"),
-                    ("lighting", "recover sky and sun from a probe image")):
-        s.add_parser(name, help=h).set_defaults(func=not_built(f"calibrate {name}"))
+    for name in OWNERS:
+        importlib.import_module(name).register(s)

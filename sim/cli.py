@@ -1,12 +1,16 @@
-"""``unlight sim …`` (placeholder until the sim stage is built)."""
+"""``unlight sim …``: each sub-command is owned by its module."""
 
-from rigs.stub import not_built
+from __future__ import annotations
+
+import importlib
+
+OWNERS = ("sim.camera_cli", "sim.shutterbox_cli", "sim.bracket_cli")
 
 
 def register(sub):
-    p = sub.add_parser("sim", help="the virtual world: cameras, shutter box, brackets")
+    p = sub.add_parser("sim", help="the virtual world: cameras, shutter box, brackets",
+                       description="Virtual devices and data of the virtual world (sim/).")
     s = p.add_subparsers(dest="sim_command", metavar="SUBCOMMAND")
     s.required = True
-    for name, h in (("camera", "a virtual PTP camera"), ("shutterbox", "a virtual shutter box on a pty"),
-                    ("bracket", "a DNG bracket of the virtual world")):
-        s.add_parser(name, help=h).set_defaults(func=not_built(f"sim {name}"))
+    for name in OWNERS:
+        importlib.import_module(name).register(s)
