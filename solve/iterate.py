@@ -1,0 +1,381 @@
+"""The reflectance iteration of "Unlighting the Parthenon" (Debevec et al. 2004, §4).
+
+Given photos P_k of a diffuse building, each under its measured lighting (env + sun), find
+the albedo texture ρ such that rendering with global illumination reproduces the photos:
+
+1. **Geometry pass, once per photo** (:mod:`solve.raycast`, :mod:`solve.weights`,
+   :mod:`solve.splat`): S×S sub-pixel camera rays → hit texels, view cosines, occlusion and
+   sun-shadow boundaries → per-ray weights → a sparse pixel → texel footprint. It does not
+   depend on ρ, so it is reused by every iteration.
+2. **Render** each photo's view R_k with Mitsuba's path tracer (max depth ≥ 4: the
+   inter-reflections are the point) under that photo's env map and ``directional`` sun,
+   with the current ρ; an independent sampler seed per iteration and photo.
+3. **Update**: ρ ← clip(ρ × ratio, 0, 1) on every texel some photo sees, where the ratio is
+   the weighted photo/render ratio over all photos and all pixels that see the texel.
+   Unseen texels keep confidence 0; they are filled (push-pull) only so that they still
+   light the scene by inter-reflection.
+4. Repeat until the relative change of ρ falls below ``tol_change`` or the photo-vs-render
+   residual stops improving; both are reported per iteration.
+
+Estimators (``SolveSettings.estimator``)
+---------------------------------------
+- ``"pooled"`` (default): ratio_t = Σ_k Σ_s w·P / Σ_k Σ_s w·R, with each photo's sums scaled
+  by 1/mean(R_k) so that every photo counts alike. This is Σw'·(P/R)/Σw' with
+  w' = w·R/mean(R_k): the path-tracing noise of R is averaged over every pixel and photo of
+  a texel *before* dividing, so the bias of E[1/R] > 1/E[R] (Jensen) shrinks with the texel's
+  sample count instead of staying at ≈ σ²_pixel — the converged ρ does not drift with spp
+  (tests/test_solve_iterate.py).
+- ``"pixel"``: the per-pixel ratio Σ w·(P/R) / Σ w of the paper; unbiased only when R is
+  nearly noise-free (biased high by ≈ the relative variance of R).
+
+Public objects
+--------------
+- :class:`SolveSettings`, :class:`SolveResult`, :class:`PreparedPhoto`
+- :func:`prepare_photo`, :func:`solve_albedo`
+
+References
+----------
+Debevec, P. et al. (2004). Estimating surface reflectance properties of a complex scene under
+captured natural illumination. USC ICT Technical Report ICT-TR-06.2004.
+Tchou, C., Stumpfel, J., Einarsson, P., Fajardo, M., Debevec, P. (2004). Unlighting the
+Parthenon. SIGGRAPH 2004 Sketches. https://doi.org/10.1145/1186223.1186309
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from solve import scene as msc
+from solve.fill import push_pull_fill
+from solve.io import PhotoInput, SolveInput
+from solve.raycast import RayHits, cast_photo_rays
+from solve.splat import Footprint, build_footprint
+from solve.weights import LUMA, WeightSettings, photo_valid, ray_weights, render_valid
+
+SHAPE_ID = "building"
+TEXTURE_KEY = f"{SHAPE_ID}.bsdf.reflectance.data"
+MAX_SEED = 4000  # solve.scene.render multiplies the seed by 1000003 (uint32 sampler seed)
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """Settings of :func:`solve_albedo` (all recorded in solve.json).
+
+    iterations : maximum number of iterations (≥ 1)
+    min_iterations : never stop before this many
+    spp : samples per pixel of each render (multijitter: 16, 36, 64, 256 factor exactly)
+    passes : independent render passes averaged per photo and iteration
+    max_depth : path length of the path tracer (≥ 4 for GI; 2 = direct light only)
+    rays_per_axis : S — S×S sub-pixel rays per photo pixel in the geometry pass
+    filter_type : the albedo texture's lookup ("nearest": a texel covers its uv square, as
+        DESIGN.md's convention; "bilinear"); the splat is its adjoint
+    init_albedo : the uniform initial albedo
+    tol_change : stop when the relative change of ρ (L1 over seen texels) is below this
+    residual_tol : stop when the residual improved by less than this fraction
+    estimator : "pooled" or "pixel" (module docstring)
+    seed : base sampler seed
+    boundary_falloff : apply the occlusion/shadow falloffs (False: cos × valid only)
+    weights : WeightSettings
+    final_render : render once more after the last update (final residual maps)
+    """
+
+    iterations: int = 8
+    min_iterations: int = 2
+    spp: int = 64
+    passes: int = 1
+    max_depth: int = 6
+    rays_per_axis: int = 2
+    filter_type: str = "nearest"
+    init_albedo: float = 0.5
+    tol_change: float = 2e-3
+    residual_tol: float = 2e-3
+    estimator: str = "pooled"
+    seed: int = 0
+    boundary_falloff: bool = True
+    weights: WeightSettings = field(default_factory=WeightSettings)
+    final_render: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(k, v, why):
+            return msc.SceneError(f"solve settings: {k}: {why}, got {v!r}")
+
+        for k in ("iterations", "spp", "passes", "rays_per_axis"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise bad(k, v, "expected a positive integer")
+        if not isinstance(self.max_depth, int) or not (self.max_depth >= 2 or self.max_depth == -1):
+            raise bad("max_depth", self.max_depth, "expected an integer >= 2 (or -1)")
+        if self.filter_type not in ("nearest", "bilinear"):
+            raise bad("filter_type", self.filter_type, "expected 'nearest' or 'bilinear'")
+        if self.estimator not in ("pooled", "pixel"):
+            raise bad("estimator", self.estimator, "expected 'pooled' or 'pixel'")
+        if not 0 < self.init_albedo <= 1:
+            raise bad("init_albedo", self.init_albedo, "expected a value in (0, 1]")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class PreparedPhoto:
+    """A photo with its geometry pass done (reused every iteration)."""
+
+    photo: PhotoInput
+    hits: RayHits
+    footprint: Footprint
+    values: np.ndarray  # (P, 3) float64 photo values (0 where invalid)
+    pixel_ok: np.ndarray  # (P,) bool photo validity (finite, unclipped, in mask)
+    pixel_seen: np.ndarray  # (P,) bool some weighted sub-ray of the pixel hits the mesh
+    pixel_full: np.ndarray  # (P,) bool every sub-ray hits a front face (residual pixels)
+    maps: dict
+    raycast_s: float
+    splat_s: float
+
+
+@dataclass
+class SolveResult:
+    """What :func:`solve_albedo` found.
+
+    albedo : (H, W, 3) float32 — solved texels, unseen ones filled for display
+    confidence : (H, W) float32 — Σ weights per texel over all photos (0: never seen)
+    history : per-iteration dicts (residual, change, timings)
+    residual_maps : per photo, (H, W, 3) float32 P − R of the final render (NaN: unused pixel)
+    renders : per photo, the final render R
+    """
+
+    albedo: np.ndarray
+    confidence: np.ndarray
+    history: list[dict]
+    settings: SolveSettings
+    residual_maps: list[np.ndarray]
+    renders: list[np.ndarray]
+    timings: dict
+    variant: dict
+    converged: bool
+    stop_reason: str
+    final_residual: float | None = None
+
+    @property
+    def seen(self) -> np.ndarray:
+        return self.confidence > 0
+
+
+def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings) -> PreparedPhoto:
+    """The geometry pass of one photo: rays → hits → weights → footprint."""
+    S = settings.rays_per_axis
+    hits = cast_photo_rays(inp.mesh_path, photo.camera, photo.lighting.sun, rays_per_axis=S,
+                           seed=(settings.seed * 31 + photo.index) % MAX_SEED)
+    t0 = time.perf_counter()
+    ws = settings.weights
+    ok = photo_valid(photo.image, photo.mask, photo.clipped, ws.clip_level)
+    w, maps = ray_weights(hits, ws, ok, falloff=settings.boundary_falloff)
+    tw, th = inp.texture_size
+    fp = build_footprint(hits.pixel_index.ravel(), hits.uv.reshape(-1, 2), w.ravel(), tw, th,
+                         settings.filter_type, S * S)
+    P = photo.image.reshape(-1, 3).astype(np.float64)
+    okf = ok.ravel()
+    P = np.where(okf[:, None] & np.all(np.isfinite(P), axis=1, keepdims=True), P, 0.0)
+    H, W = photo.camera.height, photo.camera.width
+    front = hits.front.reshape(H, S, W, S)
+    full = front.all(axis=(1, 3)).ravel() & okf
+    seen = np.zeros(H * W, dtype=bool)
+    seen[fp.pixel] = True
+    return PreparedPhoto(photo, hits, fp, P, okf, seen, full, maps, hits.seconds,
+                         time.perf_counter() - t0)
+
+
+class _Renderer:
+    """One Mitsuba scene per distinct lighting, all photos of that lighting as sensors; the
+    albedo bitmap is updated in place through ``mi.traverse`` each iteration."""
+
+    def __init__(self, inp: SolveInput, settings: SolveSettings, albedo: np.ndarray):
+        self.groups: dict[tuple, int] = {}
+        self.scenes = []
+        self.params = []
+        self.where: list[tuple[int, int]] = []
+        cams: dict[int, list] = {}
+        firsts: dict[int, PhotoInput] = {}
+        for ph in inp.photos:
+            g = self.groups.setdefault(ph.lighting.key, len(self.groups))
+            cams.setdefault(g, []).append(ph.camera)
+            firsts.setdefault(g, ph)
+            self.where.append((g, len(cams[g]) - 1))
+        mi = msc._mi()
+        for g in range(len(self.groups)):
+            light = firsts[g].lighting
+            d = msc.scene_dict(
+                shapes={SHAPE_ID: msc.mesh_dict(inp.mesh_path, albedo=albedo,
+                                                filter_type=settings.filter_type)},
+                cameras=cams[g], env=light.env, sun=light.sun, max_depth=settings.max_depth,
+                spp=settings.spp, seed=settings.seed)
+            sc = msc.load_scene(d)
+            self.scenes.append(sc)
+            self.params.append(mi.traverse(sc))
+        self.mi = mi
+
+    def set_albedo(self, albedo: np.ndarray) -> None:
+        t = self.mi.TensorXf(np.ascontiguousarray(albedo, dtype=np.float32))
+        for p in self.params:
+            p[TEXTURE_KEY] = t
+            p.update()
+
+    def render(self, k: int, spp: int, seed: int, passes: int) -> np.ndarray:
+        g, s = self.where[k]
+        return msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes)
+
+
+def _residual(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
+    m = pp.pixel_full & r_ok
+    if not m.any():
+        return float("nan")
+    P = pp.values[m]
+    Rm = R[m]
+    return float(np.sum(np.abs(P - Rm)) / max(np.sum(np.abs(P)), 1e-30))
+
+
+def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
+                 progress: Callable[[str, dict], None] | None = None,
+                 prepared: list[PreparedPhoto] | None = None) -> SolveResult:
+    """Run the iteration (module docstring) on a validated scene.
+
+    Parameters
+    ----------
+    inp : SolveInput from :func:`solve.io.load_scene_json` (images loaded)
+    settings : SolveSettings
+    progress : callable(event, info), optional — events "prepare" (photo), "render"
+        (iteration, photo), "iteration" (the iteration's record)
+    prepared : geometry passes from an earlier call with the same geometry settings
+
+    Returns
+    -------
+    SolveResult
+    """
+    from solve.variant import variant_info
+
+    s = settings or SolveSettings()
+    note = progress or (lambda ev, info: None)
+    msc._mi()
+    t_all = time.perf_counter()
+    tw, th = inp.texture_size
+    n_tex = tw * th
+    if any(ph.image is None for ph in inp.photos):
+        raise msc.SceneError(f"{inp.path}: photos were not loaded (load_scene_json(load_images=True))")
+
+    if prepared is None:
+        prepared = []
+        for ph in inp.photos:
+            note("prepare", {"photo": ph.index, "n": len(inp.photos)})
+            prepared.append(prepare_photo(inp, ph, s))
+    conf = np.zeros(n_tex)
+    for pp in prepared:
+        conf += pp.footprint.texel_weight()
+    seen = conf > 0
+    if not seen.any():
+        raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
+
+    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float64)
+    t_r0 = time.perf_counter()
+    renderer = _Renderer(inp, s, rho.reshape(th, tw, 3).astype(np.float32))
+    build_s = time.perf_counter() - t_r0
+    history: list[dict] = []
+    stop_reason = "max_iterations"
+    converged = False
+    n = len(prepared)
+    renders: list[np.ndarray] = [np.zeros((0, 3))] * n
+    r_oks: list[np.ndarray] = [np.zeros(0, dtype=bool)] * n
+
+    def render_all(it: int, final: bool) -> tuple[list[float], list[float]]:
+        """Render every photo with the current ρ; return residuals and render times."""
+        render_s, res = [], []
+        for k, pp in enumerate(prepared):
+            note("render", {"iteration": it, "photo": k, "n": n, "final": final})
+            t0 = time.perf_counter()
+            # an independent sampler seed per iteration and photo (decorrelated noise)
+            seed = (s.seed * 977 + it * n + k) % MAX_SEED
+            R = renderer.render(k, s.spp, seed, s.passes).reshape(-1, 3).astype(np.float64)
+            render_s.append(time.perf_counter() - t0)
+            r_ok = render_valid(R, pp.pixel_seen, s.weights.noise_floor)
+            renders[k], r_oks[k] = R, r_ok
+            res.append(_residual(pp, R, r_ok))
+        return res, render_s
+
+    def mean_res(res: list[float]) -> float:
+        return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
+
+    for it in range(s.iterations):
+        t_it = time.perf_counter()
+        res, render_s = render_all(it, False)
+        t1 = time.perf_counter()
+        num = np.zeros((n_tex, 3))
+        den = np.zeros((n_tex, 3))
+        wsum = np.zeros(n_tex)
+        for pp, R, r_ok in zip(prepared, renders, r_oks):
+            fp = pp.footprint
+            scale = r_ok[fp.pixel].astype(np.float64)
+            W = fp.texel_weight(scale)
+            wsum += W
+            if s.estimator == "pooled":
+                m = r_ok & pp.pixel_seen
+                norm = float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
+                num += fp.texel_sum(pp.values, scale) / norm
+                den += fp.texel_sum(R, scale) / norm
+            else:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ratio = np.where(r_ok[:, None], pp.values / R, 0.0)
+                num += fp.texel_sum(ratio, scale)
+                den += W[:, None]
+        upd = (wsum > 0) & np.all(den > 0, axis=1)
+        new = rho.copy()
+        new[upd] = np.clip(rho[upd] * num[upd] / den[upd], 0.0, 1.0)
+        # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
+        new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
+        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
+        rho = new
+        renderer.set_albedo(rho.reshape(th, tw, 3))
+        residual = mean_res(res)
+        rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change,
+               "updated_texels": int(upd.sum()), "render_s": render_s,
+               "update_s": time.perf_counter() - t1, "seconds": time.perf_counter() - t_it}
+        history.append(rec)
+        note("iteration", rec)
+        if it + 1 >= s.min_iterations:
+            if change < s.tol_change:
+                stop_reason, converged = f"relative change {change:.2e} < {s.tol_change:g}", True
+            elif len(history) >= 2 and np.isfinite(residual) and \
+                    residual > history[-2]["residual"] * (1 - s.residual_tol):
+                stop_reason, converged = "residual stopped improving", True
+        if converged:
+            break
+    if s.final_render:
+        t_it = time.perf_counter()
+        res, render_s = render_all(len(history), True)
+        history.append({"iteration": len(history), "final": True, "residual": mean_res(res),
+                        "residual_per_photo": res, "render_s": render_s,
+                        "seconds": time.perf_counter() - t_it})
+        note("iteration", history[-1])
+
+    residual_maps, out_renders = [], []
+    for pp, R, r_ok in zip(prepared, renders, r_oks):
+        H, W = pp.photo.camera.height, pp.photo.camera.width
+        m = pp.pixel_seen & pp.pixel_ok & r_ok
+        diff = np.where(m[:, None], pp.values - R, np.nan)
+        residual_maps.append(diff.reshape(H, W, 3).astype(np.float32))
+        out_renders.append(R.reshape(H, W, 3).astype(np.float32))
+    albedo = rho.reshape(th, tw, 3).astype(np.float32)
+    all_render = [t for h in history for t in h["render_s"]]
+    timings = {
+        "total_s": time.perf_counter() - t_all,
+        "raycast_s": [pp.raycast_s for pp in prepared],
+        "splat_s": [pp.splat_s for pp in prepared],
+        "scene_build_s": build_s,
+        "render_mean_s": float(np.mean(all_render)) if all_render else None,
+        "iteration_mean_s": float(np.mean([h["seconds"] for h in history if not h.get("final")]))
+        if any(not h.get("final") for h in history) else None,
+    }
+    final_res = history[-1]["residual"] if history and history[-1].get("final") else None
+    return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps,
+                       out_renders, timings, variant_info(), converged, stop_reason, final_res)
