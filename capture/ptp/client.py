@@ -1,0 +1,209 @@
+"""The PTP initiator loop: drives the sans-IO :class:`~capture.ptp.session.Initiator` and a
+framing's parser over a :class:`~capture.transport.base.Transport` (passed in — this module
+opens nothing itself), with DeviceBusy retried under a deadline.
+
+Objects
+-------
+PtpClient      ``transact``; standard operations (``get_device_info`` … ``get_partial_object``);
+               ``poll_events``
+DATASET_MAX    the largest dataset accepted (16 MiB): bigger announced lengths are rejected
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+from capture.errors import (DeviceBusyError, DisconnectedError, PtpLocalError, PtpProtocolError,
+                            PtpRemoteError, TransportError)
+from capture.ptp import codec
+from capture.ptp.codes import DataType, OperationCode as OC, ResponseCode as RC
+from capture.ptp.session import NEED_DATA, DataChunk, Event, Initiator, Response
+
+DATASET_MAX = 16 << 20
+
+
+class PtpClient:
+    """One PTP session over one transport.
+
+    Parameters
+    ----------
+    transport : Transport
+    timeout_s : float
+        Timeout of every single read (a silent camera raises TransportTimeout after it).
+    busy_deadline_s : float
+        How long DeviceBusy (0x2019) answers are retried, with exponential backoff from 10 ms
+        to 200 ms, before :class:`DeviceBusyError` is raised.
+    """
+
+    def __init__(self, transport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0):
+        self.transport = transport
+        self.framing = transport.framing
+        self.parser = self.framing.parser(f"{transport.description} command pipe")
+        self.event_parser = self.framing.parser(f"{transport.description} event pipe")
+        self.initiator = Initiator()
+        self.timeout_s = timeout_s
+        self.busy_deadline_s = busy_deadline_s
+        self.events: deque[Event] = deque()
+        self.busy_retries = 0
+
+    # ------------------------------------------------------------------ transactions
+    def transact(self, code: int, params=(), data_out=None, *, sink=None, max_in: int = 0,
+                 timeout_s: float | None = None, busy_retry: bool = True, check: bool = True):
+        """Run one transaction; returns ``(response, data)`` (``data`` None when streamed to
+        ``sink`` or absent). Non-OK responses raise :class:`PtpRemoteError` when ``check``."""
+        deadline = time.monotonic() + self.busy_deadline_s
+        delay = 0.01
+        while True:
+            resp, data, received = self._once(code, params, data_out, sink, max_in,
+                                              timeout_s or self.timeout_s)
+            if resp.code == RC.DeviceBusy and busy_retry and received == 0:
+                if time.monotonic() + delay < deadline:
+                    self.busy_retries += 1
+                    time.sleep(delay)
+                    delay = min(delay * 2, 0.2)
+                    continue
+                raise DeviceBusyError.from_response(resp.code, code, resp.params)
+            if check and resp.code != RC.OK:
+                raise PtpRemoteError.from_response(resp.code, code, resp.params)
+            return resp, data
+
+    def _once(self, code, params, data_out, sink, max_in, timeout_s):
+        init = self.initiator
+        tid = init.start(code, params, data_out=data_out is not None, max_data_in=max_in)
+        buf = bytearray() if (sink is None and max_in) else None
+        received = 0
+        try:
+            self.transport.write([self.framing.command(code, tid, params, 2 if data_out is not None else 1)],
+                                 timeout_s)
+            if data_out is not None:
+                self.transport.write(self.framing.data(code, tid, data_out), timeout_s)
+            while True:
+                ev = self.parser.next_event()
+                if ev is NEED_DATA:
+                    self.parser.receive_data(self.transport.read(timeout_s))
+                    continue
+                ev = init.receive(ev)
+                if isinstance(ev, DataChunk):
+                    received += len(ev.data)
+                    if sink is not None:
+                        sink(ev.data)
+                    else:
+                        buf += ev.data
+                elif isinstance(ev, Event):
+                    self.events.append(ev)
+                elif isinstance(ev, Response):
+                    return ev, (bytes(buf) if buf is not None else None), received
+        except DisconnectedError as exc:
+            init.abort()
+            raise DisconnectedError(f"{exc} (during {codec_name(code)}, {received} of "
+                                    f"{init.data_total if init.data_total is not None else '?'} data bytes received)",
+                                    received=received, expected=init.data_total) from None
+        except (TransportError, PtpProtocolError):
+            init.abort()
+            raise
+
+    # ------------------------------------------------------------------ events
+    def poll_events(self, timeout_s: float = 0.0) -> list[Event]:
+        """Events queued so far plus those arriving within ``timeout_s`` (first wait only)."""
+        out = list(self.events)
+        self.events.clear()
+        wait = 0.0 if out else timeout_s
+        while True:
+            ev = self.event_parser.next_event()
+            if ev is NEED_DATA:
+                chunk = self.transport.read_event(wait)
+                if chunk is None:
+                    return out
+                self.event_parser.receive_data(chunk)
+                continue
+            if isinstance(ev, Event):
+                out.append(ev)
+                wait = 0.0
+            else:
+                raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} on the event pipe")
+
+    # ------------------------------------------------------------------ operations
+    def get_device_info(self) -> codec.DeviceInfo:
+        _, data = self.transact(OC.GetDeviceInfo, max_in=DATASET_MAX)
+        return codec.DeviceInfo.from_bytes(data)
+
+    def open_session(self, session_id: int = 1) -> None:
+        resp, _ = self.transact(OC.OpenSession, (session_id,), check=False)
+        if resp.code not in (RC.OK, RC.SessionAlreadyOpened):
+            raise PtpRemoteError.from_response(resp.code, OC.OpenSession)
+
+    def close_session(self) -> None:
+        self.transact(OC.CloseSession)
+
+    def get_storage_ids(self) -> list[int]:
+        _, data = self.transact(OC.GetStorageIDs, max_in=DATASET_MAX)
+        return codec.decode_u32_array(data, "StorageIDs")
+
+    def get_storage_info(self, storage_id: int) -> codec.StorageInfo:
+        _, data = self.transact(OC.GetStorageInfo, (storage_id,), max_in=DATASET_MAX)
+        return codec.StorageInfo.from_bytes(data)
+
+    def get_object_handles(self, storage_id: int = 0xFFFFFFFF, fmt: int = 0, parent: int = 0) -> list[int]:
+        _, data = self.transact(OC.GetObjectHandles, (storage_id, fmt, parent), max_in=DATASET_MAX)
+        return codec.decode_u32_array(data, "ObjectHandles")
+
+    def get_object_info(self, handle: int) -> codec.ObjectInfo:
+        _, data = self.transact(OC.GetObjectInfo, (handle,), max_in=DATASET_MAX)
+        return codec.ObjectInfo.from_bytes(data)
+
+    def get_object(self, handle: int, sink, max_size: int) -> int:
+        n = [0]
+
+        def count(mv):
+            n[0] += len(mv)
+            sink(mv)
+        self.transact(OC.GetObject, (handle,), sink=count, max_in=max_size)
+        return n[0]
+
+    def get_partial_object(self, handle: int, offset: int, size: int, sink, *, op: int = OC.GetPartialObject) -> int:
+        """GetPartialObject(handle, offset, max bytes) → bytes streamed to ``sink``; returns the
+        count the camera reports (response param 1) and checks it against the bytes seen."""
+        if not (0 <= offset <= 0xFFFFFFFF and 0 < size <= 0xFFFFFFFF):
+            raise PtpLocalError(f"GetPartialObject offset {offset} / size {size} out of u32 range")
+        n = [0]
+
+        def count(mv):
+            n[0] += len(mv)
+            sink(mv)
+        resp, _ = self.transact(op, (handle, offset, size), sink=count, max_in=size)
+        if resp.params and resp.params[0] != n[0] and op == OC.GetPartialObject:
+            raise PtpProtocolError(f"GetPartialObject: camera reports {resp.params[0]} bytes, sent {n[0]}")
+        return n[0]
+
+    def get_thumb(self, handle: int) -> bytes:
+        _, data = self.transact(OC.GetThumb, (handle,), max_in=DATASET_MAX)
+        return data or b""
+
+    def delete_object(self, handle: int) -> None:
+        self.transact(OC.DeleteObject, (handle, 0))
+
+    def initiate_capture(self, storage_id: int = 0, fmt: int = 0) -> None:
+        self.transact(OC.InitiateCapture, (storage_id, fmt))
+
+    def get_device_prop_desc(self, prop: int) -> codec.DevicePropDesc:
+        _, data = self.transact(OC.GetDevicePropDesc, (prop,), max_in=DATASET_MAX)
+        desc = codec.DevicePropDesc.from_bytes(data)
+        if desc.code != prop:
+            raise PtpProtocolError(f"GetDevicePropDesc(0x{prop:04X}) returned the descriptor of 0x{desc.code:04X}")
+        return desc
+
+    def get_device_prop_value(self, prop: int, datatype: int):
+        _, data = self.transact(OC.GetDevicePropValue, (prop,), max_in=DATASET_MAX)
+        return codec.Reader(data, f"DevicePropValue 0x{prop:04X}").value(datatype)
+
+    def set_device_prop_value(self, prop: int, datatype: int, value) -> None:
+        self.transact(OC.SetDevicePropValue, (prop,), codec.encode_value(datatype, value))
+
+
+def codec_name(code: int) -> str:
+    from capture.ptp.codes import op_name
+    return op_name(code)
+
+
+__all__ = ["PtpClient", "DATASET_MAX", "DataType"]
