@@ -54,7 +54,7 @@ def _attr(value: Any) -> Any:
 
 def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str, Any] | None = None,
               channels: dict[str, np.ndarray] | None = None, half: bool = False,
-              compression: str = "zip") -> Path:
+              compression: str = "zip", planar: bool = False) -> Path:
     """Write an RGB image (and optional extra channels) to an EXR file, atomically.
 
     Parameters
@@ -70,6 +70,9 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
     half : bool
         Store 16-bit half floats (previews only: HDR radiance overflows half at 65504).
     compression : {"zip", "piz", "none"}
+    planar : bool
+        ``rgb`` is given as (3, H, W) planes (R, G, B); float32 planes are written without
+        a copy (what the HDR merge produces, to keep peak memory low).
 
     Returns
     -------
@@ -78,10 +81,14 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
     import OpenEXR
 
     a = np.asarray(rgb)
-    if a.ndim != 3 or a.shape[2] != 3:
+    if planar:
+        if a.ndim != 3 or a.shape[0] != 3:
+            raise ExrError(f"{path}: expected (3, H, W) planes, got shape {a.shape}")
+    elif a.ndim != 3 or a.shape[2] != 3:
         raise ExrError(f"{path}: expected an (H, W, 3) image, got shape {a.shape}")
     dtype = np.float16 if half else np.float32
-    a = np.ascontiguousarray(a, dtype=dtype)
+    if not planar:
+        a = np.ascontiguousarray(a, dtype=dtype)
     comp = {"zip": OpenEXR.ZIP_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION,
             "none": OpenEXR.NO_COMPRESSION}.get(compression)
     if comp is None:
@@ -92,12 +99,17 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
         if k in _RESERVED:
             raise ExrError(f"{path}: header attribute {k!r} is reserved")
         header[k] = _attr(v)
-    chans = {"R": np.ascontiguousarray(a[..., 0]), "G": np.ascontiguousarray(a[..., 1]),
-             "B": np.ascontiguousarray(a[..., 2])}
+    if planar:
+        chans = {k: np.ascontiguousarray(a[i], dtype=dtype) for i, k in enumerate("RGB")}
+        hw = a.shape[1:]
+    else:
+        chans = {"R": np.ascontiguousarray(a[..., 0]), "G": np.ascontiguousarray(a[..., 1]),
+                 "B": np.ascontiguousarray(a[..., 2])}
+        hw = a.shape[:2]
     for name, c in (channels or {}).items():
         c = np.asarray(c)
-        if c.shape != a.shape[:2]:
-            raise ExrError(f"{path}: channel {name!r} has shape {c.shape}, expected {a.shape[:2]}")
+        if c.shape != hw:
+            raise ExrError(f"{path}: channel {name!r} has shape {c.shape}, expected {hw}")
         chans[name] = np.ascontiguousarray(c, dtype=dtype)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)

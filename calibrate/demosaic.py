@@ -1,0 +1,160 @@
+"""Demosaicing of a float HDR Bayer mosaic (done once, after the merge).
+
+Algorithm: Malvar, He & Cutler 2004 ("high-quality linear interpolation"): bilinear
+interpolation corrected by the Laplacian of the photosite's own colour, with their 5×5
+gain-optimised filters (Fig. 2 of the paper). Why this one: it is linear — so it commutes
+with the HDR scale and works on float data of any range, unlike LibRaw's AHD/VNG/DCB which
+run on 16-bit integers — it is ~5.5 dB better than bilinear on Kodak images, it costs four
+float32 5×5 convolutions (OpenCV ``filter2D``, multi-threaded), and it needs no iteration.
+OpenCV's own ``demosaicing`` (edge-aware / VNG) accepts only 8/16-bit integers, which would
+quantise the HDR values.
+
+HDR safeguard: a linear filter with negative lobes rings at edges of 10⁴–10⁵ contrast (the
+sun disk, its reflection in a mirror ball) and can go negative. Each interpolated value is
+clamped to the range of its same-colour neighbours in the 3×3 neighbourhood (the samples
+bilinear interpolation would use), which removes overshoot while keeping MHC's accuracy in
+smooth and textured regions. Measured samples are kept unchanged.
+
+The image is processed in row chunks with a 2-row halo, so memory stays at the output plus
+a few chunk-sized temporaries. Borders are reflected about the edge photosite
+(``BORDER_REFLECT_101``), which preserves the CFA phase.
+
+Public objects
+--------------
+- :func:`demosaic_Malvar2004` — (H, W) float32 mosaic + (2, 2) CFA → (H, W, 3) float32
+- :func:`demosaic_bilinear` — the plain bilinear reference
+
+References
+----------
+- H. S. Malvar, L.-W. He, R. Cutler, "High-quality linear interpolation for demosaicing of
+  Bayer-patterned color images", ICASSP 2004, doi:10.1109/ICASSP.2004.1326587.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigs.errors import UnlightError
+
+
+class DemosaicError(UnlightError):
+    """The mosaic or CFA description cannot be demosaiced."""
+
+
+_F = {
+    # G at R or B sites
+    "g_at_rb": np.array([[0, 0, -1, 0, 0], [0, 0, 2, 0, 0], [-1, 2, 4, 2, -1],
+                         [0, 0, 2, 0, 0], [0, 0, -1, 0, 0]], np.float32) / 8,
+    # R (B) at a G site whose row holds R (B): horizontal neighbours
+    "rb_at_g_row": np.array([[0, 0, 0.5, 0, 0], [0, -1, 0, -1, 0], [-1, 4, 5, 4, -1],
+                             [0, -1, 0, -1, 0], [0, 0, 0.5, 0, 0]], np.float32) / 8,
+    # R (B) at B (R) sites: diagonal neighbours
+    "rb_at_br": np.array([[0, 0, -1.5, 0, 0], [0, 2, 0, 2, 0], [-1.5, 0, 6, 0, -1.5],
+                          [0, 2, 0, 2, 0], [0, 0, -1.5, 0, 0]], np.float32) / 8,
+}
+_F["rb_at_g_col"] = np.ascontiguousarray(_F["rb_at_g_row"].T)
+_BILINEAR = {
+    "g": np.array([[0, 1, 0], [1, 4, 1], [0, 1, 0]], np.float32) / 4,
+    "rb": np.array([[1, 2, 1], [2, 4, 2], [1, 2, 1]], np.float32) / 4,
+}
+
+
+def _check(mosaic: np.ndarray, cfa) -> tuple[np.ndarray, np.ndarray]:
+    m = np.asarray(mosaic)
+    if m.ndim != 2 or m.shape[0] < 4 or m.shape[1] < 4 or m.shape[0] % 2 or m.shape[1] % 2:
+        raise DemosaicError(f"expected an (H, W) mosaic with even H, W ≥ 4, got {m.shape}")
+    c = np.asarray(cfa, np.uint8).reshape(2, 2)
+    if sorted(c.reshape(-1).tolist()) != [0, 1, 1, 2]:
+        raise DemosaicError(f"CFA {c.tolist()} is not a Bayer pattern (two G, one R, one B)")
+    if c[0, 0] == 1 and c[1, 1] != 1 or c[0, 1] == 1 and c[1, 0] != 1:
+        raise DemosaicError(f"CFA {c.tolist()} is not a Bayer pattern (G on a diagonal)")
+    return m.astype(np.float32, copy=False), c
+
+
+def _neighbour_offsets(cfa: np.ndarray, dy: int, dx: int, color: int) -> list[tuple[int, int]]:
+    """Offsets in the 3×3 neighbourhood of site (dy, dx) holding ``color``."""
+    return [(oy, ox) for oy in (-1, 0, 1) for ox in (-1, 0, 1)
+            if (oy or ox) and cfa[(dy + oy) % 2, (dx + ox) % 2] == color]
+
+
+def demosaic_Malvar2004(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool = True,
+                        out: np.ndarray | None = None) -> np.ndarray:
+    """Malvar–He–Cutler demosaicing of a float Bayer mosaic.
+
+    Parameters
+    ----------
+    mosaic : (H, W) float32 — one value per photosite (any range; HDR)
+    cfa : (2, 2) — colour of the top-left tile, 0 = R, 1 = G, 2 = B
+    rows : int — rows per chunk
+    clamp : bool — clamp interpolated values to the same-colour 3×3 neighbour range
+    out : (H, W, 3) float32, optional — output buffer
+
+    Returns
+    -------
+    (H, W, 3) float32, channels R, G, B (camera colour)
+    """
+    import cv2
+
+    m, c = _check(mosaic, cfa)
+    h, w = m.shape
+    if out is None:
+        out = np.empty((h, w, 3), np.float32)
+    rows = max(2, rows - rows % 2)
+    halo = 2
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
+        chunk = m[a0:a1]
+        # pad to a full 2-row halo with reflection (keeps the CFA phase: halo is even)
+        top, bot = halo - (r0 - a0), halo - (a1 - r1)
+        p = cv2.copyMakeBorder(np.ascontiguousarray(chunk), top, bot, 2, 2, cv2.BORDER_REFLECT_101)
+        filt = {k: cv2.filter2D(p, cv2.CV_32F, k_, borderType=cv2.BORDER_REFLECT_101)
+                for k, k_ in _F.items()}
+        n = r1 - r0
+        for dy in (0, 1):
+            for dx in (0, 1):
+                site = int(c[dy, dx])
+                ys = slice(halo + dy, halo + n, 2)
+                xs = slice(2 + dx, 2 + w, 2)
+                oy, ox = slice(dy, n, 2), slice(dx, w, 2)
+                for col in (0, 1, 2):
+                    if col == site:
+                        out[r0:r1][oy, ox, col] = p[ys, xs]
+                        continue
+                    if col == 1:
+                        key = "g_at_rb"
+                    elif site == 1:
+                        # is `col` the horizontal neighbour of this G site?
+                        key = "rb_at_g_row" if c[dy, (dx + 1) % 2] == col else "rb_at_g_col"
+                    else:
+                        key = "rb_at_br"
+                    v = filt[key][ys, xs]
+                    if clamp:
+                        nb = [p[halo + dy + a:halo + n + a:2, 2 + dx + b:2 + w + b:2]
+                              for a, b in _neighbour_offsets(c, dy, dx, col)]
+                        lo = nb[0].copy()
+                        hi = nb[0].copy()
+                        for q in nb[1:]:
+                            np.minimum(lo, q, out=lo)
+                            np.maximum(hi, q, out=hi)
+                        v = np.clip(v, lo, hi)
+                    out[r0:r1][oy, ox, col] = v
+    return out
+
+
+def demosaic_bilinear(mosaic: np.ndarray, cfa) -> np.ndarray:
+    """Bilinear demosaicing (reference; blurrier than Malvar 2004)."""
+    import cv2
+
+    m, c = _check(mosaic, cfa)
+    h, w = m.shape
+    out = np.empty((h, w, 3), np.float32)
+    for col in (0, 1, 2):
+        plane = np.where(_mask(c, col, h, w), m, np.float32(0)).astype(np.float32)
+        k = _BILINEAR["g" if col == 1 else "rb"]
+        out[..., col] = cv2.filter2D(plane, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT_101)
+    return out
+
+
+def _mask(c: np.ndarray, col: int, h: int, w: int) -> np.ndarray:
+    return np.tile(c == col, (h // 2, w // 2))

@@ -1,0 +1,335 @@
+"""RAW bracket → linear HDR OpenEXR: the pipeline around the pure merge.
+
+    decode (calibrate.raw) → merge in the mosaic domain (calibrate.merge) → demosaic once
+    (calibrate.demosaic, Malvar 2004) → camera → linear Rec.709 (calibrate.color) →
+    [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
+
+Files are opened only here (and in the CLI); every numeric step is a function over arrays.
+The bracket is decoded into one preallocated (F, H, W) uint16 stack, the merged mosaic
+replaces it (the stack is released before demosaicing), and the image is demosaiced and
+colour-converted into a planar (3, H, W) float32 buffer that the EXR writer takes without a
+copy: peak memory ≈ raw bracket + 4 bytes/pixel × 4 (see docs/hdr.md).
+
+Public objects
+--------------
+- :func:`load_bracket` → (stack, [RawFrame]); :func:`check_bracket`
+- :func:`merge_bracket` → :class:`HdrImage`; :func:`hdr_attributes`
+- :func:`write_hdr`, :func:`hdr_from_files` (one call: files → EXR → summary dict)
+- :func:`flat_field_from_files`, :func:`flat_field_from_mosaic` (vignetting correction)
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from calibrate.color import apply_matrix, camera_to_rec709
+from calibrate.demosaic import demosaic_Malvar2004
+from calibrate.exr import write_exr
+from calibrate.merge import (MergeError, MergeResult, NoiseModel, merge_mosaic,
+                             noise_weights_Granados2010)
+from calibrate.raw import RawError, RawFrame, read_exif, read_raw
+from rigs.exposure import format_exposure
+
+DEMOSAIC = "Malvar-He-Cutler 2004 (5x5 linear, clamped to the 3x3 same-colour range)"
+
+
+@dataclass
+class HdrImage:
+    """A merged bracket.
+
+    Attributes
+    ----------
+    planes : (3, H, W) float32 — linear Rec.709, HDR units (planar: R, G, B)
+    clipped : (H, W) bool — clipped in every frame of the bracket (value is a lower bound)
+    attributes : dict — the EXR header attributes
+    merge : MergeResult (its mosaic is released after demosaicing)
+    timings : dict of stage → seconds
+    """
+
+    planes: np.ndarray
+    clipped: np.ndarray
+    attributes: dict[str, Any]
+    merge: MergeResult
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """(H, W, 3) float32 view-copy (interleaved)."""
+        return np.ascontiguousarray(np.moveaxis(self.planes, 0, -1))
+
+
+def check_bracket(frames: Sequence[RawFrame]) -> None:
+    """Raise MergeError unless every frame is from the same camera, size and CFA, with an
+    exposure time, f-number and ISO."""
+    if not frames:
+        raise MergeError("empty bracket: no RAW files given")
+    f0 = frames[0]
+    for f in frames[1:]:
+        if (f.make, f.model) != (f0.make, f0.model):
+            raise MergeError(f"mixed cameras in one bracket: {f0.path} is {f0.camera!r}, "
+                             f"{f.path} is {f.camera!r}")
+        if f.shape != f0.shape:
+            raise MergeError(f"mixed image sizes in one bracket: {f0.path} is "
+                             f"{f0.shape[1]}×{f0.shape[0]}, {f.path} is {f.shape[1]}×{f.shape[0]}")
+        if not np.array_equal(f.cfa, f0.cfa):
+            raise MergeError(f"mixed CFA patterns in one bracket: {f0.path} {f0.cfa_name}, "
+                             f"{f.path} {f.cfa_name}")
+    for f in frames:
+        f.scale()  # raises RawError naming the file and what is missing
+
+
+def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict] | None = None,
+                 progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, list[RawFrame]]:
+    """Decode a bracket into one preallocated (F, H, W) uint16 stack.
+
+    Parameters
+    ----------
+    paths : RAW files (any order)
+    overrides : per-frame keyword arguments for :func:`calibrate.raw.read_raw`
+        (``exposure_s``, ``f_number``, ``iso``, ``nd_transmittance``, ``gain``, ``color_matrix``)
+    progress : called with 1 after each frame
+
+    Returns
+    -------
+    stack, frames (each frame's ``mosaic`` is a view into ``stack``)
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise MergeError("empty bracket: no RAW files given")
+    overrides = list(overrides) if overrides is not None else [{}] * len(paths)
+    if len(overrides) != len(paths):
+        raise MergeError(f"{len(overrides)} per-frame settings for {len(paths)} RAW files")
+    first = read_raw(paths[0], **overrides[0])
+    stack = np.empty((len(paths),) + first.shape, np.uint16)
+    stack[0] = first.mosaic
+    frames = [first.with_(mosaic=stack[0])]
+    del first
+    if progress:
+        progress(1)
+    for i in range(1, len(paths)):
+        ex = read_exif(paths[i]) if paths[i].is_file() else {}
+        make, model = ex.get("make", ""), ex.get("model", "")
+        if ex and (make, model) != (frames[0].make, frames[0].model):
+            raise MergeError(f"mixed cameras in one bracket: {paths[0]} is {frames[0].camera!r}, "
+                             f"{paths[i]} is {(make + ' ' + model).strip()!r}")
+        try:
+            frames.append(read_raw(paths[i], into=stack[i], **overrides[i]))
+        except RawError as exc:
+            if "other frames are" in str(exc):
+                raise MergeError(str(exc)) from None
+            raise
+        if progress:
+            progress(1)
+    check_bracket(frames)
+    return stack, frames
+
+
+def hdr_attributes(frames: Sequence[RawFrame], merge: MergeResult,
+                   color_matrix: np.ndarray, color_source: str) -> dict[str, Any]:
+    """The EXR header attributes DESIGN.md asks for (exact exposure strings)."""
+    f0 = frames[0]
+    r = merge.ratios
+    attrs: dict[str, Any] = {
+        "unlightUnits": "HDR = (raw-black)/(white-black) * N^2 / (t * ISO/100) / T_nd * gain; "
+                        "linear Rec.709 D65, colorimetric, green-preserving",
+        "exposures": [format_exposure(f.exposure_s) for f in frames],
+        "fNumbers": [float(f.f_number) for f in frames],
+        "isos": [float(f.iso) for f in frames],
+        "ndTransmittances": [float(f.nd_transmittance) for f in frames],
+        "cameraGain": float(f0.gain),
+        "cameraMake": f0.make or "unknown",
+        "cameraModel": f0.model or "unknown",
+        "cfaPattern": f0.cfa_name,
+        "blackLevels": [float(v) for v in f0.black.reshape(-1)],
+        "whiteLevel": float(f0.white),
+        "colorMatrix": [float(v) for v in np.asarray(color_matrix).reshape(-1)],
+        "colorMatrixSource": color_source,
+        "asShotNeutral": ([float(v) for v in f0.as_shot_neutral] if f0.as_shot_neutral is not None
+                          else [0.0, 0.0, 0.0]),
+        "exposureScales": [float(v) for v in merge.scale],
+        "clippedFraction": float(merge.clipped_fraction),
+        "noiseModel": merge.noise.to_dict(),
+        "demosaic": DEMOSAIC,
+        "sourceFiles": [Path(f.path).name for f in frames],
+    }
+    if f0.datetime:
+        attrs["capDate"] = f0.datetime  # OpenEXR's standard capture-date attribute form
+    if r is not None:
+        attrs["exposureOrder"] = [float(i) for i in r.order]
+        attrs["exposureRatiosMetadata"] = [float(v) for v in r.metadata]
+        attrs["exposureRatiosMeasured"] = [float(v) if np.isfinite(v) else -1.0 for v in r.measured]
+        attrs["exposureCorrections"] = [float(v) for v in r.correction]
+    return attrs
+
+
+def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: NoiseModel | None = None,
+                  weighting_function=noise_weights_Granados2010, ratio_tolerance: float = 0.02,
+                  check_ratios: bool = True, flat: np.ndarray | None = None,
+                  color_matrix=None, camera=None, release_stack: bool = False,
+                  timings: dict | None = None) -> HdrImage:
+    """Merge a decoded bracket to a linear Rec.709 HDR image.
+
+    Parameters
+    ----------
+    stack, frames : from :func:`load_bracket`
+    noise : NoiseModel, optional — estimated from the data when None
+    weighting_function : injectable weights (see :mod:`calibrate.merge`)
+    ratio_tolerance : relative metadata/measured disagreement that triggers a correction
+    flat : (H, W) flat-field gain (vignetting) to divide out, optional
+    color_matrix : (3, 3) XYZ (D65) → camera, overriding the files'
+    camera : rigs.camera.Camera, optional — when it has ``dist``, lens distortion is removed
+        (cv2.undistort on the float image, same K)
+    release_stack : bool — the caller gives up ``stack`` (it is deleted after the merge)
+    """
+    timings = {} if timings is None else timings
+    check_bracket(frames)
+    cm = color_matrix if color_matrix is not None else frames[0].color_matrix
+    src = "override" if color_matrix is not None else frames[0].color_matrix_source
+    if cm is None:
+        raise MergeError(f"{frames[0].path}: no colour matrix for {frames[0].camera!r} "
+                         f"(not in the file nor in LibRaw's table): give one explicitly")
+    m709 = camera_to_rec709(cm)
+    black = np.stack([f.black for f in frames])
+    white = np.array([f.white for f in frames])
+    scale = np.array([f.scale() for f in frames])
+    t0 = time.perf_counter()
+    res = merge_mosaic(stack, black, white, scale, noise=noise,
+                       weighting_function=weighting_function, check_ratios=check_ratios,
+                       ratio_tolerance=ratio_tolerance, flat=flat)
+    timings["merge_s"] = time.perf_counter() - t0
+    if release_stack:
+        del stack
+    t0 = time.perf_counter()
+    h, w = res.mosaic.shape
+    planes = np.empty((3, h, w), np.float32)
+    rows = 256
+    # demosaic in row bands straight into the planar buffer (interleaved chunk → planes)
+    from calibrate.demosaic import _check  # noqa: F401 (validates CFA once)
+
+    _check(res.mosaic[:4, :4], frames[0].cfa)
+    band = np.empty((rows, w, 3), np.float32)
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a0, a1 = max(0, r0 - 4), min(h, r1 + 4)
+        sub = demosaic_Malvar2004(res.mosaic[a0:a1], _phase(frames[0].cfa, a0))
+        b = band[: r1 - r0]
+        b[...] = sub[r0 - a0: r0 - a0 + (r1 - r0)]
+        apply_matrix(b, m709, out=b)
+        for c in range(3):
+            planes[c, r0:r1] = b[..., c]
+    timings["demosaic_color_s"] = time.perf_counter() - t0
+    res.mosaic = None  # type: ignore[assignment]  # released: the planes hold the image
+    if camera is not None and getattr(camera, "dist", None) is not None and np.any(camera.dist):
+        import cv2
+
+        t0 = time.perf_counter()
+        K = np.asarray(camera.K, np.float64)
+        if (camera.width, camera.height) != (w, h):
+            K = np.asarray(camera.scaled(w, h).K, np.float64) if hasattr(camera, "scaled") else K
+        dist = np.asarray(camera.dist, np.float64)
+        mx, my = cv2.initUndistortRectifyMap(K, dist, None, K, (w, h), cv2.CV_32FC1)
+        for c in range(3):
+            planes[c] = cv2.remap(planes[c], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        res.clipped = cv2.remap(res.clipped.astype(np.uint8), mx, my, cv2.INTER_NEAREST) > 0
+        timings["undistort_s"] = time.perf_counter() - t0
+    attrs = hdr_attributes(frames, res, cm, src)
+    if camera is not None and getattr(camera, "dist", None) is not None and np.any(camera.dist):
+        attrs["undistorted"] = 1
+    return HdrImage(planes, res.clipped, attrs, res, timings)
+
+
+def _phase(cfa: np.ndarray, row0: int) -> np.ndarray:
+    """The CFA tile as seen from an even or odd first row."""
+    return np.roll(np.asarray(cfa), -(row0 % 2), axis=0)
+
+
+def write_hdr(path: str | os.PathLike, hdr: HdrImage, *, half: bool = False) -> Path:
+    """Write the HDR image (R, G, B + a ``clipped`` mask channel) with its header."""
+    return write_exr(path, hdr.planes, attributes=hdr.attributes, planar=True,
+                     channels={"clipped": hdr.clipped}, half=half)
+
+
+def flat_field_from_mosaic(mosaic: np.ndarray, cfa, *, black=0.0, sigma_frac: float = 0.02) -> np.ndarray:
+    """A flat-field gain map (H, W) float32 from a mosaic of a uniformly lit target.
+
+    Each CFA plane is smoothed (Gaussian, σ = ``sigma_frac`` × plane width, which removes
+    noise and target texture but keeps the slow vignetting falloff) and normalised to 1 at
+    the image centre. Dividing a merged mosaic by it removes vignetting.
+    """
+    import cv2
+
+    m = np.asarray(mosaic, np.float32)
+    h, w = m.shape
+    bl = np.tile(np.asarray(black, np.float32).reshape(2, 2) if np.ndim(black) else
+                 np.full((2, 2), black, np.float32), (h // 2, w // 2))
+    m = m - bl
+    out = np.empty((h, w), np.float32)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            plane = np.ascontiguousarray(m[dy::2, dx::2])
+            s = max(1.0, sigma_frac * plane.shape[1])
+            sm = cv2.GaussianBlur(plane, (0, 0), s, borderType=cv2.BORDER_REFLECT_101)
+            ph, pw = sm.shape
+            c = sm[ph // 2 - max(1, ph // 40): ph // 2 + max(1, ph // 40) + 1,
+                   pw // 2 - max(1, pw // 40): pw // 2 + max(1, pw // 40) + 1].mean()
+            if not c > 0:
+                raise MergeError("flat-field image has no signal at its centre")
+            out[dy::2, dx::2] = sm / c
+    if np.any(out <= 0):
+        raise MergeError("flat-field image has unlit regions (gain ≤ 0)")
+    return out
+
+
+def flat_field_from_files(paths: Sequence[str | os.PathLike]) -> np.ndarray:
+    """Average one or more RAW frames of a flat target and return its gain map."""
+    acc = None
+    cfa = black = None
+    for p in paths:
+        fr = read_raw(p)
+        if acc is None:
+            acc = fr.mosaic.astype(np.float64)
+            cfa, black = fr.cfa, fr.black
+        else:
+            if fr.mosaic.shape != acc.shape:
+                raise MergeError(f"{p}: flat-field frames differ in size")
+            acc += fr.mosaic
+    if acc is None:
+        raise MergeError("no flat-field frames given")
+    return flat_field_from_mosaic(acc / len(paths), cfa, black=black)
+
+
+def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | None, *,
+                   overrides: Sequence[dict] | None = None, half: bool = False,
+                   progress: Callable[[int], None] | None = None, **merge_kw) -> dict[str, Any]:
+    """Decode, merge and write one bracket; return a JSON-friendly summary."""
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    stack, frames = load_bracket(paths, overrides=overrides, progress=progress)
+    timings["decode_s"] = time.perf_counter() - t0
+    hdr = merge_bracket(stack, frames, release_stack=True, timings=timings, **merge_kw)
+    del stack
+    if out is not None:
+        t0 = time.perf_counter()
+        write_hdr(out, hdr, half=half)
+        timings["write_s"] = time.perf_counter() - t0
+    r = hdr.merge.ratios
+    return {
+        "output": str(out) if out is not None else None,
+        "camera": frames[0].camera,
+        "width": int(hdr.planes.shape[2]), "height": int(hdr.planes.shape[1]),
+        "frames": [{"file": f.path, "exposure_s": format_exposure(f.exposure_s),
+                    "exposure_source": f.exposure_source, "f_number": f.f_number, "iso": f.iso,
+                    "nd_transmittance": f.nd_transmittance} for f in frames],
+        "clipped_fraction": hdr.merge.clipped_fraction,
+        "exposure_ratios": r.to_dict() if r is not None else None,
+        "noise": hdr.merge.noise.to_dict(),
+        "notes": list(hdr.merge.notes),
+        "timings": timings,
+    }

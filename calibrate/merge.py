@@ -1,0 +1,459 @@
+"""HDR merge in the mosaic domain, with noise-aware weights (Granados et al. 2010).
+
+Every frame ``i`` of a bracket measures, per photosite, ``y_i = (raw_i − black)/(white − black)``
+(a fraction of full scale) of the same scene value ``X`` (HDR units, camera colour):
+``E[y_i] = s_i · X`` with the exposure scale ``s_i = t_i × ISO_i/100 / N_i² × T_nd,i / gain``
+(DESIGN.md). Each frame is an estimate ``X̂_i = y_i / s_i`` with variance
+
+    Var(X̂_i) = (a_i · μ_i + b_i) / (span_i · s_i)²              (Granados et al. 2010, Eq. 4)
+
+where ``μ_i = s_i · X · span_i`` is the expected signal in DN above black, ``a_i`` the
+conversion gain (DN per electron: shot noise is Poisson in electrons) and ``b_i`` the read
+noise variance (DN²). The minimum-variance unbiased combination weighs each sample by
+``1 / Var(X̂_i)`` (Granados et al. 2010, Eq. 7: :func:`noise_weights_Granados2010`). The
+weights are evaluated at the *predicted* signal ``μ_i = s_i X₀ span_i`` from a first-pass
+estimate ``X₀`` rather than at the measured one: weights computed from a sample's own noisy
+value correlate with its noise and bias the mean (dark samples get more weight).
+
+Samples are excluded when they are clipped or near it — measured ``raw ≥ black + high·span``
+or predicted ``μ_i ≥ high·span`` (predicted so that noise near the threshold does not
+truncate the distribution) — and when near black (predicted ``μ_i < low_dn``) unless the
+frame is the longest usable one for that photosite. A photosite clipped in *every* frame
+gets the honest lower bound ``1 / s_min`` (the shortest frame's clipped value, i.e. "at least
+this"), and is flagged in :attr:`MergeResult.clipped`.
+
+Exposure ratios (:func:`measure_exposure_ratios`): for each pair of neighbouring frames
+(sorted by scale), the ratio ``Σ y_j / Σ y_i`` over photosites well exposed in both (robustly
+trimmed around the median of the per-photosite ratios). The per-frame log-deviation from
+the metadata, chained from the first frame and re-centred on its median (so the majority
+of frames is trusted), says which frame is mislabelled; frames off by more than the
+tolerance get the measured scale.
+
+Everything is a pure function over arrays (STYLE.md; files are opened only in
+:mod:`calibrate.hdr`): float32 pixels, float64 accumulation of sums, row chunks so that no
+full-bracket float temporary is ever made.
+
+Public objects
+--------------
+- :func:`merge_mosaic` → :class:`MergeResult`
+- :func:`noise_weights_Granados2010`, :func:`weights_hat_Debevec1997` (injectable weights)
+- :class:`NoiseModel`, :func:`estimate_noise`
+- :func:`measure_exposure_ratios` → :class:`RatioCheck`
+- :class:`MergeError`
+
+References
+----------
+- M. Granados, B. Ajdin, M. Wand, C. Theobalt, H.-P. Seidel, H. P. A. Lensch, "Optimal HDR
+  reconstruction with linear digital cameras", CVPR 2010, doi:10.1109/CVPR.2010.5540208.
+- S. W. Hasinoff, F. Durand, W. T. Freeman, "Noise-optimal capture for high dynamic range
+  photography", CVPR 2010, doi:10.1109/CVPR.2010.5540167.
+- P. E. Debevec, J. Malik, "Recovering high dynamic range radiance maps from photographs",
+  SIGGRAPH 1997, doi:10.1145/258734.258884 (the hat weights, for comparison).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from rigs.errors import UnlightError
+
+
+class MergeError(UnlightError):
+    """A bracket cannot be merged (no usable photosite, inconsistent frames, bad inputs)."""
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Per-frame noise: variance (DN²) = ``a · μ + b`` for a signal of μ DN above black.
+
+    Attributes
+    ----------
+    a : (F,) float64 — conversion gain, DN per electron
+    b : (F,) float64 — read noise variance, DN² (quantisation 1/12 included)
+    source : str — "given", "estimated" or "default"
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    source: str = "given"
+
+    def to_dict(self) -> dict:
+        return {"a_dn_per_e": [float(v) for v in self.a], "b_read_var_dn2": [float(v) for v in self.b],
+                "source": self.source}
+
+
+WeightFunction = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+def noise_weights_Granados2010(mu_dn: np.ndarray, scale: np.ndarray, span: np.ndarray,
+                               a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Inverse-variance weights of the per-frame estimates ``X̂_i = y_i / s_i``.
+
+    ``w_i = (span_i · s_i)² / (a_i · μ_i + b_i)`` (Granados et al. 2010, Eq. 7 with the
+    noise model of their Eq. 4, in DN).
+
+    Parameters
+    ----------
+    mu_dn : (F, ...) float32 — predicted signal above black, DN (≥ 0)
+    scale, span, a, b : (F,) — exposure scale, white − black (DN), noise parameters
+
+    Returns
+    -------
+    (F, ...) float32
+    """
+    shape = (-1,) + (1,) * (mu_dn.ndim - 1)
+    num = (np.asarray(span, np.float64) * np.asarray(scale, np.float64)) ** 2
+    # normalise by the largest numerator: float32 keeps 38 decades, but be safe
+    num = (num / num.max()).astype(np.float32).reshape(shape)
+    den = np.maximum(mu_dn, 0) * np.asarray(a, np.float32).reshape(shape) \
+        + np.asarray(b, np.float32).reshape(shape)
+    return num / den
+
+
+def weights_hat_Debevec1997(mu_dn: np.ndarray, scale: np.ndarray, span: np.ndarray,
+                            a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Debevec & Malik's hat ``w(z) = min(z, 1 − z)`` of the fraction of full scale, applied
+    to ``X̂_i`` as Debevec 1997 does (for comparison; not noise-optimal)."""
+    shape = (-1,) + (1,) * (mu_dn.ndim - 1)
+    z = mu_dn / np.asarray(span, np.float32).reshape(shape)
+    return np.maximum(np.minimum(z, 1 - z), 1e-4).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RatioCheck:
+    """Measured vs metadata exposure ratios between neighbouring frames (sorted by scale).
+
+    Attributes
+    ----------
+    order : frame indices sorted by metadata scale
+    metadata : (F−1,) s_j / s_i from the metadata
+    measured : (F−1,) from the data (NaN where fewer than ``min_samples`` overlap)
+    samples : (F−1,) photosites used
+    correction : (F,) multiplicative correction applied to each frame's scale (1 = metadata kept)
+    corrected : (F,) bool — frames whose scale was replaced by the measured one
+    tolerance : float
+    """
+
+    order: list[int]
+    metadata: list[float]
+    measured: list[float]
+    samples: list[int]
+    correction: list[float]
+    corrected: list[bool]
+    tolerance: float
+
+    def to_dict(self) -> dict:
+        return {"order": self.order, "metadata": self.metadata,
+                "measured": [None if not np.isfinite(v) else v for v in self.measured],
+                "samples": self.samples, "correction": self.correction,
+                "corrected": self.corrected, "tolerance": self.tolerance}
+
+
+@dataclass
+class MergeResult:
+    """The merged mosaic and what was learnt on the way.
+
+    Attributes
+    ----------
+    mosaic : (H, W) float32 — HDR value per photosite, camera colour, HDR units
+    clipped : (H, W) bool — clipped in every frame (value is the lower bound 1 / s_min)
+    frames_used : (H, W) uint8 — how many frames contributed
+    clipped_fraction : float
+    scale : (F,) float64 — the exposure scales used (after ratio correction)
+    noise : NoiseModel
+    ratios : RatioCheck or None
+    """
+
+    mosaic: np.ndarray
+    clipped: np.ndarray
+    frames_used: np.ndarray
+    clipped_fraction: float
+    scale: np.ndarray
+    noise: NoiseModel
+    ratios: RatioCheck | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+def _tile(a2x2: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(…, 2, 2) per-tile values → (…, rows, cols) (rows, cols even-aligned from 0)."""
+    reps = (1,) * (a2x2.ndim - 2) + ((rows + 1) // 2, (cols + 1) // 2)
+    return np.tile(a2x2, reps)[..., :rows, :cols]
+
+
+def _check_inputs(stack, black, white, scale) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if stack.ndim != 3:
+        raise MergeError(f"expected an (F, H, W) stack of mosaics, got shape {stack.shape}")
+    f = stack.shape[0]
+    black = np.asarray(black, np.float64)
+    if black.shape == (2, 2):
+        black = np.broadcast_to(black, (f, 2, 2))
+    if black.shape != (f, 2, 2):
+        raise MergeError(f"black: expected (F, 2, 2) or (2, 2), got {black.shape}")
+    white = np.broadcast_to(np.asarray(white, np.float64), (f,)).copy()
+    scale = np.asarray(scale, np.float64).reshape(-1)
+    if scale.shape != (f,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+        raise MergeError(f"scale: expected {f} positive exposure scales, got {scale}")
+    if np.any(white[:, None, None] <= black):
+        raise MergeError("white level must exceed black in every frame")
+    return np.ascontiguousarray(black), white, scale
+
+
+def _sample_rows(h: int, budget_rows: int) -> np.ndarray:
+    """Even-aligned row pairs spread over the image (for statistics on a subsample)."""
+    pairs = h // 2
+    n = max(1, min(pairs, budget_rows // 2))
+    idx = np.unique(np.linspace(0, pairs - 1, n).astype(int)) * 2
+    return np.sort(np.concatenate([idx, idx + 1]))
+
+
+def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
+                   max_rows: int = 256) -> NoiseModel:
+    """Estimate ``var = a·μ + b`` per frame from the images themselves.
+
+    For every same-colour pair of horizontal neighbours two photosites apart, the half
+    squared difference estimates the noise variance at their mean level (texture adds to
+    it; a robust, median-centred MAD per level bin keeps edges from dominating). A weighted
+    least-squares line through (level, variance) over log-spaced level bins gives ``a``
+    and ``b``. Frames where the fit fails keep a conservative default (a = span/40000 e⁻,
+    b = 4 DN²) and the model's source says "default".
+
+    Parameters
+    ----------
+    stack : (F, H, W) uint16
+    black : (F, 2, 2) or (2, 2); white : (F,) or scalar
+    high : float — ignore levels above this fraction of full scale
+    max_rows : int — rows sampled per frame
+    """
+    stack = np.asarray(stack)
+    black, white, _ = _check_inputs(stack, black, white, np.ones(stack.shape[0]))
+    f, h, w = stack.shape
+    rows = _sample_rows(h, max_rows)
+    a_out, b_out, ok_all = [], [], True
+    for i in range(f):
+        sub = stack[i, rows].astype(np.float32)
+        bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
+        span = float(white[i] - black[i].mean())
+        y = sub - bl
+        clip = sub >= (bl + high * span)
+        d = (y[:, 2:] - y[:, :-2])
+        m = 0.5 * (y[:, 2:] + y[:, :-2])
+        good = ~(clip[:, 2:] | clip[:, :-2])
+        d, m = d[good], m[good]
+        edges = np.concatenate([[-np.inf], np.geomspace(max(2.0, span * 1e-4), high * span, 24)])
+        lv, vv, nn = [], [], []
+        which = np.digitize(m, edges)
+        for k in range(1, len(edges)):
+            sel = which == k
+            n = int(sel.sum())
+            if n < 400:
+                continue
+            dk = d[sel]
+            med = np.median(dk)
+            mad = np.median(np.abs(dk - med))
+            var = (1.4826 * mad) ** 2 / 2.0
+            lv.append(float(np.median(m[sel])))
+            vv.append(var)
+            nn.append(n)
+        a, b = span / 40000.0, 4.0
+        fitted = False
+        if len(lv) >= 3 and (max(lv) - min(lv)) > 0.05 * span:
+            L, V, N = np.array(lv), np.array(vv), np.array(nn, float)
+            # weight: samples / var² (variance of a variance estimate ∝ var²/n)
+            wts = np.sqrt(N) / np.maximum(V, 1e-6)
+            A = np.stack([L, np.ones_like(L)], 1) * wts[:, None]
+            sol, *_ = np.linalg.lstsq(A, V * wts, rcond=None)
+            if np.isfinite(sol).all() and sol[0] > 0:
+                a, b = float(sol[0]), float(max(sol[1], 1.0 / 12.0))
+                fitted = True
+        ok_all &= fitted
+        a_out.append(a)
+        b_out.append(b)
+    return NoiseModel(np.array(a_out), np.array(b_out), "estimated" if ok_all else "estimated/default")
+
+
+def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance: float = 0.02,
+                            low: float = 0.02, high: float = 0.85, max_rows: int = 512,
+                            min_samples: int = 500) -> RatioCheck:
+    """Measure the exposure ratio between neighbouring frames and decide corrections.
+
+    Parameters
+    ----------
+    stack : (F, H, W) uint16; black (F, 2, 2); white (F,); scale (F,) metadata scales
+    tolerance : float
+        Relative disagreement with the metadata above which a frame's scale is replaced.
+    low, high : float
+        "Well exposed": both samples within [low, high] of full scale.
+    max_rows : int
+        Rows sampled (the ratio is a global statistic).
+    min_samples : int
+        Fewer overlapping photosites → the ratio is not measured (NaN, metadata kept).
+    """
+    stack = np.asarray(stack)
+    black, white, scale = _check_inputs(stack, black, white, scale)
+    f, h, w = stack.shape
+    order = [int(i) for i in np.argsort(scale, kind="stable")]
+    rows = _sample_rows(h, max_rows)
+    ys = []
+    for i in order:
+        sub = stack[i, rows].astype(np.float32)
+        bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
+        ys.append((sub - bl) / np.float32(white[i] - black[i].mean()))
+    meta, meas, counts = [], [], []
+    for k in range(f - 1):
+        i, j = order[k], order[k + 1]
+        yi, yj = ys[k], ys[k + 1]
+        r_meta = scale[j] / scale[i]
+        meta.append(float(r_meta))
+        both = (yi >= low) & (yi <= high) & (yj >= low) & (yj <= high)
+        n = int(both.sum())
+        if n < min_samples:
+            meas.append(float("nan"))
+            counts.append(n)
+            continue
+        a, b = yi[both].astype(np.float64), yj[both].astype(np.float64)
+        q = b / a
+        med = np.median(q)
+        mad = np.median(np.abs(q - med)) * 1.4826 + 1e-12
+        keep = np.abs(q - med) <= 4 * mad
+        meas.append(float(b[keep].sum() / a[keep].sum()))
+        counts.append(int(keep.sum()))
+    # per-frame log deviation from the metadata, chained along runs of measured links and
+    # re-centred on each run's median (the majority of a run is trusted); a frame with no
+    # measured link to its neighbours keeps its metadata
+    dev = np.zeros(f)
+    seg = np.zeros(f, int)
+    for k in range(f - 1):
+        if np.isfinite(meas[k]):
+            dev[k + 1] = dev[k] + np.log(meas[k] / meta[k])
+            seg[k + 1] = seg[k]
+        else:
+            seg[k + 1] = seg[k] + 1
+    for sgi in np.unique(seg):
+        sel = seg == sgi
+        dev[sel] -= np.median(dev[sel])
+    corr_sorted = np.where(np.abs(np.expm1(dev)) > tolerance, np.exp(dev), 1.0)
+    correction = [1.0] * f
+    corrected = [False] * f
+    for k, i in enumerate(order):
+        correction[i] = float(corr_sorted[k])
+        corrected[i] = bool(corr_sorted[k] != 1.0)
+    return RatioCheck(order, meta, meas, counts, correction, corrected, tolerance)
+
+
+def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | None = None,
+                 weighting_function: WeightFunction = noise_weights_Granados2010,
+                 high: float = 0.97, low_dn: float | None = None,
+                 check_ratios: bool = True, ratio_tolerance: float = 0.02,
+                 rows: int = 64, flat: np.ndarray | None = None) -> MergeResult:
+    """Merge a bracket of Bayer mosaics into one HDR mosaic (camera colour, HDR units).
+
+    Parameters
+    ----------
+    stack : (F, H, W) uint16 (or any integer/float dtype), DN
+    black : (F, 2, 2) or (2, 2) float — black per CFA tile position
+    white : (F,) or scalar — saturation DN
+    scale : (F,) float — ``t × ISO/100 / N² × T_nd / gain`` per frame (metadata)
+    noise : NoiseModel, optional — estimated from the data when None
+    weighting_function : callable
+        ``(mu_dn (F, r, W), scale, span, a, b) -> (F, r, W)`` weights; default
+        :func:`noise_weights_Granados2010`.
+    high : float — samples at or above ``black + high·span`` (measured or predicted) excluded
+    low_dn : float, optional — predicted signals below this (DN) excluded unless from the
+        longest usable frame; default 3 × read-noise σ
+    check_ratios : bool — measure exposure ratios and correct frames off by > ratio_tolerance
+    rows : int — rows per chunk
+    flat : (H, W) float32, optional — flat-field gain (vignetting) to divide out
+
+    Returns
+    -------
+    MergeResult
+
+    Raises
+    ------
+    MergeError
+        Inconsistent inputs, or no photosite usable in any frame.
+    """
+    stack = np.asarray(stack)
+    black, white, scale_meta = _check_inputs(stack, black, white, scale)
+    f, h, w = stack.shape
+    if h % 2 or w % 2:
+        raise MergeError(f"mosaic size must be even (whole CFA tiles), got {w}×{h}")
+    if flat is not None and np.asarray(flat).shape != (h, w):
+        raise MergeError(f"flat field has shape {np.asarray(flat).shape}, expected {(h, w)}")
+    notes: list[str] = []
+    if noise is None:
+        noise = estimate_noise(stack, black, white)
+    a = np.asarray(noise.a, np.float64)
+    b = np.asarray(noise.b, np.float64)
+    if a.shape != (f,) or b.shape != (f,):
+        raise MergeError(f"noise model has {a.shape[0]} frames, the bracket {f}")
+    ratios = None
+    scale_used = scale_meta.copy()
+    if check_ratios and f > 1:
+        ratios = measure_exposure_ratios(stack, black, white, scale_meta, tolerance=ratio_tolerance)
+        scale_used = scale_meta * np.asarray(ratios.correction)
+        for i, c in enumerate(ratios.corrected):
+            if c:
+                notes.append(f"frame {i}: measured exposure differs from the metadata by "
+                             f"{(ratios.correction[i] - 1) * 100:+.1f}%: measured scale used")
+    if low_dn is None:
+        low_dn = 3.0 * float(np.sqrt(np.max(b)))
+    span_f = (white - black.mean(axis=(1, 2)))  # (F,) DN of full scale (tile mean)
+    s32 = scale_used.astype(np.float32)
+    order_desc = np.argsort(-scale_used, kind="stable")  # longest first
+    out = np.empty((h, w), np.float32)
+    clipped = np.empty((h, w), bool)
+    used = np.empty((h, w), np.uint8)
+    lower_bound = np.float32(1.0 / scale_used.min())
+    rows = max(2, rows - rows % 2)
+    n_good = 0
+    fshape = (f, 1, 1)
+    sc = s32.reshape(fshape)
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        raw = stack[:, r0:r1].astype(np.float32)
+        bl = _tile(black, r1 - r0, w).astype(np.float32)           # (F, r, W)
+        span = np.float32(white).reshape(fshape) - bl               # DN of full scale
+        sig = raw - bl                                              # DN above black
+        y = sig / span                                              # fraction of full scale
+        unclipped = raw < (bl + np.float32(high) * span)
+        # pass 1: estimate X0 with weights at the measured signal
+        w1 = weighting_function(np.maximum(sig, 0), scale_used, span_f, a, b)
+        w1 = np.where(unclipped, w1, np.float32(0))
+        num = (w1 * (y / sc)).sum(axis=0, dtype=np.float64)
+        den = w1.sum(axis=0, dtype=np.float64)
+        x0 = np.where(den > 0, num / np.where(den > 0, den, 1), 0).astype(np.float32)
+        x0 = np.maximum(x0, 0)
+        # pass 2: weights and exclusions at the predicted signal
+        mu = x0[None] * sc * span                                   # predicted DN
+        ok = unclipped & (mu < np.float32(high) * span)
+        # the longest usable frame for each photosite is always kept (darkest parts)
+        anyok = ok.any(axis=0)
+        longest = np.full(x0.shape, -1, np.int16)
+        for i in order_desc[::-1]:  # shortest → longest: the last assignment wins
+            longest = np.where(ok[i], np.int16(i), longest)
+        keep_dark = np.arange(f, dtype=np.int16).reshape(fshape) == longest[None]
+        ok &= (mu >= np.float32(low_dn)) | keep_dark
+        w2 = weighting_function(mu, scale_used, span_f, a, b)
+        w2 = np.where(ok, w2, np.float32(0))
+        num = (w2 * (y / sc)).sum(axis=0, dtype=np.float64)
+        den = w2.sum(axis=0, dtype=np.float64)
+        x = np.where(den > 0, num / np.where(den > 0, den, 1), lower_bound).astype(np.float32)
+        clip_all = ~anyok
+        x[clip_all] = lower_bound
+        if flat is not None:
+            x /= np.asarray(flat[r0:r1], np.float32)
+        out[r0:r1] = x
+        clipped[r0:r1] = clip_all
+        used[r0:r1] = ok.sum(axis=0).astype(np.uint8)
+        n_good += int(((mu >= np.float32(low_dn)) & ok).any(axis=0).sum())
+    frac = float(clipped.mean())
+    if frac == 1.0:
+        raise MergeError("no usable photosite: every photosite is clipped in every frame")
+    if n_good == 0:
+        raise MergeError(f"no usable photosite: every sample is clipped or below the noise "
+                         f"floor ({low_dn:.1f} DN above black) in every frame")
+    return MergeResult(out, clipped, used, frac, scale_used, noise, ratios, notes)

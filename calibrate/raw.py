@@ -1,0 +1,330 @@
+"""RAW decoding: LibRaw (rawpy) for the mosaic and levels, exifread for exact EXIF rationals.
+
+What is read, and from where (DESIGN.md, "HDR merge"):
+
+- the **visible mosaic** ``raw_image_visible`` (copied out of LibRaw, uint16), never a
+  LibRaw-processed image (no automatic brightness, no automatic maximum);
+- the **CFA**: LibRaw's colour index per photosite of the visible area (``raw_colors_visible``)
+  mapped through ``color_desc`` to 0 = R, 1 = G, 2 = B; only 2×2 Bayer RGB sensors are merged;
+- **black** per CFA position (``black_level_per_channel`` by colour index) and the **white
+  level** (``white_level``: the file's WhiteLevel / the camera maximum, not a data maximum);
+- the **colour matrix** XYZ (D65) → camera: the DNG ``ColorMatrix1``/``ColorMatrix2`` whose
+  CalibrationIlluminant is D65 (21), read from the TIFF tags (LibRaw only exposes its own
+  built-in table as ``rgb_xyz_matrix`` — all zero for cameras it does not list — and turns
+  the DNG matrix into a row-normalised camera → sRGB matrix that loses the scale we need);
+  else LibRaw's table (Adobe's D65 matrices); else none (the caller must supply one);
+- **as-shot neutral**: reciprocal of LibRaw's camera multipliers, G = 1 (recorded, not applied);
+- **exposure**: ExposureTime and FNumber as exact EXIF rationals (EXIF IFD, else IFD 0 as in
+  Kodak KDC files), ISO from ISOSpeedRatings / PhotographicSensitivity; when EXIF has none,
+  LibRaw's decoded values (``raw.other``; its shutter is a float, recorded as such);
+  every one of them can be overridden (session manifest, command line);
+- **ND transmittance** and **rig gain** are not in the file: they come from the rig.
+
+Public objects
+--------------
+- :func:`read_raw` → :class:`RawFrame`; :func:`read_exif` (exact rationals)
+- :class:`RawError` (corrupt, truncated, unsupported, missing metadata)
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rigs.errors import UnlightError
+
+
+class RawError(UnlightError):
+    """A RAW file cannot be used: corrupt, truncated, unsupported, or metadata missing."""
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """One decoded RAW frame.
+
+    Attributes
+    ----------
+    path : str
+    mosaic : (H, W) uint16 — the visible photosites, DN
+    cfa : (2, 2) uint8 — colour of the top-left tile, 0 = R, 1 = G, 2 = B
+    black : (2, 2) float64 — black level per tile position, DN
+    white : float — saturation level, DN
+    color_matrix : (3, 3) float64 or None — XYZ (D65) → camera
+    color_matrix_source : str
+    as_shot_neutral : (3,) float64 or None
+    exposure_s : Fraction or None; f_number, iso : float or None
+    nd_transmittance, gain : float — from the rig (1 when not given)
+    make, model : str; datetime : str or None
+    exposure_source : str — where exposure_s came from ("exif", "libraw", "override")
+    """
+
+    path: str
+    mosaic: np.ndarray
+    cfa: np.ndarray
+    black: np.ndarray
+    white: float
+    color_matrix: np.ndarray | None
+    color_matrix_source: str
+    as_shot_neutral: np.ndarray | None
+    exposure_s: Fraction | None
+    f_number: float | None
+    iso: float | None
+    make: str = ""
+    model: str = ""
+    datetime: str | None = None
+    nd_transmittance: float = 1.0
+    gain: float = 1.0
+    exposure_source: str = "exif"
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def camera(self) -> str:
+        return self.model if self.model.startswith(self.make) else f"{self.make} {self.model}".strip()
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.mosaic.shape  # type: ignore[return-value]
+
+    @property
+    def cfa_name(self) -> str:
+        return "".join("RGB"[c] for c in self.cfa.reshape(-1))
+
+    def scale(self) -> float:
+        """``t × ISO/100 / N² × T_nd / gain``: HDR value → fraction of full scale."""
+        missing = [n for n, v in (("exposure time", self.exposure_s), ("f-number", self.f_number),
+                                  ("ISO", self.iso)) if not v]
+        if missing:
+            raise RawError(f"{self.path}: missing {', '.join(missing)} (not in EXIF; give it "
+                           f"explicitly, e.g. --exposure/--f-number/--iso)")
+        return (float(self.exposure_s) * float(self.iso) / 100.0
+                / (float(self.f_number) ** 2) * self.nd_transmittance / self.gain)
+
+    def with_(self, **kw) -> "RawFrame":
+        return replace(self, **kw)
+
+
+def _ratio(v: Any) -> Fraction | None:
+    try:
+        if hasattr(v, "num") and hasattr(v, "den"):
+            if v.den == 0:
+                return None
+            return Fraction(int(v.num), int(v.den))
+        return Fraction(v)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+
+
+def read_exif(path: str | os.PathLike) -> dict[str, Any]:
+    """EXIF and DNG colour tags of a RAW file as exact values.
+
+    Returns a dict with (when present) ``exposure_s`` (Fraction), ``f_number`` (Fraction),
+    ``iso`` (int), ``datetime`` (str), ``make``, ``model``, ``color_matrix_1``/``_2`` (9
+    Fractions), ``illuminant_1``/``_2`` (int), ``as_shot_neutral`` (3 Fractions),
+    ``strips`` [(offset, count), ...] of IFD 0 (for truncation checks). Zero values (e.g.
+    Magic Lantern's ExposureTime 0) are treated as absent.
+    """
+    import logging
+
+    import exifread
+
+    logging.getLogger("exifread").setLevel(logging.CRITICAL)  # it logs parse noise on odd files
+    with open(path, "rb") as fh:
+        try:
+            tags = exifread.process_file(fh, details=False)
+        except Exception:  # exifread raises assorted errors on garbage
+            tags = {}
+    out: dict[str, Any] = {}
+
+    def first(*names):
+        for n in names:
+            if n in tags:
+                return tags[n]
+        return None
+
+    t = first("EXIF ExposureTime", "Image ExposureTime")
+    if t is not None and t.values:
+        r = _ratio(t.values[0])
+        if r:
+            out["exposure_s"] = r
+    f = first("EXIF FNumber", "Image FNumber")
+    if f is not None and f.values:
+        r = _ratio(f.values[0])
+        if r:
+            out["f_number"] = r
+    iso = first("EXIF ISOSpeedRatings", "EXIF PhotographicSensitivity", "Image ISOSpeedRatings")
+    if iso is not None and iso.values:
+        try:
+            v = int(iso.values[0])
+            if v > 0:
+                out["iso"] = v
+        except (TypeError, ValueError):
+            pass
+    d = first("EXIF DateTimeOriginal", "Image DateTimeOriginal", "Image DateTime")
+    if d is not None and str(d).strip():
+        out["datetime"] = str(d).strip()
+    for key, name in (("make", "Image Make"), ("model", "Image Model")):
+        if name in tags:
+            out[key] = str(tags[name]).strip()
+    for key, tag in (("color_matrix_1", "Image Tag 0xC621"), ("color_matrix_2", "Image Tag 0xC622"),
+                     ("as_shot_neutral", "Image Tag 0xC628")):
+        if tag in tags:
+            vals = [_ratio(v) for v in tags[tag].values]
+            if all(v is not None for v in vals):
+                out[key] = vals
+    for key, tag in (("illuminant_1", "Image Tag 0xC65A"), ("illuminant_2", "Image Tag 0xC65B")):
+        if tag in tags:
+            out[key] = int(tags[tag].values[0])
+    if "Image StripOffsets" in tags and "Image StripByteCounts" in tags:
+        out["strips"] = list(zip([int(v) for v in tags["Image StripOffsets"].values],
+                                 [int(v) for v in tags["Image StripByteCounts"].values]))
+    return out
+
+
+def _check_strips(path: Path, exif: dict) -> None:
+    size = path.stat().st_size
+    for off, cnt in exif.get("strips", []):
+        if off + cnt > size:
+            raise RawError(f"{path}: truncated RAW (image data ends at byte {off + cnt}, "
+                           f"file has {size})")
+
+
+def _pick_color_matrix(exif: dict, libraw_matrix: np.ndarray) -> tuple[np.ndarray | None, str]:
+    for i in (1, 2):
+        cm = exif.get(f"color_matrix_{i}")
+        if cm is not None and len(cm) == 9 and exif.get(f"illuminant_{i}") == 21:
+            return np.array([float(v) for v in cm]).reshape(3, 3), f"DNG ColorMatrix{i} (D65)"
+    lm = np.asarray(libraw_matrix, np.float64)[:3, :3]
+    if np.any(lm != 0):
+        return lm, "LibRaw built-in table (Adobe D65)"
+    for i in (2, 1):  # a DNG matrix of another or unstated illuminant: better than nothing
+        cm = exif.get(f"color_matrix_{i}")
+        if cm is not None and len(cm) == 9:
+            return (np.array([float(v) for v in cm]).reshape(3, 3),
+                    f"DNG ColorMatrix{i} (illuminant {exif.get(f'illuminant_{i}', 'unstated')}, not D65)")
+    return None, "none"
+
+
+def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None = None,
+             iso: float | None = None, nd_transmittance: float = 1.0, gain: float = 1.0,
+             color_matrix=None, into: np.ndarray | None = None) -> RawFrame:
+    """Decode one RAW file (any format LibRaw reads).
+
+    Parameters
+    ----------
+    path : path-like
+    exposure_s, f_number, iso : optional overrides (session manifest or user); an override
+        wins over the file.
+    nd_transmittance : float in (0, 1]
+        The ND filter in front of the lens for this frame (rig); 1 = none.
+    gain : float
+        The rig's camera gain (DESIGN.md).
+    color_matrix : (3, 3), optional
+        XYZ (D65) → camera, overriding the file's.
+    into : (H, W) uint16 array, optional
+        Copy the mosaic into this buffer (e.g. one slice of a preallocated bracket stack)
+        instead of a new array; its shape must match the visible image.
+
+    Raises
+    ------
+    RawError
+        Missing, unreadable, unsupported, corrupt or truncated file; not a 2×2 Bayer RGB
+        sensor; bad override values.
+    """
+    import rawpy
+
+    p = Path(path)
+    if not p.is_file():
+        raise RawError(f"{p}: no such RAW file")
+    if not 0 < nd_transmittance <= 1:
+        raise RawError(f"{p}: ND transmittance must be in (0, 1], got {nd_transmittance}")
+    if not gain > 0:
+        raise RawError(f"{p}: camera gain must be > 0, got {gain}")
+    exif = read_exif(p)
+    _check_strips(p, exif)
+    try:
+        with rawpy.imread(str(p)) as raw:
+            if raw.raw_type != rawpy.RawType.Flat or raw.num_colors < 3:
+                raise RawError(f"{p}: not a Bayer RAW (LibRaw raw_type {raw.raw_type.name})")
+            pattern = np.asarray(raw.raw_pattern)
+            if pattern.shape != (2, 2):
+                raise RawError(f"{p}: CFA pattern {pattern.shape[0]}×{pattern.shape[1]} "
+                               f"(e.g. X-Trans) is not supported, only 2×2 Bayer")
+            desc = raw.color_desc.decode("ascii", "replace")
+            vis = raw.raw_image_visible
+            colors_idx = np.asarray(raw.raw_colors_visible[:2, :2])
+            if into is not None:
+                if into.shape != vis.shape:
+                    raise RawError(f"{p}: image is {vis.shape[1]}×{vis.shape[0]}, the bracket's "
+                                   f"other frames are {into.shape[1]}×{into.shape[0]}")
+                np.copyto(into, vis, casting="unsafe")
+                mosaic = into
+            else:
+                mosaic = np.array(vis, dtype=np.uint16, copy=True)
+            bl_by_color = list(raw.black_level_per_channel)
+            white = float(raw.white_level)
+            libraw_cm = np.asarray(raw.rgb_xyz_matrix)
+            cam_wb = np.asarray(raw.camera_whitebalance, np.float64)
+            other = raw.other
+    except RawError:
+        raise
+    except rawpy.LibRawFileUnsupportedError:
+        raise RawError(f"{p}: not a RAW file LibRaw can decode (corrupt, truncated or "
+                       f"unsupported format)") from None
+    except (rawpy.LibRawError, OSError, ValueError) as exc:
+        name = type(exc).__name__
+        raise RawError(f"{p}: corrupt or truncated RAW ({name}: {exc})") from None
+    letters = [desc[i] if i < len(desc) else "?" for i in colors_idx.reshape(-1)]
+    if any(c not in "RGB" for c in letters):
+        raise RawError(f"{p}: CFA colours {''.join(letters)} ({desc}) are not Bayer RGB")
+    cfa = np.array(["RGB".index(c) for c in letters], np.uint8).reshape(2, 2)
+    black = np.array([float(bl_by_color[i]) for i in colors_idx.reshape(-1)]).reshape(2, 2)
+    if mosaic.size == 0 or mosaic.shape[0] < 2 or mosaic.shape[1] < 2:
+        raise RawError(f"{p}: empty image")
+    if not white > black.max():
+        raise RawError(f"{p}: white level {white} is not above black {black.max()}")
+    if color_matrix is not None:
+        cm, cm_src = np.asarray(color_matrix, np.float64).reshape(3, 3), "override"
+    else:
+        cm, cm_src = _pick_color_matrix(exif, libraw_cm)
+    neutral = None
+    if "as_shot_neutral" in exif and len(exif["as_shot_neutral"]) == 3:
+        n = np.array([float(v) for v in exif["as_shot_neutral"]])
+        if np.all(n > 0):
+            neutral = n / n[1]
+    if neutral is None and np.all(cam_wb[:3] > 0):
+        neutral = (1.0 / cam_wb[:3]) / (1.0 / cam_wb[1])
+    notes: list[str] = []
+    src = "exif"
+    t = exif.get("exposure_s")
+    if t is None and getattr(other, "shutter_speed", 0) and other.shutter_speed > 0 \
+            and abs(other.shutter_speed - 1.0) > 1e-9:  # LibRaw reports 1.0 when unknown
+        t = Fraction(float(other.shutter_speed)).limit_denominator(100000)
+        src = "libraw"
+        notes.append("exposure time from LibRaw (float), not an EXIF rational")
+    n_ = exif.get("f_number")
+    fnum = float(n_) if n_ else (float(other.aperture) if getattr(other, "aperture", 0) and
+                                 abs(other.aperture - 1.0) > 1e-9 else None)
+    iso_ = exif.get("iso") or (float(other.iso_speed) if getattr(other, "iso_speed", 0) else None)
+    if exposure_s is not None:
+        try:
+            from rigs.exposure import parse_exposure
+
+            t = parse_exposure(exposure_s)
+        except ValueError as exc:
+            raise RawError(f"{p}: exposure override: {exc}") from None
+        src = "override"
+    if f_number is not None:
+        fnum = float(f_number)
+    if iso is not None:
+        iso_ = float(iso)
+    return RawFrame(path=str(p), mosaic=mosaic, cfa=cfa, black=black, white=white,
+                    color_matrix=cm, color_matrix_source=cm_src, as_shot_neutral=neutral,
+                    exposure_s=t, f_number=fnum, iso=float(iso_) if iso_ else None,
+                    make=exif.get("make", ""), model=exif.get("model", ""),
+                    datetime=exif.get("datetime"), nd_transmittance=float(nd_transmittance),
+                    gain=float(gain), exposure_source=src, notes=tuple(notes))
