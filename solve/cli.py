@@ -1,8 +1,154 @@
-"""``unlight solve`` and ``unlight relight`` (placeholder until the solve stage is built)."""
+"""``unlight solve`` and ``unlight relight``.
 
-from rigs.stub import not_built
+``unlight solve scene.json -o OUT [--iterations N] [--spp N] [--variant V] [--json]``
+recovers the albedo texture (writes OUT/albedo.exr, confidence.exr, solve.json, residual
+maps) with a progress bar per iteration and photo.
+
+``unlight relight scene.json --albedo A.exr --env E.exr [--sun S.json] --camera C.json
+-o IMG.exr [--spp N]`` renders the recovered building under new light, plus IMG.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
 
 
-def register(sub):
-    sub.add_parser("solve", help="recover the albedo texture").set_defaults(func=not_built("solve"))
-    sub.add_parser("relight", help="render the building under new light").set_defaults(func=not_built("relight"))
+def _positive(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}")
+    return n
+
+
+def register(sub) -> None:
+    p = sub.add_parser("solve", help="recover the albedo texture from photos (inverse GI)",
+                       description="Iterative inverse global illumination (Debevec et al. 2004): "
+                       "render each photo's view with Mitsuba under its lighting, compare, update "
+                       "the albedo, repeat.")
+    p.add_argument("scene", help="scene.json (mesh, texture size, photos with cameras and lighting)")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    p.add_argument("--iterations", type=_positive, default=8, help="maximum iterations (default 8)")
+    p.add_argument("--spp", type=_positive, default=64, help="samples per pixel per render (default 64)")
+    p.add_argument("--max-depth", type=int, default=6, help="path length (default 6; 2 = direct only)")
+    p.add_argument("--rays-per-pixel", type=_positive, default=2, metavar="S",
+                   help="S×S sub-pixel rays per pixel in the geometry pass (default 2)")
+    p.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest",
+                   help="albedo texture lookup (default nearest: a texel covers its uv square)")
+    p.add_argument("--estimator", choices=("pooled", "pixel"), default="pooled",
+                   help="ratio estimator (default pooled: robust to path-tracing noise)")
+    p.add_argument("--no-falloff", action="store_true", help="disable the boundary falloff weights")
+    p.add_argument("--seed", type=int, default=0, help="base sampler seed")
+    p.add_argument("--variant", default=None,
+                   help="Mitsuba variant: llvm_ad_rgb, scalar_rgb, cuda_ad_rgb (default: auto)")
+    p.add_argument("--json", action="store_true", help="print the solve summary as JSON on stdout")
+    p.set_defaults(func=_solve)
+
+    r = sub.add_parser("relight", help="render the recovered building under new light")
+    r.add_argument("scene", help="scene.json (for the mesh)")
+    r.add_argument("--albedo", required=True, help="albedo.exr from unlight solve")
+    r.add_argument("--env", help="env.exr (Mitsuba envmap convention, sun removed)")
+    r.add_argument("--sun", help="sun.json")
+    r.add_argument("--camera", required=True, help="camera JSON (OpenCV convention)")
+    r.add_argument("-o", "--out", required=True, help="output IMG.exr (IMG.png written beside it)")
+    r.add_argument("--spp", type=_positive, default=256, help="samples per pixel (default 256)")
+    r.add_argument("--max-depth", type=int, default=8, help="path length (default 8)")
+    r.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest")
+    r.add_argument("--variant", default=None, help="Mitsuba variant (default: auto)")
+    r.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    r.set_defaults(func=_relight)
+
+
+def _solve(args) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from solve.io import load_scene_json
+    from solve.iterate import SolveSettings
+    from solve.outputs import solve_summary, write_outputs
+    from solve.variant import use_variant
+
+    variant = use_variant(args.variant)
+    inp = load_scene_json(args.scene)
+    settings = SolveSettings(iterations=args.iterations, spp=args.spp, max_depth=args.max_depth,
+                             rays_per_axis=args.rays_per_pixel, filter_type=args.filter,
+                             estimator=args.estimator, boundary_falloff=not args.no_falloff,
+                             seed=args.seed)
+    console = Console(stderr=True)
+    n = len(inp.photos)
+    from solve.iterate import solve_albedo
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=console,
+                  transient=False, disable=not console.is_terminal and args.json) as prog:
+        t_geo = prog.add_task("geometry pass", total=n, info="")
+        t_it = prog.add_task("iterations", total=settings.iterations, info="")
+        t_ph = prog.add_task("  photos", total=n, info="")
+
+        def note(ev: str, info: dict) -> None:
+            if ev == "prepare":
+                prog.update(t_geo, completed=info["photo"])
+            elif ev == "render":
+                if info["photo"] == 0:
+                    prog.update(t_geo, completed=n)
+                    prog.reset(t_ph, total=n)
+                    prog.update(t_ph, description="  final render" if info["final"]
+                                else f"  iteration {info['iteration'] + 1}: photos")
+                prog.update(t_ph, completed=info["photo"])
+            elif ev == "iteration":
+                prog.update(t_ph, completed=n)
+                if info.get("final"):
+                    prog.update(t_it, total=prog.tasks[t_it].completed,
+                                info=f"final residual {info['residual']:.4f}")
+                else:
+                    prog.update(t_it, advance=1, info=f"residual {info['residual']:.4f}  "
+                                                      f"change {info['change']:.2e}")
+
+        t0 = time.perf_counter()
+        result = solve_albedo(inp, settings, progress=note)
+    paths = write_outputs(result, inp, args.out)
+    doc = solve_summary(result, inp)
+    if args.json:
+        doc["outputs"] = {k: str(v) for k, v in paths.items()}
+        print(json.dumps(doc, indent=1, allow_nan=False))
+        return 0
+    from rich.table import Table
+
+    tab = Table(title=f"unlight solve — {variant}, {n} photos, texture {inp.texture_width}×{inp.texture_height}")
+    for c in ("iteration", "residual", "change", "time (s)"):
+        tab.add_column(c, justify="right")
+    for h in result.history:
+        tab.add_row("final" if h.get("final") else str(h["iteration"] + 1), f"{h['residual']:.4f}",
+                    "" if h.get("final") else f"{h['change']:.2e}", f"{h['seconds']:.1f}")
+    Console().print(tab)
+    seen = int((result.confidence > 0).sum())
+    print(f"{result.stop_reason}; {seen} texels solved; {time.perf_counter() - t0:.1f} s; "
+          f"wrote {args.out}/albedo.exr, confidence.exr, solve.json")
+    return 0
+
+
+def _relight(args) -> int:
+    from solve.api import relight
+    from solve.scene import SceneError
+
+    if args.env is None and args.sun is None:
+        raise SceneError("relight: give --env, --sun, or both")
+    if not str(args.out).lower().endswith(".exr"):
+        raise SceneError(f"relight: -o must name an .exr file, got {args.out!r}")
+    t0 = time.perf_counter()
+    img = relight(args.scene, albedo=args.albedo, env=args.env, sun=args.sun, camera=args.camera,
+                  spp=args.spp, max_depth=args.max_depth, filter_type=args.filter, out=args.out,
+                  variant=args.variant)
+    png = str(args.out)[:-4] + ".png"
+    if args.json:
+        print(json.dumps({"image": str(args.out), "preview": png, "width": img.shape[1],
+                          "height": img.shape[0], "seconds": time.perf_counter() - t0}))
+    else:
+        print(f"wrote {args.out} and {png} ({img.shape[1]}×{img.shape[0]}, "
+              f"{time.perf_counter() - t0:.1f} s)", file=sys.stdout)
+    return 0
