@@ -117,8 +117,9 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
         ex = read_exif(paths[i]) if paths[i].is_file() else {}
         make, model = ex.get("make", ""), ex.get("model", "")
         if ex and (make, model) != (frames[0].make, frames[0].model):
+            other = model if model.startswith(make) else f"{make} {model}".strip()
             raise MergeError(f"mixed cameras in one bracket: {paths[0]} is {frames[0].camera!r}, "
-                             f"{paths[i]} is {(make + ' ' + model).strip()!r}")
+                             f"{paths[i]} is {other!r}")
         try:
             frames.append(read_raw(paths[i], into=stack[i], **overrides[i]))
         except RawError as exc:

@@ -1,8 +1,154 @@
-"""``unlight calibrate hdr`` and ``unlight calibrate session`` (placeholder)."""
+"""``unlight calibrate hdr`` (one bracket → one EXR) and ``unlight calibrate session``.
 
-from rigs.stub import not_built
+Both print one clear line and exit 1 on a user error (corrupt/truncated RAW, mixed cameras,
+missing exposure time, no usable photosite); progress bars are drawn with rich on stderr.
+See docs/hdr.md.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from rigs.errors import UnlightError
+
+
+class HdrCliError(UnlightError):
+    """A bad command-line value for the HDR commands."""
 
 
 def register(s):
-    s.add_parser("hdr", help="merge one RAW bracket into a linear HDR EXR").set_defaults(func=not_built("calibrate hdr"))
-    s.add_parser("session", help="every shot of a session → HDR + lighting").set_defaults(func=not_built("calibrate session"))
+    p = s.add_parser("hdr", help="merge one RAW bracket into a linear HDR EXR",
+                     description="Merge one exposure bracket of RAW files (any order) into a "
+                     "linear, scene-referred Rec.709 OpenEXR in HDR units (docs/hdr.md).")
+    p.add_argument("raw", nargs="+", metavar="RAW", help="RAW files of one bracket (DNG, CR2, NEF, …)")
+    p.add_argument("-o", "--out", required=True, metavar="OUT.exr", help="output EXR")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--half", action="store_true", help="write half floats (previews only)")
+    p.add_argument("--exposure", nargs="+", metavar="T",
+                   help="exposure times overriding EXIF, one per RAW (e.g. 1/125)")
+    p.add_argument("--f-number", type=float, help="f-number overriding EXIF")
+    p.add_argument("--iso", type=float, help="ISO overriding EXIF")
+    p.add_argument("--nd", nargs="+", type=float, metavar="D",
+                   help="ND optical density per RAW (one value for all), default 0")
+    p.add_argument("--gain", type=float, default=1.0, help="the rig's camera gain (default 1)")
+    p.add_argument("--ratio-tolerance", type=float, default=0.02,
+                   help="replace a frame's exposure by the measured one when they differ by more "
+                   "(default 0.02)")
+    p.add_argument("--no-ratio-check", action="store_true", help="trust the metadata exposures")
+    p.add_argument("--flat", nargs="+", metavar="FLAT", help="RAW frames of a flat field "
+                   "(vignetting correction)")
+    p.add_argument("--camera", metavar="CAM.json", help="camera JSON with 'dist': remove lens distortion")
+    p.set_defaults(func=cmd_hdr)
+
+    q = s.add_parser("session", help="every shot of a session → HDR + lighting",
+                     description="Merge every saved bracket of a capture session into "
+                     "DIR/hdr/<camera>/<shot>.exr and recover the lighting of each shot from "
+                     "the probe camera (DIR/lighting/<shot>/); summary in DIR/calibration.json.")
+    q.add_argument("session", metavar="S", help="session directory")
+    q.add_argument("-o", "--out", metavar="DIR", help="output directory (default S/calibrated)")
+    q.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    q.add_argument("--half", action="store_true", help="write half floats (previews only)")
+    q.add_argument("--no-lighting", action="store_true", help="HDR only, skip the lighting step")
+    q.add_argument("--ratio-tolerance", type=float, default=0.02)
+    q.set_defaults(func=cmd_session)
+
+
+def _per_frame(values, n: int, what: str):
+    if values is None:
+        return [None] * n
+    if len(values) == 1:
+        return list(values) * n
+    if len(values) != n:
+        raise HdrCliError(f"--{what}: give one value or one per RAW ({n}), got {len(values)}")
+    return list(values)
+
+
+def _progress():
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                    TimeElapsedColumn(), console=console, transient=True,
+                    disable=not console.is_terminal)
+
+
+def cmd_hdr(args) -> int:
+    from calibrate.hdr import flat_field_from_files, hdr_from_files
+    from rigs.exposure import parse_exposure
+
+    n = len(args.raw)
+    exps = _per_frame(args.exposure, n, "exposure")
+    nds = _per_frame(args.nd, n, "nd")
+    overrides = []
+    for e, d in zip(exps, nds):
+        ov = {"gain": args.gain}
+        if e is not None:
+            try:
+                ov["exposure_s"] = parse_exposure(e)
+            except ValueError as exc:
+                raise HdrCliError(f"--exposure {e}: {exc}") from None
+        if args.f_number is not None:
+            ov["f_number"] = args.f_number
+        if args.iso is not None:
+            ov["iso"] = args.iso
+        if d is not None:
+            if d < 0:
+                raise HdrCliError(f"--nd {d}: optical density must be ≥ 0")
+            ov["nd_transmittance"] = 10.0 ** (-d)
+        overrides.append(ov)
+    kw = {"ratio_tolerance": args.ratio_tolerance, "check_ratios": not args.no_ratio_check}
+    if args.flat:
+        kw["flat"] = flat_field_from_files(args.flat)
+    if args.camera:
+        from rigs.camera import load_camera
+
+        kw["camera"] = load_camera(args.camera)
+    with _progress() as prog:
+        task = prog.add_task("decoding", total=n)
+        res = hdr_from_files(args.raw, args.out, overrides=overrides, half=args.half,
+                             progress=lambda k: prog.advance(task, k), **kw)
+    if args.json:
+        print(json.dumps(res, indent=2, default=str))
+    else:
+        r = res["exposure_ratios"]
+        corr = [i for i, c in enumerate(r["corrected"])] if r else []
+        corr = [i for i in corr if r["corrected"][i]]
+        print(f"{res['output']}: {res['width']}×{res['height']}, {n} frames, "
+              f"clipped {res['clipped_fraction'] * 100:.3f}%"
+              + (f", exposure corrected for frame(s) {corr}" if corr else ""))
+        for note in res["notes"]:
+            print(f"  note: {note}", file=sys.stderr)
+    return 0
+
+
+def cmd_session(args) -> int:
+    from calibrate.session import calibrate_session
+
+    with _progress() as prog:
+        task = prog.add_task("brackets", total=None)
+
+        def cb(label, done, total):
+            prog.update(task, total=total, completed=done, description=label)
+
+        res = calibrate_session(args.session, args.out, half=args.half,
+                                lighting=not args.no_lighting, progress=cb,
+                                ratio_tolerance=args.ratio_tolerance)
+    if args.json:
+        print(json.dumps(res, indent=2, default=str))
+    else:
+        n_ok = sum(1 for cams in res["shots"].values() for e in cams.values() if e.get("ok"))
+        n_all = sum(len(c) for c in res["shots"].values())
+        print(f"{res['output']}: {n_ok}/{n_all} brackets merged, "
+              f"{sum(1 for v in res['lighting'].values() if v.get('ok'))} lighting recovered; "
+              f"{Path(res['output']) / 'calibration.json'}")
+        for f in res["failures"]:
+            print(f"  failed: shot {f['shot']} {f['camera']}: {f['error']}", file=sys.stderr)
+        for k, v in res["lighting"].items():
+            if v.get("skipped"):
+                print(f"  lighting {k}: skipped ({v['skipped']})", file=sys.stderr)
+    return 1 if res["failures"] and not any(
+        e.get("ok") for c in res["shots"].values() for e in c.values()) else 0

@@ -1,0 +1,285 @@
+"""``unlight calibrate session``: every shot of a capture session → HDR images + lighting.
+
+Reads the session through :func:`rigs.session.load_session` (the journal is the source of
+truth) and, for every shot and camera, merges the frames that reached ``saved`` into
+``DIR/hdr/<camera>/<shot:04d>.exr`` (DIR defaults to ``S/calibrated``). Per frame:
+
+- the file is ``S/<frame.file>`` (a path we chose at capture time, never a camera name);
+- exposure time, f-number and ISO come from the file's EXIF; when the file has none, from
+  the frame's ``reported`` exposure, else its ``requested`` one (the source is recorded);
+- the ND transmittance is ``10^-nd`` with ``nd`` from the frame's ``requested`` record, else
+  from the rig snapshot's bracket plan; the camera gain from the rig snapshot.
+
+A RAW that cannot be decoded (corrupt, truncated, unsupported) is reported and left out of
+its bracket; the rest of the bracket and every other bracket are still processed. Then, for
+every shot, the probe camera's HDR goes through the probe code's lighting recovery
+(:func:`calibrate.lighting.recover_lighting`, when that module exists) into
+``DIR/lighting/<shot:04d>/``. ``DIR/calibration.json`` summarises everything: per-shot files,
+exposure ratios, clipped fractions, failures.
+
+The probe camera (camera JSON, DESIGN.md "Cameras"): the shot journal record's
+``"cameras": {camera_id: camera JSON}`` when present (the virtual rig records known poses
+there), else the rig camera's ``intrinsics`` file (relative to the rig file).
+
+Public objects
+--------------
+- :func:`calibrate_session` → summary dict (also written as calibration.json)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from calibrate.hdr import hdr_from_files
+from calibrate.raw import RawError, read_exif
+from rigs.atomic import atomic_write_json
+from rigs.errors import SessionError, UnlightError
+from rigs.exposure import parse_exposure
+from rigs.session import load_session
+
+
+def _rig_camera(rig: dict, camera_id: str) -> dict:
+    for c in rig.get("cameras", []) or []:
+        if c.get("id") == camera_id:
+            return c
+    return {}
+
+
+def _plan_nd(rig: dict, plan: str | None, camera_id: str, frame: int) -> float | None:
+    brackets = rig.get("brackets", []) or []
+    names = [b.get("name") for b in brackets]
+    if not names:
+        return None
+    plan = plan or names[0]
+    own = [b for b in brackets if b.get("name") == plan and b.get("camera") == camera_id]
+    common = [b for b in brackets if b.get("name") == plan and not b.get("camera")]
+    b = (own or common or [None])[0]
+    if not b:
+        return None
+    nd = b.get("nd") or []
+    return float(nd[frame]) if frame < len(nd) else None
+
+
+def _camera_json(state, rig: dict, shot: int, camera_id: str) -> dict | None:
+    cams = (state.shots.get(shot) or {}).get("cameras") or {}
+    if camera_id in cams:
+        return cams[camera_id]
+    intr = _rig_camera(rig, camera_id).get("intrinsics")
+    if intr:
+        src = rig.get("source") or ""
+        p = Path(intr)
+        if not p.is_absolute() and src and not src.startswith("<"):
+            p = Path(src).parent / p
+        try:
+            return json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            return None
+    return None
+
+
+def _frame_overrides(session_dir: Path, fs, rig: dict, plan: str | None) -> tuple[Path, dict, list[str]]:
+    path = session_dir / fs.file
+    notes: list[str] = []
+    ov: dict[str, Any] = {}
+    exif = read_exif(path) if path.is_file() else {}
+    meta = fs.reported or {}
+    req = fs.requested or {}
+    for key, conv in (("exposure_s", parse_exposure), ("f_number", float), ("iso", float)):
+        if key in exif:
+            continue
+        for src_name, src in (("reported", meta), ("requested", req)):
+            if src.get(key) not in (None, "", 0):
+                try:
+                    ov[key] = conv(src[key])
+                except (TypeError, ValueError):
+                    continue
+                notes.append(f"{fs.file}: {key} not in EXIF, used the {src_name} value {src[key]}")
+                break
+    nd = req.get("nd")
+    if nd is None:
+        nd = _plan_nd(rig, plan, fs.camera, fs.frame)
+    ov["nd_transmittance"] = 10.0 ** (-float(nd or 0.0))
+    ov["gain"] = float(_rig_camera(rig, fs.camera).get("gain", 1.0) or 1.0)
+    return path, ov, notes
+
+
+def _lighting_fn():
+    try:
+        from calibrate import lighting  # the probe code's module
+    except ImportError:
+        return None
+    return getattr(lighting, "recover_lighting", None)
+
+
+def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None, *,
+                      half: bool = False, lighting: bool = True,
+                      progress: Callable[[str, int, int], None] | None = None,
+                      **merge_kw) -> dict[str, Any]:
+    """Merge every saved bracket of a session, then recover lighting per shot.
+
+    Parameters
+    ----------
+    session_dir : the capture session directory S
+    out_dir : output directory (default ``S/calibrated``)
+    half : write half-float EXRs (previews only)
+    lighting : run the probe lighting recovery
+    progress : called as ``progress(label, done, total)`` after each bracket
+
+    Returns
+    -------
+    dict — also written to ``out_dir/calibration.json``
+    """
+    s = Path(session_dir)
+    state = load_session(s)
+    out = Path(out_dir) if out_dir is not None else s / "calibrated"
+    rig = state.rig or {}
+    plan = state.header.get("plan")
+    groups: dict[tuple[int, str], list] = {}
+    for fs in state.saved():
+        if fs.file:
+            groups.setdefault((fs.shot, fs.camera), []).append(fs)
+    if not groups:
+        raise SessionError(f"{s}: no saved frames to calibrate")
+    summary: dict[str, Any] = {"session": str(s), "output": str(out), "shots": {},
+                               "failures": [], "lighting": {}}
+    total = len(groups)
+    done = 0
+    t_all = time.perf_counter()
+    for (shot, cam), frames in sorted(groups.items()):
+        frames = sorted(frames, key=lambda f: f.frame)
+        entry: dict[str, Any] = {"camera": cam, "frames": [], "skipped_frames": []}
+        paths, ovs, notes = [], [], []
+        for fs in frames:
+            try:
+                p, ov, n = _frame_overrides(s, fs, rig, plan)
+            except UnlightError as exc:
+                entry["skipped_frames"].append({"file": fs.file, "error": str(exc)})
+                continue
+            paths.append(p)
+            ovs.append(ov)
+            notes += n
+        target = out / "hdr" / cam / f"{shot:04d}.exr"
+        cam_json = _camera_json(state, rig, shot, cam)
+        camera_obj = None
+        if cam_json and any(cam_json.get("dist") or []):
+            from rigs.camera import camera_from_dict
+
+            camera_obj = camera_from_dict(cam_json)
+        while paths:
+            try:
+                res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
+                                     **merge_kw)
+                entry.update({"file": str(target.relative_to(out)), "ok": True, **{
+                    k: res[k] for k in ("clipped_fraction", "exposure_ratios", "noise", "timings",
+                                        "width", "height")}})
+                entry["frames"] = res["frames"]
+                entry["notes"] = notes + res["notes"]
+                break
+            except RawError as exc:
+                # drop the bad frame, keep the rest of the bracket
+                bad = next((i for i, p in enumerate(paths) if str(p) in str(exc)), None)
+                entry["skipped_frames"].append({"file": str(exc).split(":")[0], "error": str(exc)})
+                summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
+                if bad is None:
+                    paths = []
+                    break
+                del paths[bad], ovs[bad]
+            except UnlightError as exc:
+                entry.update({"ok": False, "error": str(exc)})
+                summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
+                paths = []
+                break
+        if not paths and "ok" not in entry:
+            entry.update({"ok": False, "error": "no decodable frame in the bracket"})
+            summary["failures"].append({"shot": shot, "camera": cam,
+                                        "error": "no decodable frame in the bracket"})
+        summary["shots"].setdefault(f"{shot:04d}", {})[cam] = entry
+        done += 1
+        if progress:
+            progress(f"shot {shot:04d} {cam}", done, total)
+    # lighting per shot from the probe camera
+    probe_id = ((rig.get("probe") or {}).get("camera")
+                or next((c.get("id") for c in rig.get("cameras", []) if c.get("role") == "probe"), None))
+    fn = _lighting_fn() if lighting else None
+    for shot_key, cams in sorted(summary["shots"].items()):
+        if not lighting:
+            break
+        shot = int(shot_key)
+        e = cams.get(probe_id) if probe_id else None
+        if e is None or not e.get("ok"):
+            summary["lighting"][shot_key] = {"ok": False, "skipped": "no probe HDR for this shot"}
+            continue
+        if fn is None:
+            summary["lighting"][shot_key] = {
+                "ok": False, "skipped": "calibrate.lighting.recover_lighting is not available"}
+            continue
+        cam_json = _camera_json(state, rig, shot, probe_id)
+        if cam_json is None:
+            summary["lighting"][shot_key] = {"ok": False,
+                                             "skipped": f"no camera JSON for probe camera {probe_id!r}"}
+            continue
+        if e.get("file") and any(cam_json.get("dist") or []):
+            cam_json = {k: v for k, v in cam_json.items() if k != "dist"}  # HDR is undistorted
+        try:
+            res = _call_lighting(fn, out / e["file"], rig, cam_json, out / "lighting" / shot_key)
+            summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
+                                             "result": _jsonable(res)}
+        except UnlightError as exc:
+            summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
+            summary["failures"].append({"shot": shot, "camera": probe_id, "error": str(exc)})
+    summary["seconds"] = time.perf_counter() - t_all
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "calibration.json", _jsonable(summary))
+    return summary
+
+
+def _call_lighting(fn, probe_exr: Path, rig: dict, camera: dict, out_dir: Path):
+    """Call recover_lighting with the arguments its signature names."""
+    import inspect
+
+    from rigs.model import parse_rig
+
+    params = inspect.signature(fn).parameters
+    src = rig.get("source") or "<session rig>"
+    rig_obj = None
+    if src and not src.startswith("<") and Path(src).is_file():
+        from rigs.model import load_rig
+
+        rig_obj = load_rig(src)
+    kw: dict[str, Any] = {}
+    names = list(params)
+    values = {"probe": probe_exr, "probe_exr": probe_exr, "probe_path": probe_exr, "hdr": probe_exr,
+              "image": probe_exr, "path": probe_exr, "rig": rig_obj, "camera": camera,
+              "out_dir": out_dir, "out": out_dir, "output": out_dir}
+    for n in names:
+        if n in values and values[n] is not None:
+            kw[n] = values[n]
+    del parse_rig
+    return fn(**kw)
+
+
+def _jsonable(x):
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (str, int, bool)) or x is None:
+        return x
+    if hasattr(x, "to_dict"):
+        return _jsonable(x.to_dict())
+    return str(x)
