@@ -1,0 +1,222 @@
+"""Ground-truth renders of the virtual temple, and the on-disk radiance cache.
+
+Scenes are built with :mod:`solve.scene` (the one place that knows Mitsuba's conventions):
+the temple PLY with its albedo texture (``filter_type="nearest"``: a texel *covers* its uv
+square, DESIGN.md), the sky env map (sun removed) and the sun as a real 0.53° disk
+(:func:`solve.scene.sun_disk_dict`; the solver uses a ``directional`` sun, so the ground
+truth's penumbrae and the disk's finite size keep the tests clear of the inverse crime).
+The ``path`` integrator with ``max_depth`` 6 (five bounces: inter-reflection between the
+columns, the cella and the ground) and the ``multijitter`` sampler render in passes of at
+most :data:`PASS_SAMPLES` samples (``mi.render`` holds W·H·spp lanes at once).
+
+Radiance is in scene units (≈ cd/m², see :mod:`sim.sky`) and cached on disk as EXR under a
+key hashing everything that changes the image: mesh file bytes, albedo texels, env texels,
+sun, camera, samples, depth, seed, Mitsuba variant and :data:`RENDER_VERSION`.
+
+Public objects
+--------------
+- :class:`RenderSettings`, :data:`QUALITY` (``"test"``, ``"quick"``, ``"default"``,
+  ``"reference"``)
+- :func:`render_structure` → ``(H, W, 3) float32``
+- :class:`RadianceCache` (``get``, ``put``, ``key``), :func:`default_cache_dir`
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rigs.camera import Camera
+from rigs.errors import UnlightError
+from rigs.lighting import Sun
+
+RENDER_VERSION = 1
+PASS_SAMPLES = 4_000_000
+
+
+class RenderError(UnlightError):
+    """A ground-truth render cannot be made (bad settings, missing files)."""
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Image size and sampling of one quality level.
+
+    structure_size / probe_size : (width, height) pixels (even: whole CFA tiles)
+    spp : structure samples per pixel (a square: multijitter factors it exactly)
+    probe_spp, probe_sphere_spp : the probe frame and its sphere crops (sim/probe.py)
+    max_depth : path length of the ``path`` integrator (6 = five bounces)
+    texture_px : albedo atlas size; env_size : (width, height) of the env maps
+    detail : building detail (sim.building.build_temple)
+    """
+
+    structure_size: tuple[int, int]
+    spp: int
+    probe_size: tuple[int, int]
+    probe_spp: int
+    probe_sphere_spp: int
+    max_depth: int = 6
+    texture_px: int = 1024
+    env_size: tuple[int, int] = (1024, 512)
+    detail: int | str = "default"
+
+
+QUALITY: dict[str, RenderSettings] = {
+    # unit tests: tiny and fast
+    "test": RenderSettings((64, 48), 16, (96, 72), 4, 16, 6, 256, (256, 128), "low"),
+    # `unlight demo --quick`: small images, still ground truth (the solver uses fewer spp)
+    "quick": RenderSettings((192, 128), 64, (256, 192), 16, 64, 6, 512, (512, 256), "default"),
+    # the full demo
+    "default": RenderSettings((600, 400), 144, (512, 384), 64, 256, 6, 1024, (1024, 512), "default"),
+    # offline references
+    "reference": RenderSettings((1200, 800), 1024, (1024, 768), 256, 1024, 8, 2048, (2048, 1024), "high"),
+}
+
+
+def quality_settings(quality: str | RenderSettings) -> RenderSettings:
+    if isinstance(quality, RenderSettings):
+        return quality
+    if quality not in QUALITY:
+        raise RenderError(f"sim: unknown quality {quality!r} (expected one of {', '.join(QUALITY)})")
+    return QUALITY[quality]
+
+
+def default_cache_dir() -> Path:
+    """``$UNLIGHT_CACHE/sim`` or ``~/.cache/unlight/sim``."""
+    base = os.environ.get("UNLIGHT_CACHE")
+    root = Path(base) if base else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "unlight"
+    return root / "sim"
+
+
+def _digest(h, obj) -> None:
+    if isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    elif isinstance(obj, (bytes, bytearray)):
+        h.update(obj)
+    elif isinstance(obj, Path):
+        h.update(obj.read_bytes())
+    else:
+        h.update(json.dumps(obj, sort_keys=True, default=str).encode())
+    h.update(b"\x00")
+
+
+class RadianceCache:
+    """Radiance renders on disk, one EXR per key (written atomically, read back float32).
+
+    ``hits`` and ``misses`` count this object's lookups (tests and the demo report use them).
+    """
+
+    def __init__(self, directory: str | os.PathLike | None = None):
+        self.dir = Path(directory) if directory is not None else default_cache_dir()
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def key(*parts) -> str:
+        h = hashlib.sha256()
+        for p in parts:
+            _digest(h, p)
+        return h.hexdigest()[:32]
+
+    def path(self, key: str) -> Path:
+        return self.dir / f"{key}.exr"
+
+    def get(self, key: str) -> np.ndarray | None:
+        from calibrate.exr import ExrError, read_exr
+
+        p = self.path(key)
+        if p.is_file():
+            try:
+                img, _ = read_exr(p, extra_channels=False)
+            except ExrError:  # a torn or foreign file: render again
+                self.misses += 1
+                return None
+            self.hits += 1
+            return img
+        self.misses += 1
+        return None
+
+    def put(self, key: str, image: np.ndarray, meta: dict | None = None) -> Path:
+        from calibrate.exr import write_exr
+
+        self.dir.mkdir(parents=True, exist_ok=True)
+        return write_exr(self.path(key), image, attributes={"unlight_render": meta or {}})
+
+
+def _pass_plan(width: int, height: int, spp: int) -> tuple[int, int]:
+    """(spp per pass, passes): passes of ≤ PASS_SAMPLES samples with a square spp each."""
+    per = spp
+    passes = 1
+    while width * height * per > PASS_SAMPLES and per > 1:
+        # split into more passes; keep per-pass counts squares or powers of two when we can
+        passes += 1
+        while spp % passes:
+            passes += 1
+        per = spp // passes
+    return per, passes
+
+
+def render_structure(mesh_path: str | os.PathLike, albedo: np.ndarray, camera: Camera,
+                     env: np.ndarray, sun: Sun | None, *, spp: int = 64, max_depth: int = 6,
+                     seed: int = 0, sun_as_disk: bool = True,
+                     cache: RadianceCache | None = None) -> np.ndarray:
+    """Render one structure-camera view of the temple (cached when ``cache`` is given).
+
+    Parameters
+    ----------
+    mesh_path : path-like
+        The temple PLY (:func:`sim.building.write_ply`).
+    albedo : (T, T, 3) float32
+        Its albedo texture (:func:`sim.texture.albedo_texture`).
+    camera : rigs.camera.Camera
+    env : (H, 2H, 3) float32
+        Sky env map, sun removed (:mod:`sim.sky`).
+    sun : rigs.lighting.Sun or None
+    spp : int
+        Total samples per pixel (rendered in passes).
+    max_depth : int
+        Path length (``path`` integrator).
+    sun_as_disk : bool
+        True (ground truth): the 0.53° disk; False: a ``directional`` emitter.
+
+    Returns
+    -------
+    (H, W, 3) float32 scene radiance (≈ cd/m², linear Rec.709).
+    """
+    from solve.scene import load_scene, mesh_dict, render, scene_dict
+    from solve.variant import use_variant
+
+    mesh_path = Path(mesh_path)
+    if not mesh_path.is_file():
+        raise RenderError(f"{mesh_path}: no such mesh file")
+    if not isinstance(spp, int) or spp < 1:
+        raise RenderError(f"render: spp must be a positive integer, got {spp!r}")
+    variant = use_variant()
+    key = None
+    if cache is not None:
+        key = cache.key("structure", RENDER_VERSION, variant, mesh_path, albedo, env,
+                        sun.to_dict() if sun else None, camera.to_dict(), spp, max_depth, seed,
+                        bool(sun_as_disk))
+        hit = cache.get(key)
+        if hit is not None:
+            return hit
+    per, passes = _pass_plan(camera.width, camera.height, spp)
+    d = scene_dict(shapes={"temple": mesh_dict(mesh_path, albedo=albedo, filter_type="nearest")},
+                   cameras=[camera], env=env, sun=sun, sun_as_disk=sun_as_disk,
+                   max_depth=max_depth, spp=per, seed=seed)
+    img = render(load_scene(d), sensor=0, spp=per, seed=seed, passes=passes)
+    if cache is not None:
+        cache.put(key, img, {"kind": "structure", "spp": per * passes, "max_depth": max_depth,
+                             "sun": "disk" if sun_as_disk else "directional", "variant": variant})
+    return img
+
+
+def settings_dict(s: RenderSettings) -> dict:
+    return asdict(s)
