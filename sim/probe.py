@@ -32,7 +32,7 @@ Public objects (stable names; sim/world.py and the calibrate tests call them)
 - ``render_probe(env, sun, *, camera, board, spp=64, seed=0, sphere_spp=None,
   max_depth=8) -> (H, W, 3) float32``: scene radiance (HDR units) of the probe view;
   ``env`` is an (H, W, 3) array or EXR path (Mitsuba envmap convention), ``sun`` a
-  :class:`rigs.lighting.Sun` or None (overcast). The black and diffuse spheres get
+  :class:`rigs.lighting.Sun` or None (overcast). Each sphere's crop gets
   ``sphere_spp`` (default 4 × ``spp``) in extra crop passes, so their shading is low-noise.
 - ``probe_layout(camera, board) -> ProbeLayout``: the ground-truth geometry — per sphere
   its kind, 3-D centre (world), radius (m), image centre (projection of the 3-D centre),
@@ -250,7 +250,8 @@ def _crop_sensor(camera: Camera, bbox, spp: int, seed: int) -> dict:
 def probe_scene_dict(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard, spp: int = 64,
                      seed: int = 0, sphere_spp: int | None = None, max_depth: int = 8) -> tuple[dict, ProbeLayout, list]:
     """The Mitsuba scene of the probe view: sensor 0 the full frame (Gaussian pixel filter,
-    like a lens PSF), then one crop sensor per black/diffuse sphere.
+    like a lens PSF), then one crop sensor per sphere (the sun's sub-pixel images in the
+    mirror and the black sphere, and the diffuse shading, need many samples).
 
     Returns
     -------
@@ -265,7 +266,7 @@ def probe_scene_dict(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard,
     crops = []
     sspp = int(sphere_spp if sphere_spp is not None else 4 * spp)
     for s in layout.spheres:
-        if s.kind in ("black", "diffuse") and sspp > 0:
+        if sspp > 0:
             k = len(crops) + 1
             d[f"sensor_{k:03d}"] = _crop_sensor(camera, s.bbox, sspp, seed + 17 * k)
             crops.append((k, s.bbox))
@@ -300,8 +301,9 @@ def render_probe(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard, spp
         Samples per pixel of the whole frame (rendered in passes of ≤ 6 M samples).
     seed : int
     sphere_spp : int, optional
-        Samples per pixel of the black and diffuse spheres' crops (default 4 × spp): the
-        diffuse sphere's shading is what the sun's intensity is measured on.
+        Samples per pixel of each sphere's crop (default 4 × spp): the sun's sub-pixel
+        images in the mirror and black spheres and the diffuse sphere's shading (what the
+        sun's intensity is measured on) need them.
 
     Returns
     -------

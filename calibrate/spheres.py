@@ -1,0 +1,488 @@
+"""Finding the probe board's spheres in a probe HDR image.
+
+Candidates come from OpenCV's Hough transform on a tonemapped (log) image, or from the rig's
+pixel hints (``center_px``, ``radius_px``, "a few pixels off at best"). Each candidate is
+refined to sub-pixel accuracy by an edge-based fit with the exact perspective model: a
+sphere of known radius images as the cone of rays tangent to it, so the silhouette's rays
+d_i satisfy ∠(d_i, ĉ) = α with ĉ the direction of the sphere centre and α = asin(r / D).
+Edge points are the maxima of the radial derivative of log radiance (parabolic sub-sample
+refinement) along 360 rays; the cone is fitted by robust least squares (``soft_l1``), edge
+points that do not agree (the board contact, the sphere's shadow, clipped highlights on the
+rim) are trimmed and the fit repeated. The distance follows from the apparent angular radius
+and the known diameter: D = r / sin α.
+
+Which sphere is which is told by appearance — black: darkest; diffuse: smoothest shading
+(least high-frequency energy in log radiance); mirror: the rest (sky texture, widest range)
+— and checked against the rig's left-to-right order.
+
+A failed fit cannot be used silently: :meth:`SphereFit.from_edges` returns a falsy
+:class:`FailedSphereFit` that raises :class:`ProbeError` on any use (skimage 0.26's
+``FailedEstimation`` pattern, ``skimage/measure/fit.py``).
+
+Public objects
+--------------
+- :class:`ProbeError`
+- :class:`SphereFit` (kind, centre_px, radius_px, centre_cam, distance_m, rms_px, …),
+  :class:`FailedSphereFit`
+- :func:`find_spheres` (image, board, camera) → list of SphereFit in the board's order
+- :func:`sphere_normals` (fit, camera, pixels) → unit normals (camera frame) of the pixels
+- :func:`luminance`
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rigs.camera import Camera
+from rigs.errors import UnlightError
+from rigs.model import ProbeBoard
+
+REC709_Y = np.array([0.2126, 0.7152, 0.0722])
+
+
+class ProbeError(UnlightError):
+    """A probe image cannot be calibrated (a sphere not found, a fit failed, bad input)."""
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Rec.709 luminance (H, W) of an (H, W, 3) linear image."""
+    return np.asarray(rgb, dtype=np.float32) @ REC709_Y.astype(np.float32)
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def pixel_rays(camera: Camera, px: np.ndarray) -> np.ndarray:
+    """Unit rays (N, 3) in the camera frame through OpenCV pixel coordinates (undistorted)."""
+    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
+    if np.any(camera.dist):
+        import cv2
+
+        und = cv2.undistortPoints(px.reshape(-1, 1, 2), camera.K, camera.dist).reshape(-1, 2)
+        x, y = und[:, 0], und[:, 1]
+    else:
+        y = (px[:, 1] - camera.cy) / camera.fy
+        x = (px[:, 0] - camera.cx - camera.K[0, 1] * y) / camera.fx
+    return _unit(np.stack([x, y, np.ones_like(x)], axis=1))
+
+
+def project_cam(camera: Camera, p_cam: np.ndarray) -> np.ndarray:
+    """OpenCV pixels (N, 2) of camera-frame points (distortion applied)."""
+    p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
+    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    if np.any(camera.dist):
+        k1, k2, p1, p2, k3 = camera.dist
+        r2 = x * x + y * y
+        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
+        x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+    return np.stack([camera.fx * x + camera.K[0, 1] * y + camera.cx, camera.fy * y + camera.cy], axis=1)
+
+
+@dataclass(frozen=True)
+class SphereFit:
+    """A fitted sphere (camera frame, metres; OpenCV pixels).
+
+    Attributes
+    ----------
+    kind : str
+        'mirror', 'black' or 'diffuse' (as assigned).
+    index : int
+        Position in the rig's ``[[probe.spheres]]`` list.
+    axis : (3,) unit vector toward the sphere centre (camera frame).
+    alpha_rad : float
+        Angular radius of the silhouette cone.
+    radius_m : float
+    centre_px : (2,) projection of the 3-D centre; radius_px : f · tan α.
+    rms_px : float
+        RMS of the silhouette residuals (pixels) over the inlier edge points.
+    n_edges : int
+        Inlier edge points used.
+    """
+
+    kind: str
+    index: int
+    axis: np.ndarray
+    alpha_rad: float
+    radius_m: float
+    centre_px: np.ndarray
+    radius_px: float
+    rms_px: float
+    n_edges: int
+    source: str = "hough"
+    appearance: dict = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def distance_m(self) -> float:
+        return self.radius_m / math.sin(self.alpha_rad)
+
+    @property
+    def centre_cam(self) -> np.ndarray:
+        return self.axis * self.distance_m
+
+    def centre_world(self, camera: Camera) -> np.ndarray:
+        M = camera.world_from_camera
+        return M[:3, :3] @ self.centre_cam + M[:3, 3]
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "index": self.index, "centre_px": [float(v) for v in self.centre_px],
+                "radius_px": float(self.radius_px), "centre_cam_m": [float(v) for v in self.centre_cam],
+                "distance_m": float(self.distance_m), "rms_px": float(self.rms_px),
+                "n_edges": int(self.n_edges), "source": self.source,
+                "appearance": {k: float(v) for k, v in self.appearance.items()}}
+
+    @classmethod
+    def from_edges(cls, edges_px: np.ndarray, camera: Camera, radius_m: float, *, kind: str = "?",
+                   index: int = -1, source: str = "hough", init=None) -> "SphereFit | FailedSphereFit":
+        """Fit the silhouette cone to edge points (N, 2); a :class:`FailedSphereFit` when it
+        cannot be done (too few points, no convergence, a bad residual)."""
+        from scipy.optimize import least_squares
+
+        edges_px = np.asarray(edges_px, dtype=np.float64).reshape(-1, 2)
+        if len(edges_px) < 12:
+            return FailedSphereFit(f"{kind} sphere: only {len(edges_px)} edge points (need >= 12)")
+        d = pixel_rays(camera, edges_px)
+        if init is None:
+            axis0 = _unit(d.mean(axis=0))
+            alpha0 = float(np.median(np.arccos(np.clip(d @ axis0, -1, 1))))
+        else:
+            axis0, alpha0 = init
+        # parametrise the axis by two tangent-plane offsets around axis0 (no singularity)
+        t1 = _unit(np.cross(axis0, [0.0, 1.0, 0.0] if abs(axis0[1]) < 0.9 else [1.0, 0.0, 0.0]))
+        t2 = np.cross(axis0, t1)
+        f = camera.fx
+
+        def axis_of(p):
+            return _unit(axis0 + p[0] * t1 + p[1] * t2)
+
+        def resid(p):
+            a = axis_of(p)
+            return (np.arccos(np.clip(d @ a, -1, 1)) - p[2]) * f  # ≈ pixels
+
+        p0 = np.array([0.0, 0.0, alpha0])
+        keep = np.ones(len(d), bool)
+        try:
+            for scale in (1.0, 0.35):
+                r = least_squares(lambda p: resid(p)[keep], p0, loss="soft_l1", f_scale=scale)
+                p0 = r.x
+                res = resid(p0)
+                mad = 1.4826 * np.median(np.abs(res[keep])) + 0.02
+                keep = np.abs(res) < max(3.0 * mad, 0.15)
+                if keep.sum() < 12:
+                    break
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            return FailedSphereFit(f"{kind} sphere: least squares failed ({exc})")
+        if keep.sum() < 12 or not r.success:
+            return FailedSphereFit(f"{kind} sphere: edge fit did not converge ({keep.sum()} inliers)")
+        a, alpha = axis_of(p0), float(p0[2])
+        if not 0 < alpha < math.pi / 2 or a[2] <= 0:
+            return FailedSphereFit(f"{kind} sphere: fitted cone is not in front of the camera")
+        rms = float(np.sqrt(np.mean(resid(p0)[keep] ** 2)))
+        if rms > 1.5:
+            return FailedSphereFit(f"{kind} sphere: edge fit residual {rms:.2f} px is too large")
+        dist = radius_m / math.sin(alpha)
+        c_px = project_cam(camera, a * dist)[0]
+        return cls(kind, index, a, alpha, radius_m, c_px, f * math.tan(alpha), rms, int(keep.sum()), source)
+
+
+class FailedSphereFit:
+    """A sphere fit that did not succeed: falsy, and any use raises :class:`ProbeError`."""
+
+    def __init__(self, reason: str):
+        object.__setattr__(self, "reason", reason)
+
+    def __bool__(self) -> bool:
+        return False
+
+    def __getattr__(self, name):
+        raise ProbeError(f"cannot use a failed sphere fit: {self.reason}")
+
+    def __repr__(self) -> str:
+        return f"FailedSphereFit({self.reason!r})"
+
+
+def _tonemap8(lum: np.ndarray) -> np.ndarray:
+    v = np.log(np.maximum(lum, 1e-12))
+    finite = v[lum > 0]
+    if finite.size == 0:
+        raise ProbeError("probe image is black")
+    lo, hi = np.percentile(finite, [1, 99.5])
+    return (np.clip((v - lo) / max(hi - lo, 1e-6), 0, 1) * 255).astype(np.uint8)
+
+
+def _hough_candidates(lum: np.ndarray, n: int, r_range=None) -> list[tuple[float, float, float]]:
+    import cv2
+
+    img = cv2.GaussianBlur(_tonemap8(lum), (0, 0), 1.5)
+    h, w = img.shape
+    lo, hi = r_range or (max(8, int(min(h, w) * 0.03)), int(min(h, w) * 0.45))
+    found: list = []
+    for p2 in (40, 30, 22, 15):
+        c = cv2.HoughCircles(img, cv2.HOUGH_GRADIENT, dp=1, minDist=max(lo * 1.6, 10),
+                             param1=60, param2=p2, minRadius=int(lo), maxRadius=int(hi))
+        if c is not None:
+            found = [tuple(map(float, x)) for x in c[0]]
+            if len(found) >= n:
+                break
+    return found
+
+
+def _edge_points(lum: np.ndarray, cx: float, cy: float, r: float, *, n_rays: int = 360,
+                 band: float = 0.18, step: float = 0.1, exclude: np.ndarray | None = None):
+    """Sub-pixel silhouette points along ``n_rays`` rays from (cx, cy).
+
+    Coarse: where |d log L / dρ| peaks in [r(1−band), r(1+band)] (log: the step between a
+    dark sphere and the board is as visible as a bright one). Fine: where |dL/dρ| peaks
+    within ±1.5 px of it, refined by a parabola — in linear radiance the blurred step's
+    derivative is the (symmetric) PSF centred on the edge, whereas the log derivative
+    I'/I peaks on the dark side.
+    """
+    import cv2
+
+    floor = np.percentile(lum[lum > 0], 0.1) if np.any(lum > 0) else 1e-12
+    lum = np.maximum(lum, floor).astype(np.float32)
+    logl = np.log(lum)
+    th = np.arange(n_rays) * 2 * np.pi / n_rays
+    half = max(3.0, band * r)
+    rho = np.arange(r - half, r + half + step / 2, step)
+    xs = (cx + np.cos(th)[:, None] * rho[None, :]).astype(np.float32)
+    ys = (cy + np.sin(th)[:, None] * rho[None, :]).astype(np.float32)
+    prof = cv2.remap(logl, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    lin = cv2.remap(lum, xs, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    g = np.abs(np.gradient(prof, step, axis=1))
+    k = np.argmax(g[:, 1:-1], axis=1) + 1
+    rows = np.arange(n_rays)
+    strength = g[rows, k]
+    gl = np.abs(np.gradient(lin, step, axis=1))
+    w = int(round(1.5 / step))
+    idx = np.clip(k[:, None] + np.arange(-w, w + 1)[None, :], 1, len(rho) - 2)
+    k2 = idx[rows, np.argmax(gl[rows[:, None], idx], axis=1)]
+    g0, g1, g2 = gl[rows, k2 - 1], gl[rows, k2], gl[rows, k2 + 1]
+    den = g0 - 2 * g1 + g2
+    off = np.where(np.abs(den) > 1e-30, 0.5 * (g0 - g2) / np.where(den == 0, 1, den), 0.0)
+    rr = rho[k2] + np.clip(off, -1, 1) * step
+    ok = strength > 0.25 * np.median(strength) + 1e-6
+    pts = np.stack([cx + np.cos(th) * rr, cy + np.sin(th) * rr], axis=1)
+    if exclude is not None:
+        xi = np.clip(np.round(pts[:, 0]).astype(int), 0, exclude.shape[1] - 1)
+        yi = np.clip(np.round(pts[:, 1]).astype(int), 0, exclude.shape[0] - 1)
+        ok &= ~exclude[yi, xi]
+    return pts[ok], strength[ok]
+
+
+def _refine(lum, camera, radius_m, cx, cy, r, *, kind="?", index=-1, source="hough", exclude=None):
+    fit = None
+    for band in (0.12, 0.05):
+        pts, _ = _edge_points(lum, cx, cy, r, band=band, exclude=exclude)
+        fit = SphereFit.from_edges(pts, camera, radius_m, kind=kind, index=index, source=source)
+        if not fit:
+            return fit
+        # the ellipse's centre is not the projected sphere centre: re-centre on the outline
+        cx, cy, r = _outline_circle(fit, camera)
+    return fit
+
+
+def _outline_circle(fit: SphereFit, camera: Camera) -> tuple[float, float, float]:
+    """Mean centre and radius (pixels) of the fitted silhouette's image."""
+    a = fit.axis
+    t1 = _unit(np.cross(a, [0.0, 1.0, 0.0]))
+    t2 = np.cross(a, t1)
+    th = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    d = (np.cos(fit.alpha_rad) * a[None, :] + np.sin(fit.alpha_rad)
+         * (np.cos(th)[:, None] * t1 + np.sin(th)[:, None] * t2))
+    px = project_cam(camera, d)
+    c = px.mean(axis=0)
+    return float(c[0]), float(c[1]), float(np.mean(np.linalg.norm(px - c, axis=1)))
+
+
+def _appearance(lum: np.ndarray, fit: SphereFit, camera: Camera) -> dict:
+    """Appearance statistics inside 0.85 of the silhouette: median radiance, dynamic range,
+    peak / median, and ``roughness`` — the median relative residual of a 9-term quadratic
+    in the normal (the order-2 spherical-harmonic space that holds ~99 % of a Lambertian
+    sphere's shading under any light, Ramamoorthi & Hanrahan 2001): small for the diffuse
+    sphere, large for the mirror's sky texture and the black sphere's highlight."""
+    cx, cy, r = _outline_circle(fit, camera)
+    h, w = lum.shape
+    x0, x1 = max(0, int(cx - r)), min(w, int(cx + r) + 1)
+    y0, y1 = max(0, int(cy - r)), min(h, int(cy + r) + 1)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    inside = (xx - cx) ** 2 + (yy - cy) ** 2 < (0.85 * r) ** 2
+    px = np.stack([xx[inside], yy[inside]], axis=1).astype(np.float64)
+    v = np.maximum(lum[yy[inside], xx[inside]].astype(np.float64), 1e-12)
+    med = float(np.median(v))
+    n, hit = sphere_normals(fit, camera, px)
+    n, vv = n[hit], v[hit]
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    A = np.stack([np.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3 * z * z - 1], axis=1)
+    coef, *_ = np.linalg.lstsq(A, vv, rcond=None)
+    rough = float(np.median(np.abs(A @ coef - vv)) / max(np.median(vv), 1e-12))
+    return {"median": med, "p99_over_p1": float(np.percentile(v, 99) / max(np.percentile(v, 1), 1e-12)),
+            "peak_over_median": float(v.max() / max(med, 1e-12)), "roughness": rough}
+
+
+def _assign_kinds(kinds: list[str], looks: list[dict]) -> tuple[list[int], bool]:
+    """Which candidate (sorted left to right) is which board sphere.
+
+    With one sphere of each kind, appearance decides — black: the darkest; diffuse: the
+    smoothest of the rest (least Laplacian energy in log radiance); mirror: the other —
+    and the result is compared with the rig's left-to-right order. Other boards keep the
+    rig's order. Returns (candidate index per board sphere, whether it is the rig's order).
+    """
+    identity = list(range(len(kinds)))
+    if sorted(kinds) != ["black", "diffuse", "mirror"]:
+        return identity, True
+    meds = [lk["median"] for lk in looks]
+    black = int(np.argmin(meds))
+    rest = [i for i in identity if i != black]
+    diffuse = min(rest, key=lambda i: looks[i]["roughness"])
+    mirror = [i for i in rest if i != diffuse][0]
+    by_kind = {"black": black, "diffuse": diffuse, "mirror": mirror}
+    order = [by_kind[k] for k in kinds]
+    return order, order == identity
+
+
+def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
+                 clipped_mask: np.ndarray | None = None) -> list[SphereFit]:
+    """Find and fit every sphere of the board.
+
+    Parameters
+    ----------
+    image : (H, W, 3) float32, linear HDR radiance of the probe camera.
+    board : rigs.model.ProbeBoard (kinds, diameters, optional ``center_px``/``radius_px``).
+    camera : rigs.camera.Camera (K and distortion; the image size must match).
+    clipped_mask : (H, W) bool, optional
+        Photosites clipped in every frame (their edges are not used).
+
+    Returns
+    -------
+    list of SphereFit, in the board's order (``fit.index`` = position in the rig).
+
+    Raises
+    ------
+    ProbeError
+        Wrong image shape, a sphere not found, a fit that failed.
+    """
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ProbeError(f"probe image: expected (H, W, 3), got shape {img.shape}")
+    if img.shape[:2] != (camera.height, camera.width):
+        raise ProbeError(f"probe image is {img.shape[1]}×{img.shape[0]} but the probe camera is "
+                         f"{camera.width}×{camera.height}")
+    lum = np.nan_to_num(luminance(img), nan=0.0, posinf=0.0)
+    lum = np.maximum(lum, 0)
+    n = len(board.spheres)
+    if n == 0:
+        raise ProbeError("probe board lists no spheres")
+    exclude = None
+    if clipped_mask is not None:
+        import cv2
+
+        exclude = cv2.dilate(np.asarray(clipped_mask, np.uint8), np.ones((5, 5), np.uint8)) > 0
+    kinds = [s.kind for s in board.spheres]
+    hinted = all(s.center_px is not None for s in board.spheres)
+    cands: list[tuple[float, float, float, str]] = []
+    if hinted:
+        for s in board.spheres:
+            r = s.radius_px
+            if r is None:
+                r = _radius_from_hints(board, camera, s)
+            cands.append((s.center_px[0], s.center_px[1], float(r), "hint"))
+    else:
+        rs = [s.radius_px for s in board.spheres if s.radius_px is not None]
+        rr = (0.8 * min(rs), 1.2 * max(rs)) if rs else None
+        found = _hough_candidates(lum, n, rr)
+        if len(found) < n:
+            raise ProbeError(f"probe image: found {len(found)} sphere candidate(s), the board has {n} "
+                             f"({', '.join(kinds)}); give center_px/radius_px hints in the rig")
+        # keep the n strongest candidates of similar size, then order them left to right
+        found = _best_row(found, n)
+        cands = [(x, y, r, "hough") for x, y, r in found]
+    fits = []
+    for i, (x, y, r, src) in enumerate(cands):
+        fit = _refine(lum, camera, board.spheres[i].radius_m, x, y, r, kind=kinds[i], index=i,
+                      source=src, exclude=exclude)
+        if not fit:
+            raise ProbeError(f"probe sphere {i} ({kinds[i]}) near pixel ({x:.0f}, {y:.0f}) not found: "
+                             f"{fit.reason}")
+        fits.append(fit)
+    looks = [_appearance(lum, f, camera) for f in fits]
+    order, consistent = (list(range(n)), True) if hinted else _assign_kinds(kinds, looks)
+    out = []
+    for i, c in enumerate(order):
+        f = fits[c]
+        if board.spheres[i].radius_m != f.radius_m:  # re-fit with the right diameter
+            cx, cy, r = _outline_circle(f, camera)
+            f = _refine(lum, camera, board.spheres[i].radius_m, cx, cy, r, kind=kinds[i], index=i,
+                        source=f.source, exclude=exclude)
+            if not f:
+                raise ProbeError(f"probe sphere {i} ({kinds[i]}) not found: {f.reason}")
+        app = dict(looks[c])
+        app["order_consistent"] = float(consistent)
+        out.append(SphereFit(kinds[i], i, f.axis, f.alpha_rad, f.radius_m, f.centre_px, f.radius_px,
+                             f.rms_px, f.n_edges, f.source, app))
+    _check_appearance(out)
+    return out
+
+
+def _radius_from_hints(board: ProbeBoard, camera: Camera, s) -> float:
+    rs = [t.radius_px for t in board.spheres if t.radius_px is not None]
+    if rs:
+        return float(np.median(rs))
+    xs = sorted(t.center_px[0] for t in board.spheres)
+    if len(xs) > 1:
+        return float(np.median(np.diff(xs))) * 0.33
+    raise ProbeError("probe sphere hints: give radius_px when the board has a single sphere")
+
+
+def _best_row(found, n):
+    found = sorted(found, key=lambda c: -c[2])
+    best = None
+    for combo in itertools.combinations(range(min(len(found), 8)), n):
+        rs = np.array([found[i][2] for i in combo])
+        spread = rs.std() / rs.mean()
+        overlap = any(math.hypot(found[a][0] - found[b][0], found[a][1] - found[b][1])
+                      < 0.9 * (found[a][2] + found[b][2]) for a, b in itertools.combinations(combo, 2))
+        if overlap:
+            continue
+        key = (spread, -sum(combo))
+        if best is None or spread < best[0] - 0.05:
+            best = (spread, combo)
+    if best is None:
+        raise ProbeError("probe image: sphere candidates overlap; give center_px hints in the rig")
+    return sorted((found[i] for i in best[1]), key=lambda c: c[0])
+
+
+def _check_appearance(fits: list[SphereFit]) -> None:
+    """The black sphere must be the darkest; otherwise the hints or order are wrong."""
+    blacks = [f for f in fits if f.kind == "black"]
+    others = [f for f in fits if f.kind != "black"]
+    for b in blacks:
+        for o in others:
+            if b.appearance["median"] > o.appearance["median"]:
+                raise ProbeError(f"probe sphere {b.index} (black) is brighter than sphere {o.index} "
+                                 f"({o.kind}): check the rig's sphere order and hints")
+
+
+def sphere_normals(fit: SphereFit, camera: Camera, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit outward normals (N, 3, camera frame) where the pixels' rays hit the sphere, and
+    the hit mask (N,) (rays that miss get NaN normals)."""
+    d = pixel_rays(camera, pixels)
+    c = fit.centre_cam
+    b = d @ c
+    disc = b * b - (c @ c - fit.radius_m ** 2)
+    hit = disc >= 0
+    t = b - np.sqrt(np.where(hit, disc, 0.0))
+    p = d * t[:, None]
+    n = (p - c) / fit.radius_m
+    n[~hit] = np.nan
+    return n, hit
