@@ -1,0 +1,221 @@
+"""A PTP/IP responder for the virtual camera (loopback TCP, threads, bounded loops).
+
+Both connections of a PTP/IP session come to the same port: the first packet says which
+(Init Command Request → a command/data connection with a fresh connection number and the
+camera's GUID and friendly name; Init Event Request with that number → its event
+connection; Probe Request → Probe Response). Interoperates with libgphoto2's initiator
+(``gphoto2 --port ptpip:127.0.0.1:PORT``) and with :mod:`capture.transport.ptpip`.
+
+Objects
+-------
+PtpIpServer(camera, host="127.0.0.1", port=0)  — ``start() -> (host, port)``, ``stop()``,
+                                                 context manager
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+
+from capture.errors import UnlightError
+from capture.ptp.ptpip import (NEED_DATA, InitCommandRequest, InitEventRequest, ProbeRequest,
+                               PtpIpFraming, PtpIpParser, Cancel)
+from capture.ptp.session import Command, DataChunk, DataEnd, DataStart
+from sim.ptp_camera import DATA_OUT_OPS, MAX_DATA_OUT, VirtualPtpCamera
+
+
+class PtpIpServer:
+    def __init__(self, camera: VirtualPtpCamera, host: str = "127.0.0.1", port: int = 0):
+        self.camera = camera
+        self.host, self.port = host, port
+        self._sock: socket.socket | None = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._pending: dict[int, object] = {}
+        self._next_conn = 1
+        self._lock = threading.Lock()
+        self._clients: list[socket.socket] = []
+        self.errors: list[str] = []
+
+    def start(self) -> tuple[str, int]:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.host, self.port))
+        s.listen(8)
+        s.settimeout(0.2)
+        self._sock = s
+        self.port = s.getsockname()[1]
+        t = threading.Thread(target=self._accept_loop, name="ptpip-accept", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return self.host, self.port
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._lock:
+            for c in self._clients:
+                try:
+                    c.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+                c.close()
+        if self._sock:
+            self._sock.close()
+        for t in self._threads:
+            t.join(timeout=2)
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ------------------------------------------------------------------ connections
+    def _accept_loop(self):
+        while not self._stop.is_set():
+            try:
+                c, _ = self._sock.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            with self._lock:
+                self._clients.append(c)
+            t = threading.Thread(target=self._serve, args=(c,), name="ptpip-conn", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def _recv(self, c: socket.socket) -> bytes | None:
+        """Next bytes, or None when the peer closed / the server stops (1 s ticks)."""
+        while not self._stop.is_set():
+            try:
+                c.settimeout(1.0)
+                data = c.recv(1 << 20)
+            except socket.timeout:
+                continue
+            except OSError:
+                return None
+            return data or None
+        return None
+
+    def _serve(self, c: socket.socket) -> None:
+        parser = PtpIpParser("PTP/IP initiator")
+        try:
+            while True:
+                ev = parser.next_event()
+                if ev is NEED_DATA:
+                    data = self._recv(c)
+                    if data is None:
+                        return
+                    parser.receive_data(data)
+                    continue
+                if isinstance(ev, InitCommandRequest):
+                    with self._lock:
+                        number = self._next_conn
+                        self._next_conn += 1
+                        conn = self.camera.connect()
+                        self._pending[number] = conn
+                    c.sendall(PtpIpFraming.init_command_ack(number, self.camera.guid, self.camera.name))
+                    self._serve_commands(c, parser, conn)
+                    return
+                if isinstance(ev, InitEventRequest):
+                    with self._lock:
+                        conn = self._pending.pop(ev.connection_number, None)
+                    if conn is None:
+                        c.sendall(PtpIpFraming.init_fail(1))
+                        return
+                    c.sendall(PtpIpFraming.init_event_ack())
+                    self._serve_events(c, parser, conn)
+                    return
+                if isinstance(ev, ProbeRequest):
+                    c.sendall(PtpIpFraming.probe_response())
+                    continue
+                c.sendall(PtpIpFraming.init_fail(1))
+                return
+        except (UnlightError, OSError) as exc:
+            self.errors.append(str(exc))
+        finally:
+            try:
+                c.close()
+            except OSError:
+                pass
+
+    def _serve_commands(self, c, parser, conn) -> None:
+        cmd = None
+        data = bytearray()
+        try:
+            while True:
+                ev = parser.next_event()
+                if ev is NEED_DATA:
+                    chunk = self._recv(c)
+                    if chunk is None:
+                        return
+                    parser.receive_data(chunk)
+                    continue
+                if isinstance(ev, Command):
+                    if ev.data_phase == 2 or ev.code in DATA_OUT_OPS:
+                        cmd, data = ev, bytearray()
+                        continue
+                    if not self._answer(c, conn, ev, None):
+                        return
+                elif isinstance(ev, DataStart):
+                    if ev.total is not None and ev.total > MAX_DATA_OUT:
+                        return
+                elif isinstance(ev, DataChunk):
+                    data += ev.data
+                    if len(data) > MAX_DATA_OUT:
+                        return
+                elif isinstance(ev, DataEnd) and cmd is not None:
+                    cmd_, cmd = cmd, None
+                    if not self._answer(c, conn, cmd_, bytes(data)):
+                        return
+                elif isinstance(ev, Cancel):
+                    cmd = None
+        finally:
+            self.camera.disconnect(conn)
+
+    def _answer(self, c, conn, cmd, data) -> bool:
+        reply = self.camera.handle(conn, cmd, data)
+        transfers, drop = self.camera.wire_reply(PtpIpFraming, cmd, reply)
+        for bufs in transfers:
+            small = sum(len(b) for b in bufs)
+            if small <= 65536:
+                c.sendall(b"".join(bytes(b) for b in bufs))
+            else:
+                for b in bufs:
+                    c.sendall(b)
+        if drop:
+            try:
+                c.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            return False
+        return True
+
+    def _serve_events(self, c, parser, conn) -> None:
+        c.setblocking(True)
+        try:
+            while not self._stop.is_set() and not conn.closed:
+                ev = conn.wait_event(0.1)
+                if ev is not None:
+                    c.sendall(PtpIpFraming.event(ev.code, ev.transaction_id, ev.params[:3]))
+                # answer Probe Requests without blocking the event flow
+                c.settimeout(0.0)
+                try:
+                    data = c.recv(4096)
+                except (BlockingIOError, socket.timeout):
+                    data = b""
+                else:
+                    if not data:
+                        return
+                finally:
+                    c.settimeout(None)
+                if data:
+                    parser.receive_data(data)
+                    while (pe := parser.next_event()) is not NEED_DATA:
+                        if isinstance(pe, ProbeRequest):
+                            c.sendall(PtpIpFraming.probe_response())
+        except OSError:
+            return
