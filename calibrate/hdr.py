@@ -29,7 +29,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from calibrate.color import apply_matrix, camera_to_rec709
+from calibrate.color import apply_matrix, camera_neutral, camera_to_rec709
 from calibrate.demosaic import demosaic_Malvar2004
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, merge_mosaic,
@@ -197,13 +197,15 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
         raise MergeError(f"{frames[0].path}: no colour matrix for {frames[0].camera!r} "
                          f"(not in the file nor in LibRaw's table): give one explicitly")
     m709 = camera_to_rec709(cm)
+    neutral = camera_neutral(cm)
+    clip_fill = (neutral / neutral.max())[frames[0].cfa]
     black = np.stack([f.black for f in frames])
     white = np.array([f.white for f in frames])
     scale = np.array([f.scale() for f in frames])
     t0 = time.perf_counter()
     res = merge_mosaic(stack, black, white, scale, noise=noise,
                        weighting_function=weighting_function, check_ratios=check_ratios,
-                       ratio_tolerance=ratio_tolerance, flat=flat)
+                       ratio_tolerance=ratio_tolerance, flat=flat, clip_fill=clip_fill)
     timings["merge_s"] = time.perf_counter() - t0
     if release_stack:
         del stack

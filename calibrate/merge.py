@@ -19,8 +19,9 @@ Samples are excluded when they are clipped or near it — measured ``raw ≥ bla
 or predicted ``μ_i ≥ high·span`` (predicted so that noise near the threshold does not
 truncate the distribution) — and when near black (predicted ``μ_i < low_dn``) unless the
 frame is the longest usable one for that photosite. A photosite clipped in *every* frame
-gets the honest lower bound ``1 / s_min`` (the shortest frame's clipped value, i.e. "at least
-this"), and is flagged in :attr:`MergeResult.clipped`.
+gets an honest lower bound: the shortest frame's clipped value ``1 / s_min`` ("at least
+this"; optionally scaled per CFA colour by ``clip_fill`` so that the filled region is
+neutral), and is flagged in :attr:`MergeResult.clipped`.
 
 Exposure ratios (:func:`measure_exposure_ratios`): for each pair of neighbouring frames
 (sorted by scale), the ratio ``Σ y_j / Σ y_i`` over photosites well exposed in both (robustly
@@ -188,6 +189,8 @@ def _check_inputs(stack, black, white, scale) -> tuple[np.ndarray, np.ndarray, n
         raise MergeError(f"expected an (F, H, W) stack of mosaics, got shape {stack.shape}")
     f = stack.shape[0]
     black = np.asarray(black, np.float64)
+    if black.ndim == 0:
+        black = np.full((2, 2), float(black))
     if black.shape == (2, 2):
         black = np.broadcast_to(black, (f, 2, 2))
     if black.shape != (f, 2, 2):
@@ -347,7 +350,8 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
                  weighting_function: WeightFunction = noise_weights_Granados2010,
                  high: float = 0.97, low_dn: float | None = None,
                  check_ratios: bool = True, ratio_tolerance: float = 0.02,
-                 rows: int = 64, flat: np.ndarray | None = None) -> MergeResult:
+                 rows: int = 64, flat: np.ndarray | None = None,
+                 clip_fill: np.ndarray | None = None) -> MergeResult:
     """Merge a bracket of Bayer mosaics into one HDR mosaic (camera colour, HDR units).
 
     Parameters
@@ -366,6 +370,11 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     check_ratios : bool — measure exposure ratios and correct frames off by > ratio_tolerance
     rows : int — rows per chunk
     flat : (H, W) float32, optional — flat-field gain (vignetting) to divide out
+    clip_fill : (2, 2) float in (0, 1], optional — per CFA position, the fraction of the
+        lower bound ``1/s_min`` given to photosites clipped in every frame. The pipeline
+        passes ``n_c / max(n)`` (n the camera's D65 neutral) so that a clipped region
+        becomes the brightest *grey* consistent with every channel's bound — a lower bound
+        that stays neutral after colour conversion instead of turning magenta.
 
     Returns
     -------
@@ -408,6 +417,9 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     clipped = np.empty((h, w), bool)
     used = np.empty((h, w), np.uint8)
     lower_bound = np.float32(1.0 / scale_used.min())
+    fill = np.ones((2, 2), np.float32) if clip_fill is None else np.asarray(clip_fill, np.float32)
+    if fill.shape != (2, 2) or not np.all((fill > 0) & (fill <= 1)):
+        raise MergeError(f"clip_fill: expected (2, 2) values in (0, 1], got {fill.tolist()}")
     rows = max(2, rows - rows % 2)
     n_good = 0
     fshape = (f, 1, 1)
@@ -443,7 +455,8 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
         den = w2.sum(axis=0, dtype=np.float64)
         x = np.where(den > 0, num / np.where(den > 0, den, 1), lower_bound).astype(np.float32)
         clip_all = ~anyok
-        x[clip_all] = lower_bound
+        if clip_all.any():
+            x = np.where(clip_all, lower_bound * _tile(fill, r1 - r0, w), x)
         if flat is not None:
             x /= np.asarray(flat[r0:r1], np.float32)
         out[r0:r1] = x
