@@ -1,8 +1,150 @@
-"""``unlight capture run`` and ``unlight capture resume`` (placeholder)."""
+"""``unlight capture run`` and ``unlight capture resume``: bracketed, synchronized sessions.
 
-from rigs.stub import not_built
+``run --simulate`` wires the rig to virtual cameras and a virtual shutter box (sim/rig.py);
+that import happens only inside the ``--simulate`` branch (DESIGN.md: nothing but tests, the
+demo and the --simulate wiring imports sim).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
 
 
 def register(s):
-    s.add_parser("run", help="run a capture session from a rig").set_defaults(func=not_built("capture run"))
-    s.add_parser("resume", help="resume an interrupted session").set_defaults(func=not_built("capture resume"))
+    p = s.add_parser(
+        "run", help="run a capture session from a rig",
+        description="Capture a session: for each shot and bracket frame set every camera's "
+        "exposure, fire them together (shutter box or PTP), download, verify and journal every "
+        "frame to S/raw/<camera>/<shot>_<frame>.<ext>. Interrupted? `unlight capture resume S`.")
+    p.add_argument("--rig", required=True, help="rig file (TOML), e.g. rigs/parthenon.toml")
+    p.add_argument("--out", required=True, metavar="S", help="session directory to create")
+    p.add_argument("--plan", default=None, help="bracket plan name (default: the rig's first)")
+    p.add_argument("--shots", type=int, default=1, help="number of shots (default 1)")
+    p.add_argument("--simulate", action="store_true",
+                   help="run the rig on virtual cameras and a virtual shutter box")
+    p.add_argument("--seed", type=int, default=0, help="--simulate: the virtual world's seed")
+    p.add_argument("--quick", action="store_true", help="--simulate: tiny images (tests, demos)")
+    _common(p)
+    p.set_defaults(func=cmd_run)
+
+    r = s.add_parser(
+        "resume", help="resume an interrupted session",
+        description="Continue a session from its journal after a crash, kill, disconnect or "
+        "full card: saved frames are kept, frames still on a camera are downloaded, the rest "
+        "are shot again (marked as reshoots).")
+    r.add_argument("session", metavar="S", help="the session directory")
+    _common(r)
+    r.set_defaults(func=cmd_resume)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="no live display; print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no live display")
+    p.add_argument("--hold-ms", type=int, default=100, help="shutter-box contact hold (ms)")
+    p.add_argument("--object-timeout", type=float, default=20.0, metavar="S",
+                   help="seconds to wait for a camera's new object after a release")
+    p.add_argument("--reconnect-timeout", type=float, default=300.0, metavar="S",
+                   help="seconds to wait for a camera or box that went away (default 300)")
+
+
+def _options(args):
+    from capture.runner import RunOptions
+
+    return RunOptions(hold_ms=args.hold_ms, object_timeout_s=args.object_timeout,
+                      reconnect_timeout_s=args.reconnect_timeout)
+
+
+def _display(args):
+    from capture.display import Display, QuietDisplay
+
+    return QuietDisplay() if (args.json or args.quiet) else Display()
+
+
+def _real_wiring(rig):
+    """Connect to the rig's real devices: PTP cameras by URL, the shutter box by port."""
+    from capture.camera import PtpCamera
+    from capture.shutterbox import ShutterBox
+
+    def connect(spec):
+        if spec.connection == "virtual":
+            from rigs.errors import RigError
+            raise RigError(f"camera {spec.id} is virtual: run with --simulate")
+        return PtpCamera.open(spec.url)
+
+    open_box = None
+    if rig.shutterbox is not None:
+        sb = rig.shutterbox
+
+        def open_box():
+            return ShutterBox.open(sb.port, baud=sb.baud)
+    return connect, open_box, None
+
+
+def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quick, session_dir):
+    from capture.runner import Hooks, SessionRunner
+
+    sim = None
+    if simulate:
+        from sim.rig import SimulatedRig  # the only place capture reaches into sim
+
+        sim = SimulatedRig(rig, plan=plan, seed=seed, quick=quick)
+        connect, open_box, hooks = sim.connect, sim.open_box, sim.hooks
+    else:
+        connect, open_box, hooks = _real_wiring(rig)
+    display = _display(args)
+    runner = SessionRunner(session_dir, rig, rig_toml=rig_toml, plan=plan, shots=shots,
+                           connect=connect, open_box=open_box, hooks=hooks or Hooks(),
+                           display=display, options=_options(args), header_extra=header)
+    try:
+        summary = None
+        try:
+            summary = runner.run()
+        finally:
+            if sim is not None:
+                sim.close()
+    except BaseException:
+        if args.json and runner.state is not None:
+            print(json.dumps({"complete": False, **runner.summary().to_dict()}), flush=True)
+        raise
+    if args.json:
+        print(json.dumps(summary.to_dict()), flush=True)
+    elif hasattr(display, "summary"):
+        display.summary(summary)
+    return 0 if summary.complete else 1
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from rigs.errors import SessionError
+    from rigs.model import load_rig
+
+    rig = load_rig(args.rig)
+    rig_toml = Path(args.rig).read_text(encoding="utf-8")
+    plan = args.plan or (rig.plan_names[0] if rig.plan_names else None)
+    rig.plan(plan)  # a bad plan name fails here with the list of plans
+    out = Path(args.out)
+    if (out / "journal.jsonl").exists():
+        raise SessionError(f"{out}: already holds a session; continue it with "
+                           f"`unlight capture resume {out}` or choose another --out")
+    if args.shots < 1:
+        raise SessionError(f"--shots: expected at least 1, got {args.shots}")
+    if not args.simulate and any(c.connection == "virtual" for c in rig.cameras):
+        raise SessionError(f"{args.rig}: the rig has virtual cameras: add --simulate")
+    header = {"simulate": bool(args.simulate), "seed": args.seed if args.simulate else None,
+              "quick": bool(args.quick), "rig_dir": str(Path(args.rig).resolve().parent)}
+    return _execute(args, rig, rig_toml, plan, args.shots, header, simulate=args.simulate,
+                    seed=args.seed, quick=args.quick, session_dir=out)
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    from capture.resume import prepare_resume
+
+    info = prepare_resume(args.session)
+    h = info.header
+    if info.partials_removed and not args.json:
+        print(f"removed {len(info.partials_removed)} unfinished download(s)", file=sys.stderr)
+    return _execute(args, info.rig, info.rig_toml, info.plan, info.shots, {},
+                    simulate=info.simulate, seed=int(h.get("seed") or 0),
+                    quick=bool(h.get("quick")), session_dir=Path(args.session))

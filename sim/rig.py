@@ -1,0 +1,230 @@
+"""``--simulate``: a whole rig on virtual cameras and a virtual shutter box.
+
+:class:`SimulatedRig` builds, for every camera of a rig, a virtual PTP camera
+(:class:`sim.ptp_camera.VirtualPtpCamera`, vendor from the camera's ``virtual`` table)
+reachable through the transport that table names — ``memory`` (capture's in-process
+registry, ``virtual://<id>``), ``usb`` (a pyusb backend: the USB transport code runs
+unchanged) or ``ptpip`` (a PTP/IP server on 127.0.0.1, ephemeral port) — and a
+:class:`sim.shutterbox.VirtualShutterBox` on a pty whose channels press the cameras wired to
+them (``trigger = "shutterbox:<n>"``). The cameras photograph one
+:class:`sim.world.VirtualWorld`.
+
+Determinism: a frame's bytes are a function of (seed, shot, frame, camera) only — the runner
+tells the world which shot and frame it is taking (:meth:`SimHooks.before_frame`), the world
+seeds the frame's noise from those, and the DNG's DateTimeOriginal comes from the shot's
+scheduled time. A frame shot again after a crash is therefore byte-identical, and a session
+resumed after ``kill -9`` equals an uninterrupted one.
+
+Fault knobs for tests: :meth:`SimulatedRig.unplug` / :meth:`replug` (a camera disappears and
+comes back), ``rig.cameras[id].faults`` (the virtual camera's own knobs), ``rig.box.mute``.
+
+Public objects
+--------------
+:class:`SimulatedRig` (``connect``, ``open_box``, ``hooks``, ``close``), :class:`SimHooks`
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+from rigs.errors import UnlightError
+from rigs.model import CameraSpec, Rig
+
+from capture.runner import Hooks
+
+
+class SimulationError(UnlightError):
+    """The virtual rig cannot be built as the rig file asks."""
+
+
+def _quality_from_env(quick: bool) -> str:
+    q = os.environ.get("UNLIGHT_SIM_QUALITY")
+    if q:
+        return q
+    return "quick" if quick else "default"
+
+
+class SimHooks(Hooks):
+    """Moves the virtual world along with the runner: shot, frame, ND per camera."""
+
+    def __init__(self, sim: "SimulatedRig"):
+        self.sim = sim
+
+    def shot_info(self, shot: int) -> dict[str, Any]:
+        w = self.sim.world
+        ws = shot % w.n_shots
+        self.sim.current = (shot, 0)
+        # render (or load from the cache) this shot's radiance now, not inside a capture
+        for spec in self.sim.rig.cameras:
+            w.radiance(spec.role, ws)
+        cams = {spec.id: w.camera(spec.role, ws).to_dict() for spec in self.sim.rig.cameras}
+        return {"cameras": cams, "lighting": w.shots[ws].lighting, "world_shot": ws,
+                "simulated": True}
+
+    def before_frame(self, shot: int, frame: int, requested: dict[str, dict[str, Any]]) -> None:
+        with self.sim.lock:
+            self.sim.current = (shot, frame)
+            for cid, req in requested.items():
+                self.sim.nd[cid] = float(req.get("nd_transmittance", 1.0))
+
+    def nd_change(self, camera: str, nd_from, nd_to) -> None:
+        pass  # the virtual filter changes itself (before_frame)
+
+
+class SimulatedRig:
+    """Virtual devices for every camera and the shutter box of ``rig``.
+
+    Parameters
+    ----------
+    rig : Rig
+    plan : str or None
+    seed : int
+        The world's seed (texture, noise).
+    quick : bool
+        The world's ``"quick"`` quality (small images); ``UNLIGHT_SIM_QUALITY`` overrides
+        (tests use ``"test"``).
+    """
+
+    def __init__(self, rig: Rig, *, plan: str | None = None, seed: int = 0, quick: bool = False,
+                 quality: str | None = None):
+        from sim.ptp_camera import VirtualPtpCamera
+        from sim.shutterbox import VirtualShutterBox
+        from sim.world import VirtualWorld
+
+        self.rig = rig
+        self.seed = int(seed)
+        self.lock = threading.RLock()
+        self.current = (0, 0)
+        self.nd: dict[str, float] = {}
+        self.world = VirtualWorld(quality or _quality_from_env(quick), rig=rig, seed=self.seed)
+        self.cameras: dict[str, VirtualPtpCamera] = {}
+        self.urls: dict[str, str] = {}
+        self._servers: dict[str, Any] = {}
+        self._usb: dict[str, Any] = {}
+        self._endpoints: dict[str, list] = {}
+        self._unplugged: set[str] = set()
+        for spec in rig.cameras:
+            cam = VirtualPtpCamera(spec.virtual.vendor, frame_source=self._frame_source(spec),
+                                   serial=f"UNL{spec.virtual.seed:04d}{spec.id[:4].upper()}",
+                                   name=f"unlight virtual {spec.role} ({spec.id})")
+            self.cameras[spec.id] = cam
+            self._expose_transport(spec, cam)
+        self.box = None
+        if any(c.shutterbox_channel is not None for c in rig.cameras):
+            channels = rig.shutterbox.channels if rig.shutterbox else 4
+            self.box = VirtualShutterBox(channels=channels).start()
+            for spec in rig.cameras:
+                if spec.shutterbox_channel is not None:
+                    self.box.wire(spec.shutterbox_channel, self.cameras[spec.id])
+        self.hooks = SimHooks(self)
+
+    # -- frames -------------------------------------------------------------------------
+    def _frame_source(self, spec: CameraSpec):
+        def source(settings: dict) -> tuple[bytes, str]:
+            with self.lock:
+                shot, frame = self.current
+                nd = self.nd.get(spec.id, 1.0)
+            w = self.world
+            data = w.expose(spec.role, {**settings, "nd_transmittance": nd},
+                            shot=shot % w.n_shots, frame=frame)
+            return data, "dng"
+        return source
+
+    # -- transports ---------------------------------------------------------------------
+    def _expose_transport(self, spec: CameraSpec, cam) -> None:
+        t = spec.virtual.transport
+        if t == "memory":
+            self._register_memory(spec.id, cam)
+            self.urls[spec.id] = f"virtual://{spec.id}"
+        elif t == "ptpip":
+            try:
+                from sim.ptpip_server import PtpIpServer
+            except ImportError as exc:
+                raise SimulationError(f"camera {spec.id}: virtual transport 'ptpip' needs "
+                                      f"sim.ptpip_server ({exc})") from None
+            srv = PtpIpServer(cam, host="127.0.0.1", port=0)
+            srv.start()
+            self._servers[spec.id] = srv
+            self.urls[spec.id] = f"ptpip://127.0.0.1:{srv.port}"
+        elif t == "usb":
+            try:
+                from sim.usb_backend import VirtualUsbBackend
+            except ImportError as exc:
+                raise SimulationError(f"camera {spec.id}: virtual transport 'usb' needs "
+                                      f"sim.usb_backend ({exc})") from None
+            backend = VirtualUsbBackend([cam])
+            self._usb[spec.id] = backend
+            dev = backend.devices[0] if hasattr(backend, "devices") else None
+            vid = getattr(dev, "idVendor", 0x04A9 if spec.virtual.vendor == "canon" else 0x04B0)
+            pid = getattr(dev, "idProduct", 0x0001)
+            self.urls[spec.id] = f"usb://{vid:04x}:{pid:04x}"
+        else:  # pragma: no cover - the rig model validates the transport
+            raise SimulationError(f"camera {spec.id}: unknown virtual transport {t!r}")
+
+    def _register_memory(self, cid: str, cam) -> None:
+        from capture.transport.memory import register_responder
+        from sim.ptp_camera import UsbEndpoint
+
+        eps = self._endpoints.setdefault(cid, [])
+
+        def factory():
+            ep = UsbEndpoint(cam)
+            eps.append(ep)
+            return ep
+
+        register_responder(cid, factory)
+
+    # -- what the runner calls ------------------------------------------------------------
+    def connect(self, spec: CameraSpec):
+        """Open the virtual camera of ``spec`` through its transport (a real PtpCamera)."""
+        from capture.camera import PtpCamera
+        from capture.errors import DisconnectedError
+
+        if spec.id in self._unplugged:
+            raise DisconnectedError(f"camera {spec.id}: not connected (unplugged)")
+        usb = self._usb.get(spec.id)
+        return PtpCamera.open(self.urls[spec.id], usb_backend=usb, timeout_s=5.0)
+
+    def open_box(self):
+        from capture.shutterbox import ShutterBox
+
+        if self.box is None:
+            raise SimulationError("the rig has no shutter-box-triggered camera")
+        baud = self.rig.shutterbox.baud if self.rig.shutterbox else 115200
+        return ShutterBox.open(self.box.path, baud=baud, timeout_s=1.0, open_timeout_s=1.0)
+
+    # -- fault knobs ------------------------------------------------------------------------
+    def unplug(self, cid: str) -> None:
+        """The camera's cable is pulled: open links die, new opens fail until :meth:`replug`."""
+        from capture.transport.memory import unregister_responder
+
+        self._unplugged.add(cid)
+        if cid in self._endpoints:
+            unregister_responder(cid)
+            for ep in self._endpoints[cid]:
+                ep.dead = True
+                self.cameras[cid].disconnect(ep.conn)
+        srv = self._servers.get(cid)
+        if srv is not None and hasattr(srv, "drop_connections"):
+            srv.drop_connections()
+
+    def replug(self, cid: str) -> None:
+        self._unplugged.discard(cid)
+        if cid in self._endpoints:
+            self._register_memory(cid, self.cameras[cid])
+
+    def close(self) -> None:
+        from capture.transport.memory import unregister_responder
+
+        if self.box is not None:
+            self.box.stop()
+            self.box = None
+        for srv in self._servers.values():
+            try:
+                srv.stop()
+            except Exception:
+                pass
+        for cid in self._endpoints:
+            unregister_responder(cid)
