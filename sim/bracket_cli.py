@@ -1,7 +1,118 @@
-"""``unlight sim bracket`` (placeholder)."""
+"""``unlight sim bracket``: one bracket of DNG files of the virtual world.
 
-from rigs.stub import not_built
+Writes into ``--out``::
+
+    frame_00.dng … frame_NN.dng   the bracket (the rig's plan for that camera: "sunny" when
+                                  the shot's lighting has a sun, else "cloudy")
+    radiance.exr                  the ground-truth scene radiance the frames expose
+    camera.json                   the camera (DESIGN.md camera JSON)
+    bracket.json                  manifest: shot, lighting, camera, per-frame file, sha256,
+                                  exposure (exact rational), f-number, ISO, ND transmittance
+
+Renders are cached (``--cache``, default ``~/.cache/unlight/sim``), so a second bracket of
+the same shot only re-exposes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+from pathlib import Path
+
+from rigs.errors import UnlightError
+
+
+class BracketCliError(UnlightError):
+    """Bad arguments to ``unlight sim bracket``."""
 
 
 def register(s):
-    s.add_parser("bracket", help="a DNG bracket of the virtual world").set_defaults(func=not_built("sim bracket"))
+    p = s.add_parser("bracket", help="a DNG bracket of the virtual world",
+                     description="Render (or reuse) one shot of the virtual world and expose it "
+                                 "through the virtual camera's sensor into a bracket of DNG files.")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--camera", choices=("structure", "probe"), default="structure",
+                   help="which camera of the virtual rig (default: structure)")
+    p.add_argument("--seed", type=int, default=0, help="world seed: texture and noise (default 0)")
+    p.add_argument("--shot", type=int, default=0,
+                   help="shot of the default schedule: 3 views × (sunny-morning, sunny-afternoon, "
+                        "overcast) → 0..8 (default 0)")
+    p.add_argument("--lighting", default=None,
+                   help="override the shot's lighting preset (sunny-morning, sunny-afternoon, "
+                        "hazy, overcast, sunset)")
+    p.add_argument("--quick", action="store_true", help="small images, fewer samples")
+    p.add_argument("--quality", choices=("test", "quick", "default", "reference"), default=None,
+                   help="render quality (default: default; --quick means quick)")
+    p.add_argument("--rig", default=None, help="rig TOML (default: rigs/virtual.toml)")
+    p.add_argument("--cache", default=None, help="render cache directory")
+    p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from calibrate.exr import write_exr
+    from rigs.atomic import atomic_write_bytes, atomic_write_json
+    from rigs.exposure import format_exposure
+    from sim.world import DEFAULT_LIGHTINGS, VirtualWorld
+
+    quality = args.quality or ("quick" if args.quick else "default")
+    rig = None
+    if args.rig:
+        from rigs.model import load_rig
+
+        rig = load_rig(args.rig)
+    schedule = None
+    if args.lighting is not None:
+        if args.shot < 0:
+            raise BracketCliError(f"--shot: must be >= 0, got {args.shot}")
+        schedule = [(args.shot, args.lighting)]
+        shot = 0
+    else:
+        n = 3 * len(DEFAULT_LIGHTINGS)
+        if not 0 <= args.shot < n:
+            raise BracketCliError(f"--shot: must be in 0..{n - 1} for the default schedule, got {args.shot}")
+        shot = args.shot
+    world = VirtualWorld(quality, rig=rig, seed=args.seed, schedule=schedule, cache_dir=args.cache)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    console = Console(stderr=True)
+    s = world.shots[shot]
+    cam = world.camera(args.camera, shot)
+    with Progress(console=console, transient=True) as prog:
+        task = prog.add_task(f"rendering {args.camera} view (shot {shot}, {s.lighting}, {quality})", total=None)
+        radiance = world.radiance(args.camera, shot)
+        prog.update(task, description="exposing the bracket")
+        frames = world.bracket(args.camera, shot=shot)
+    write_exr(out / "radiance.exr", radiance, attributes={
+        "unlight_truth": "scene radiance (sim ground truth)", "unlight_lighting": s.lighting,
+        "unlight_camera": args.camera, "unlight_shot": shot})
+    atomic_write_json(out / "camera.json", cam.to_dict())
+    L = world.lighting(shot)
+    manifest = {
+        "camera": args.camera, "shot": shot, "view": s.view, "lighting": s.lighting,
+        "quality": quality, "seed": args.seed, "rig": world.rig.name,
+        "sun": L.sun.to_dict() if L.sun else None,
+        "lighting_meta": {k: v for k, v in L.meta.items() if isinstance(v, (str, int, float, list, dict))},
+        "radiance": "radiance.exr", "camera_json": "camera.json",
+        "sensor": {"make": world.sensor(args.camera).make, "model": world.sensor(args.camera).model,
+                   "cfa": world.sensor(args.camera).cfa},
+        "frames": [],
+    }
+    for i, (st, blob) in enumerate(frames):
+        name = f"frame_{i:02d}.dng"
+        atomic_write_bytes(out / name, blob)
+        manifest["frames"].append({
+            "file": name, "sha256": hashlib.sha256(blob).hexdigest(),
+            "exposure_s": format_exposure(st["exposure_s"]), "f_number": st["f_number"],
+            "iso": st["iso"], "nd_transmittance": st["nd_transmittance"]})
+    atomic_write_json(out / "bracket.json", manifest)
+    if args.json:
+        print(json.dumps(manifest, indent=2))
+    else:
+        console.print(f"{len(frames)} DNG frames of the {args.camera} camera (shot {shot}, "
+                      f"{s.lighting}) → {out}", highlight=False)
+    return 0

@@ -220,3 +220,48 @@ def render_structure(mesh_path: str | os.PathLike, albedo: np.ndarray, camera: C
 
 def settings_dict(s: RenderSettings) -> dict:
     return asdict(s)
+
+
+def surface_hits(mesh_path: str | os.PathLike, camera: Camera, to_sun=None) -> dict:
+    """Ray-cast the camera's pixel centres against the temple (ground-truth geometry).
+
+    Returns
+    -------
+    dict with (H, W) arrays: ``hit`` (bool), ``position`` (H, W, 3), ``normal`` (H, W, 3,
+    shading normal), ``uv`` (H, W, 2, internal Mitsuba uv: v flipped w.r.t. the PLY), and
+    when ``to_sun`` is given ``sunlit`` (bool: hit, facing the sun, and the ray toward the
+    sun's centre escapes the temple).
+    """
+    from solve.scene import load_scene, mesh_dict
+    from solve.variant import use_variant
+
+    use_variant()
+    import drjit as dr
+    import mitsuba as mi
+
+    scene = load_scene({"type": "scene", "temple": mesh_dict(mesh_path, albedo=0.5)})
+    o, d = camera.rays()
+    n = len(d)
+    rays = mi.Ray3f(mi.Point3f(*[np.full(n, float(v), np.float32) for v in o]),
+                    mi.Vector3f(*[np.ascontiguousarray(d[:, k], np.float32) for k in range(3)]))
+    si = scene.ray_intersect(rays)
+    hit = np.array(si.is_valid())
+    ng = np.array(si.n).T
+    hit &= np.einsum("ij,ij->i", ng, d) < 0  # back-facing hits are not surfaces we see
+    p = np.array(si.p).T
+    ns = np.array(si.sh_frame.n).T
+    uv = np.array(si.uv).T
+    H, W = camera.height, camera.width
+    out = {"hit": hit.reshape(H, W), "position": p.reshape(H, W, 3), "normal": ns.reshape(H, W, 3),
+           "uv": uv.reshape(H, W, 2)}
+    if to_sun is not None:
+        s = np.asarray(to_sun, np.float64)
+        s = s / np.linalg.norm(s)
+        start = p + ng * 1e-3
+        sr = mi.Ray3f(mi.Point3f(*[np.ascontiguousarray(start[:, k], np.float32) for k in range(3)]),
+                      mi.Vector3f(*[np.full(n, float(v), np.float32) for v in s]))
+        blocked = np.array(scene.ray_test(sr))
+        facing = ng @ s > 0
+        dr.eval()
+        out["sunlit"] = (hit & facing & ~blocked).reshape(H, W)
+    return out
