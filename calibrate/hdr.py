@@ -34,7 +34,7 @@ from calibrate.demosaic import demosaic_Malvar2004
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, merge_mosaic,
                              noise_weights_Granados2010)
-from calibrate.raw import RawError, RawFrame, read_exif, read_raw
+from calibrate.raw import RawError, RawFrame, camera_name, read_exif, read_raw
 from rigs.exposure import format_exposure
 
 DEMOSAIC = "Malvar-He-Cutler 2004 (5x5 linear, clamped to the 3x3 same-colour range)"
@@ -117,13 +117,13 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
         ex = read_exif(paths[i]) if paths[i].is_file() else {}
         make, model = ex.get("make", ""), ex.get("model", "")
         if ex and (make, model) != (frames[0].make, frames[0].model):
-            other = model if model.startswith(make) else f"{make} {model}".strip()
+            other = camera_name(make, model)
             raise MergeError(f"mixed cameras in one bracket: {paths[0]} is {frames[0].camera!r}, "
                              f"{paths[i]} is {other!r}")
         try:
             frames.append(read_raw(paths[i], into=stack[i], **overrides[i]))
         except RawError as exc:
-            if "other frames are" in str(exc):
+            if str(exc).startswith("mixed image sizes"):
                 raise MergeError(str(exc)) from None
             raise
         if progress:

@@ -84,7 +84,9 @@ class RawFrame:
 
     @property
     def camera(self) -> str:
-        return self.model if self.model.startswith(self.make) else f"{self.make} {self.model}".strip()
+        """``"Canon EOS 5D Mark II"``, ``"NIKON D700"``: the model, prefixed by the make
+        unless the model already names it."""
+        return camera_name(self.make, self.model)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -106,6 +108,15 @@ class RawFrame:
 
     def with_(self, **kw) -> "RawFrame":
         return replace(self, **kw)
+
+
+def camera_name(make: str, model: str) -> str:
+    """The model, prefixed by the make unless the model already starts with its first word."""
+    make, model = (make or "").strip(), (model or "").strip()
+    first = make.split()[0].lower() if make else ""
+    if not make or model.lower().startswith(first):
+        return model or make
+    return f"{make} {model}"
 
 
 def _ratio(v: Any) -> Fraction | None:
@@ -259,8 +270,9 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
             colors_idx = np.asarray(raw.raw_colors_visible[:2, :2])
             if into is not None:
                 if into.shape != vis.shape:
-                    raise RawError(f"{p}: image is {vis.shape[1]}×{vis.shape[0]}, the bracket's "
-                                   f"other frames are {into.shape[1]}×{into.shape[0]}")
+                    raise RawError(f"mixed image sizes in one bracket: {p} is "
+                                   f"{vis.shape[1]}×{vis.shape[0]}, the other frames are "
+                                   f"{into.shape[1]}×{into.shape[0]}")
                 np.copyto(into, vis, casting="unsafe")
                 mosaic = into
             else:

@@ -159,7 +159,8 @@ class SensorModel:
 
     @property
     def unique_camera_model(self) -> str:
-        return self.model if self.model.startswith(self.make) else f"{self.make} {self.model}"
+        first = self.make.split()[0].lower() if self.make.strip() else ""
+        return self.model if self.model.lower().startswith(first) else f"{self.make} {self.model}"
 
     @property
     def as_shot_neutral(self) -> np.ndarray:
