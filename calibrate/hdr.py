@@ -235,7 +235,10 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
         t0 = time.perf_counter()
         K = np.asarray(camera.K, np.float64)
         if (camera.width, camera.height) != (w, h):
-            K = np.asarray(camera.scaled(w, h).K, np.float64) if hasattr(camera, "scaled") else K
+            if round(camera.height * w / camera.width) != h:
+                raise MergeError(f"camera intrinsics are {camera.width}×{camera.height}, the "
+                                 f"image {w}×{h} (different aspect)")
+            K = np.asarray(camera.scaled(w / camera.width).K, np.float64)
         dist = np.asarray(camera.dist, np.float64)
         mx, my = cv2.initUndistortRectifyMap(K, dist, None, K, (w, h), cv2.CV_32FC1)
         for c in range(3):

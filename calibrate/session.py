@@ -225,9 +225,11 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if e.get("file") and any(cam_json.get("dist") or []):
             cam_json = {k: v for k, v in cam_json.items() if k != "dist"}  # HDR is undistorted
         try:
-            res = _call_lighting(fn, out / e["file"], rig, cam_json, out / "lighting" / shot_key)
+            res = _call_lighting(fn, out / e["file"], rig, cam_json, out / "lighting" / shot_key,
+                                 state.shots.get(shot) or {})
             summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
-                                             "result": _jsonable(res)}
+                                             "sun": _sun_dict(getattr(res, "sun", None)),
+                                             "sun_sky_ratio": _jsonable(getattr(res, "sun_sky_ratio", None))}
         except UnlightError as exc:
             summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
             summary["failures"].append({"shot": shot, "camera": probe_id, "error": str(exc)})
@@ -237,29 +239,73 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     return summary
 
 
-def _call_lighting(fn, probe_exr: Path, rig: dict, camera: dict, out_dir: Path):
-    """Call recover_lighting with the arguments its signature names."""
-    import inspect
+def _board_and_site(rig: dict):
+    """The probe board and site from the session's rig snapshot (Rig.to_dict())."""
+    from rigs.model import Fresnel, ProbeBoard, Site, Sphere
 
-    from rigs.model import parse_rig
+    pb = rig.get("probe") or {}
+    spheres = []
+    for d in pb.get("spheres") or []:
+        fr = d.get("fresnel")
+        spheres.append(Sphere(
+            kind=d["kind"], diameter_mm=float(d["diameter_mm"]),
+            reflectance=tuple(d["reflectance"]) if d.get("reflectance") else None,
+            albedo=tuple(d["albedo"]) if d.get("albedo") else None,
+            fresnel=Fresnel(tuple(fr["n"]), tuple(fr["k"])) if fr else None,
+            center_px=tuple(d["center_px"]) if d.get("center_px") else None,
+            radius_px=d.get("radius_px")))
+    board = ProbeBoard(camera=pb.get("camera", ""), spheres=tuple(spheres))
+    st = rig.get("site")
+    site = Site(**{k: float(v) for k, v in st.items()}) if st else None
+    return board, site
 
-    params = inspect.signature(fn).parameters
-    src = rig.get("source") or "<session rig>"
-    rig_obj = None
-    if src and not src.startswith("<") and Path(src).is_file():
-        from rigs.model import load_rig
 
-        rig_obj = load_rig(src)
-    kw: dict[str, Any] = {}
-    names = list(params)
-    values = {"probe": probe_exr, "probe_exr": probe_exr, "probe_path": probe_exr, "hdr": probe_exr,
-              "image": probe_exr, "path": probe_exr, "rig": rig_obj, "camera": camera,
-              "out_dir": out_dir, "out": out_dir, "output": out_dir}
-    for n in names:
-        if n in values and values[n] is not None:
-            kw[n] = values[n]
-    del parse_rig
-    return fn(**kw)
+def _shot_time(shot_rec: dict):
+    import datetime as _dt
+
+    for key in ("time", "time_utc", "datetime"):
+        v = shot_rec.get(key)
+        if isinstance(v, str):
+            try:
+                t = _dt.datetime.fromisoformat(v)
+            except ValueError:
+                continue
+            if t.tzinfo is not None:
+                return t
+    return None
+
+
+def _call_lighting(fn, probe_exr: Path, rig: dict, camera: dict, out_dir: Path, shot_rec: dict):
+    """recover_lighting(probe_rgb, board=, camera=, out_dir=, clipped_mask=, site=, time=)."""
+    from calibrate.exr import read_exr
+    from rigs.camera import camera_from_dict
+
+    board, site = _board_and_site(rig)
+    if not board.spheres:
+        raise SessionError("the session's rig has no [probe] spheres: cannot recover lighting")
+    rgb, meta = read_exr(probe_exr)
+    clipped = meta.get("channels", {}).get("clipped")
+    cam = camera_from_dict(camera, source=f"{probe_exr}: probe camera")
+    if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
+        f = rgb.shape[1] / cam.width
+        if round(cam.height * f) != rgb.shape[0]:
+            raise SessionError(f"{probe_exr}: probe camera JSON is {cam.width}×{cam.height}, "
+                               f"the HDR {rgb.shape[1]}×{rgb.shape[0]} (different aspect)")
+        cam = cam.scaled(f)
+    kw = {"board": board, "camera": cam, "out_dir": out_dir,
+          "clipped_mask": clipped > 0 if clipped is not None else None, "site": site,
+          "time": _shot_time(shot_rec)}
+    return fn(rgb, **kw)
+
+
+def _sun_dict(sun):
+    import dataclasses
+
+    if sun is None:
+        return None
+    if dataclasses.is_dataclass(sun):
+        return _jsonable(dataclasses.asdict(sun))
+    return _jsonable(getattr(sun, "__dict__", str(sun)))
 
 
 def _jsonable(x):
