@@ -312,11 +312,15 @@ class VirtualWorld:
 
                 before = self.cache.misses
                 img = render_structure(self.mesh_path, self.albedo, cam, L.env, L.sun, spp=st.spp,
-                                       max_depth=st.max_depth, seed=self.seed * 7919 + s.view,
+                                       max_depth=st.max_depth, seed=self._render_seed(s.view),
                                        cache=self.cache)
                 self.renders["structure"] += self.cache.misses - before
                 return img
             return self._probe_radiance(cam, L)
+
+    def _render_seed(self, k: int) -> int:
+        # solve.scene.render seeds pass p with seed·1000003 + p, which must fit 32 bits
+        return (self.seed * 131 + k) % 4093
 
     def _probe_radiance(self, cam: Camera, L) -> np.ndarray:
         from sim.probe import render_probe
@@ -333,7 +337,7 @@ class VirtualWorld:
         img = self.cache.get(key)
         if img is None:
             img = render_probe(L.env, L.sun, camera=cam, board=board, spp=st.probe_spp,
-                               sphere_spp=st.probe_sphere_spp, seed=self.seed,
+                               sphere_spp=st.probe_sphere_spp, seed=self._render_seed(0),
                                max_depth=max(st.max_depth, 8))
             self.cache.put(key, img, {"kind": "probe", "lighting": L.name, "spp": st.probe_spp,
                                       "sphere_spp": st.probe_sphere_spp})
