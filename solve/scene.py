@@ -299,7 +299,8 @@ def render(scene, *, sensor: int = 0, spp: int | None = None, seed: int = 0,
         raise SceneError(f"passes must be >= 1, got {passes}")
     acc = None
     for p in range(passes):
-        img = mi.render(scene, sensor=sensor, spp=spp or 0, seed=seed * 1000003 + p)
+        # Mitsuba's seed is a uint32: wrap (a no-op for every seed that rendered before)
+        img = mi.render(scene, sensor=sensor, spp=spp or 0, seed=(seed * 1000003 + p) & 0xFFFFFFFF)
         a = np.array(img, dtype=np.float64)[..., :3]
         acc = a if acc is None else acc + a
     return (acc / passes).astype(np.float32)
