@@ -54,9 +54,6 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    from calibrate.exr import write_exr
-    from rigs.atomic import atomic_write_bytes, atomic_write_json
-    from rigs.exposure import format_exposure
     from sim.world import DEFAULT_LIGHTINGS, VirtualWorld
 
     quality = args.quality or ("quick" if args.quick else "default")
@@ -78,41 +75,59 @@ def run(args: argparse.Namespace) -> int:
         shot = args.shot
     world = VirtualWorld(quality, rig=rig, seed=args.seed, schedule=schedule, cache_dir=args.cache)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     console = Console(stderr=True)
     s = world.shots[shot]
-    cam = world.camera(args.camera, shot)
     with Progress(console=console, transient=True) as prog:
-        task = prog.add_task(f"rendering {args.camera} view (shot {shot}, {s.lighting}, {quality})", total=None)
-        radiance = world.radiance(args.camera, shot)
-        prog.update(task, description="exposing the bracket")
-        frames = world.bracket(args.camera, shot=shot)
+        prog.add_task(f"rendering the {args.camera} view (shot {shot}, {s.lighting}, {quality})", total=None)
+        world.radiance(args.camera, shot)
+    manifest = write_bracket(world, args.camera, shot, out)
+    manifest.update({"quality": quality, "seed": args.seed})
+    from rigs.atomic import atomic_write_json
+
+    atomic_write_json(out / "bracket.json", manifest)
+    if args.json:
+        print(json.dumps(manifest, indent=2))
+    else:
+        console.print(f"{len(manifest['frames'])} DNG frames of the {args.camera} camera (shot {shot}, "
+                      f"{s.lighting}) → {out}", highlight=False)
+    return 0
+
+
+def write_bracket(world, role: str, shot: int, out: str | Path) -> dict:
+    """Write one bracket of ``world`` (frames, radiance.exr, camera.json, bracket.json) into
+    ``out`` and return the manifest (see the module docstring)."""
+    from calibrate.exr import write_exr
+    from rigs.atomic import atomic_write_bytes, atomic_write_json
+    from rigs.exposure import format_exposure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = world.shots[shot]
+    cam = world.camera(role, shot)
+    radiance = world.radiance(role, shot)
+    frames = world.bracket(role, shot=shot)
     write_exr(out / "radiance.exr", radiance, attributes={
         "unlight_truth": "scene radiance (sim ground truth)", "unlight_lighting": s.lighting,
-        "unlight_camera": args.camera, "unlight_shot": shot})
+        "unlight_camera": role, "unlight_shot": shot})
     atomic_write_json(out / "camera.json", cam.to_dict())
     L = world.lighting(shot)
+    sensor = world.sensor(role)
     manifest = {
-        "camera": args.camera, "shot": shot, "view": s.view, "lighting": s.lighting,
-        "quality": quality, "seed": args.seed, "rig": world.rig.name,
+        "camera": role, "shot": shot, "view": s.view, "lighting": s.lighting,
+        "quality": world.quality, "seed": world.seed, "rig": world.rig.name,
         "sun": L.sun.to_dict() if L.sun else None,
         "lighting_meta": {k: v for k, v in L.meta.items() if isinstance(v, (str, int, float, list, dict))},
         "radiance": "radiance.exr", "camera_json": "camera.json",
-        "sensor": {"make": world.sensor(args.camera).make, "model": world.sensor(args.camera).model,
-                   "cfa": world.sensor(args.camera).cfa},
+        "sensor": {"make": sensor.make, "model": sensor.model, "cfa": sensor.cfa,
+                   "black_level": list(sensor.black_levels), "white_level": sensor.white_level},
         "frames": [],
     }
     for i, (st, blob) in enumerate(frames):
         name = f"frame_{i:02d}.dng"
         atomic_write_bytes(out / name, blob)
         manifest["frames"].append({
-            "file": name, "sha256": hashlib.sha256(blob).hexdigest(),
+            "file": name, "frame": i, "sha256": hashlib.sha256(blob).hexdigest(),
             "exposure_s": format_exposure(st["exposure_s"]), "f_number": st["f_number"],
             "iso": st["iso"], "nd_transmittance": st["nd_transmittance"]})
     atomic_write_json(out / "bracket.json", manifest)
-    if args.json:
-        print(json.dumps(manifest, indent=2))
-    else:
-        console.print(f"{len(frames)} DNG frames of the {args.camera} camera (shot {shot}, "
-                      f"{s.lighting}) → {out}", highlight=False)
-    return 0
+    return manifest

@@ -366,10 +366,12 @@ class VirtualWorld:
         return t + _dt.timedelta(minutes=2 * s.view, seconds=frame)
 
     def expose(self, role: str, settings: dict, *, shot: int | None = None,
-               nd_transmittance: float | None = None, frame: int | None = None) -> bytes:
+               nd_transmittance: float | None = None, frame: int | None = None,
+               radiance: np.ndarray | None = None) -> bytes:
         """One DNG frame of ``role`` at ``shot`` with ``settings`` (exposure_s, f_number, iso;
         optionally nd_transmittance). ``frame`` picks the noise stream (default: the next
-        frame of that role and shot)."""
+        frame of that role and shot); ``radiance`` exposes a given (H, W, 3) image instead
+        of the shot's render (e.g. a stored ground truth)."""
         role = _role(role)
         try:
             t = Fraction(settings["exposure_s"])
@@ -390,7 +392,8 @@ class VirtualWorld:
             gain = float(spec.gain) if spec is not None else 1.0
             rng = np.random.default_rng(np.random.SeedSequence(
                 [self.seed, ROLES.index(role), cam_seed, s.index, int(frame)]))
-            sig = self._signal(role, s.index)
+            sig = (self._signal(role, s.index) if radiance is None
+                   else self.sensor(role).camera_signal(radiance))
             return self.sensor(role).capture(sig, exposure_s=t, f_number=n, iso=iso,
                                              nd_transmittance=nd, gain=gain, rng=rng,
                                              datetime=self.frame_time(s.index, int(frame)))
@@ -405,7 +408,8 @@ class VirtualWorld:
 
         return source
 
-    def bracket(self, role: str, plan=None, *, shot: int | None = None) -> list[tuple[dict, bytes]]:
+    def bracket(self, role: str, plan=None, *, shot: int | None = None,
+                radiance: np.ndarray | None = None) -> list[tuple[dict, bytes]]:
         """Expose a whole bracket (a :class:`rigs.model.BracketPlan`, default: the rig's
         first plan for that role): [(settings, dng_bytes)] in plan order."""
         role = _role(role)
@@ -422,5 +426,5 @@ class VirtualWorld:
         for i, t in enumerate(plan.exposures_s):
             st = {"exposure_s": t, "f_number": plan.f_number, "iso": plan.iso,
                   "nd_transmittance": plan.nd_transmittance(i)}
-            out.append((st, self.expose(role, st, shot=shot, frame=i)))
+            out.append((st, self.expose(role, st, shot=shot, frame=i, radiance=radiance)))
         return out
