@@ -325,6 +325,7 @@ class SessionRunner:
         self.display = display if display is not None else QuietDisplay()
         self.box: ShutterBox | None = None
         self._box_free_at = 0.0
+        self._tries: dict[tuple[int, int, str], int] = {}
         self._jlock = threading.Lock()
         self._rig_toml = rig_toml
         self._header_extra = dict(header_extra or {})
@@ -578,17 +579,19 @@ class SessionRunner:
                     if frame < l.plan.frames and not self._done((shot, frame, cid))]
             if not todo:
                 break
+            # releases of this frame in this run (a resume starts counting afresh)
+            if max(self._tries.get((shot, frame, c), 0) for c in todo) >= self.opt.max_attempts:
+                errs = "; ".join(e for c in todo if (shot, frame, c) in self.state.frames
+                                 for e in self.state.frames[(shot, frame, c)].errors[-1:])
+                raise BracketError(
+                    f"shot {shot} frame {frame}: gave up after {self.opt.max_attempts} attempts "
+                    f"({errs}); the session is safe: fix the cause, then `unlight capture resume {self.dir}`")
             # first: frames left half-way by an earlier run or attempt
             todo = self._recover(shot, frame, todo)
             if not todo:
                 break
-            counts = [self.state.frames[(shot, frame, c)].attempts
-                      for c in todo if (shot, frame, c) in self.state.frames]
-            if counts and max(counts) > self.opt.max_attempts:
-                errs = "; ".join(e for c in todo for e in self.state.frames[(shot, frame, c)].errors[-1:])
-                raise BracketError(
-                    f"shot {shot} frame {frame}: gave up after {self.opt.max_attempts} attempts "
-                    f"({errs}); the session is safe: fix the cause, then `unlight capture resume {self.dir}`")
+            for c in todo:
+                self._tries[(shot, frame, c)] = self._tries.get((shot, frame, c), 0) + 1
             self._shoot(shot, frame, todo)
             fired_any = True
         else:

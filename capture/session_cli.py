@@ -26,7 +26,11 @@ def register(s):
     p.add_argument("--simulate", action="store_true",
                    help="run the rig on virtual cameras and a virtual shutter box")
     p.add_argument("--seed", type=int, default=0, help="--simulate: the virtual world's seed")
-    p.add_argument("--quick", action="store_true", help="--simulate: tiny images (tests, demos)")
+    p.add_argument("--quick", action="store_true",
+                   help="--simulate: the virtual world's small 'quick' images (demos)")
+    p.add_argument("--quality", choices=("test", "quick", "default", "reference"), default=None,
+                   help="--simulate: the virtual world's quality preset (default: 'default', "
+                   "or 'quick' with --quick; 'test' is tiny, for tests)")
     _common(p)
     p.set_defaults(func=cmd_run)
 
@@ -83,14 +87,20 @@ def _real_wiring(rig):
     return connect, open_box, None
 
 
-def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quick, session_dir):
+def _sim_quality(args) -> str:
+    import os
+
+    return args.quality or os.environ.get("UNLIGHT_SIM_QUALITY") or ("quick" if args.quick else "default")
+
+
+def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir):
     from capture.runner import Hooks, SessionRunner
 
     sim = None
     if simulate:
         from sim.rig import SimulatedRig  # the only place capture reaches into sim
 
-        sim = SimulatedRig(rig, plan=plan, seed=seed, quick=quick)
+        sim = SimulatedRig(rig, plan=plan, seed=seed, quality=quality)
         connect, open_box, hooks = sim.connect, sim.open_box, sim.hooks
     else:
         connect, open_box, hooks = _real_wiring(rig)
@@ -132,10 +142,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SessionError(f"--shots: expected at least 1, got {args.shots}")
     if not args.simulate and any(c.connection == "virtual" for c in rig.cameras):
         raise SessionError(f"{args.rig}: the rig has virtual cameras: add --simulate")
-    header = {"simulate": bool(args.simulate), "seed": args.seed if args.simulate else None,
-              "quick": bool(args.quick), "rig_dir": str(Path(args.rig).resolve().parent)}
+    header = {"simulate": bool(args.simulate), "quick": bool(args.quick),
+              "rig_dir": str(Path(args.rig).resolve().parent)}
+    if args.simulate:
+        header["seed"] = args.seed
+        header["quality"] = _sim_quality(args)
     return _execute(args, rig, rig_toml, plan, args.shots, header, simulate=args.simulate,
-                    seed=args.seed, quick=args.quick, session_dir=out)
+                    seed=args.seed, quality=header.get("quality"), session_dir=out)
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
@@ -147,4 +160,5 @@ def cmd_resume(args: argparse.Namespace) -> int:
         print(f"removed {len(info.partials_removed)} unfinished download(s)", file=sys.stderr)
     return _execute(args, info.rig, info.rig_toml, info.plan, info.shots, {},
                     simulate=info.simulate, seed=int(h.get("seed") or 0),
-                    quick=bool(h.get("quick")), session_dir=Path(args.session))
+                    quality=h.get("quality") or ("quick" if h.get("quick") else "default"),
+                    session_dir=Path(args.session))

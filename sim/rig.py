@@ -207,13 +207,20 @@ class SimulatedRig:
                 ep.dead = True
                 self.cameras[cid].disconnect(ep.conn)
         srv = self._servers.get(cid)
-        if srv is not None and hasattr(srv, "drop_connections"):
-            srv.drop_connections()
+        if srv is not None:  # the network goes away: listener and connections
+            srv.stop()
 
     def replug(self, cid: str) -> None:
         self._unplugged.discard(cid)
         if cid in self._endpoints:
             self._register_memory(cid, self.cameras[cid])
+        if cid in self._servers:
+            from sim.ptpip_server import PtpIpServer
+
+            old = self._servers[cid]
+            srv = PtpIpServer(self.cameras[cid], host="127.0.0.1", port=old.port)
+            srv.start()
+            self._servers[cid] = srv
 
     def close(self) -> None:
         from capture.transport.memory import unregister_responder
