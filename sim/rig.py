@@ -103,6 +103,7 @@ class SimulatedRig:
         self.urls: dict[str, str] = {}
         self._servers: dict[str, Any] = {}
         self._usb: dict[str, Any] = {}
+        self._usb_devs: dict[str, list] = {}
         self._endpoints: dict[str, list] = {}
         self._unplugged: set[str] = set()
         for spec in rig.cameras:
@@ -154,12 +155,10 @@ class SimulatedRig:
             except ImportError as exc:
                 raise SimulationError(f"camera {spec.id}: virtual transport 'usb' needs "
                                       f"sim.usb_backend ({exc})") from None
-            backend = VirtualUsbBackend([cam])
+            backend = VirtualUsbBackend(cam)
             self._usb[spec.id] = backend
-            dev = backend.devices[0] if hasattr(backend, "devices") else None
-            vid = getattr(dev, "idVendor", 0x04A9 if spec.virtual.vendor == "canon" else 0x04B0)
-            pid = getattr(dev, "idProduct", 0x0001)
-            self.urls[spec.id] = f"usb://{vid:04x}:{pid:04x}"
+            dev = backend.devs[0]
+            self.urls[spec.id] = f"usb://{dev.vid:04x}:{dev.pid:04x}"
         else:  # pragma: no cover - the rig model validates the transport
             raise SimulationError(f"camera {spec.id}: unknown virtual transport {t!r}")
 
@@ -209,11 +208,21 @@ class SimulatedRig:
         srv = self._servers.get(cid)
         if srv is not None:  # the network goes away: listener and connections
             srv.stop()
+        usb = self._usb.get(cid)
+        if usb is not None:  # the device leaves the bus
+            self._usb_devs[cid] = list(usb.devs)
+            for dev in usb.devs:
+                if dev.endpoint is not None:
+                    dev.endpoint.dead = True
+                    self.cameras[cid].disconnect(dev.endpoint.conn)
+            usb.devs.clear()
 
     def replug(self, cid: str) -> None:
         self._unplugged.discard(cid)
         if cid in self._endpoints:
             self._register_memory(cid, self.cameras[cid])
+        if cid in self._usb_devs:
+            self._usb[cid].devs[:] = self._usb_devs.pop(cid)
         if cid in self._servers:
             from sim.ptpip_server import PtpIpServer
 

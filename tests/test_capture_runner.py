@@ -222,12 +222,13 @@ def test_hostile_file_name_is_never_a_path(tmp_path):
     assert not list(tmp_path.rglob("evil*")) and not list(tmp_path.rglob("passwd"))
 
 
-def test_camera_unplugged_is_waited_for_and_reopened(tmp_path):
+@pytest.mark.parametrize("transport", ["memory", "usb", "ptpip"])
+def test_camera_unplugged_is_waited_for_and_reopened(tmp_path, transport):
     def unplug(sim):
         sim.unplug("probe")
         threading.Timer(0.7, sim.replug, args=("probe",)).start()
 
-    s, sim, _ = run(tmp_path / "S", rig_toml(), actions={(0, 2): unplug})
+    s, sim, _ = run(tmp_path / "S", rig_toml(transport_probe=transport), actions={(0, 2): unplug})
     st, _ = assert_complete(tmp_path / "S")
     assert any("camera probe is not answering" in n.get("message", "") for n in st.notes)
     assert any(n.get("message") == "camera probe is back" for n in st.notes)
