@@ -290,7 +290,8 @@ class VirtualPtpCamera:
         self._next_handle += 1
         self.captures += 1
         prefix = {"canon": "IMG_", "nikon": "DSC_"}.get(self.vendor, "UNL_")
-        name = self.faults.hostile_filename or f"{prefix}{self.captures:04d}.{ext.upper()}"
+        name = (self.faults.hostile_filename if self.faults.hostile_filename is not None
+                else f"{prefix}{self.captures:04d}.{ext.upper()}")
         fmt = ObjectFormat.DNG if ext.lower() == "dng" else ObjectFormat.UndefinedImage
         info = ObjectInfo(storage_id=STORAGE_ID, format=fmt, compressed_size=len(data),
                           parent_object=0, filename=name, capture_date=self._now_str(),
@@ -641,3 +642,38 @@ def register(name: str, camera: VirtualPtpCamera) -> VirtualPtpCamera:
 
     register_responder(name, lambda: UsbEndpoint(camera))
     return camera
+
+
+import contextlib  # noqa: E402
+import itertools  # noqa: E402
+
+_names = itertools.count()
+
+
+@contextlib.contextmanager
+def serve(camera: VirtualPtpCamera, transport: str = "memory", *, name: str | None = None):
+    """Make ``camera`` reachable over ``transport`` ("memory", "usb" or "ptpip"); yields
+    ``(url, usb_backend)`` — pass both to ``PtpCamera.open(url, usb_backend=...)``."""
+    if transport == "memory":
+        from capture.transport.memory import unregister_responder
+        name = name or f"vcam{next(_names)}"
+        register(name, camera)
+        try:
+            yield f"virtual://{name}", None
+        finally:
+            unregister_responder(name)
+    elif transport == "usb":
+        from capture.transport.usb import list_devices
+        from sim.usb_backend import VirtualUsbBackend
+        backend = VirtualUsbBackend(camera)
+        yield list_devices(backend)[0]["url"], backend
+    elif transport == "ptpip":
+        from sim.ptpip_server import PtpIpServer
+        server = PtpIpServer(camera)
+        host, port = server.start()
+        try:
+            yield f"ptpip://{host}:{port}", None
+        finally:
+            server.stop()
+    else:
+        raise ValueError(f"transport must be memory, usb or ptpip, got {transport!r}")

@@ -413,11 +413,11 @@ def _name(tables, code: int) -> str:
             return t(code).name
         except ValueError:
             continue
-    return f"Unknown_0x{code:04X}"
+    return f"0x{code:04X}(unnamed)"
 
 
 def op_name(code: int) -> str:
-    """Name of an operation code, vendor codes included (``Unknown_0x9999`` otherwise)."""
+    """Name of an operation code, vendor codes included (``0x9999(unnamed)`` otherwise)."""
     return _name((OperationCode, CanonOperation, NikonOperation), code)
 
 
