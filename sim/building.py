@@ -19,7 +19,7 @@ at any resolution; gutters shrink with the texture). The ground gets a quarter o
 building's texel density.
 
 ``detail`` (an int ≥ 1, or "low" = 1, "default" = 4, "high" = 12, "ultra" = 24) scales
-every subdivision: about 6.6 k triangles at 1, 95 k at 4 (default), 850 k at 12 and 3.4 M at
+every subdivision: 6.9 k triangles at 1, 101 k at 4 (default), 897 k at 12 and 3.58 M at
 24 (the count grows as detail²).
 
 UVs follow DESIGN.md "Textures": v up (OBJ/PLY convention), a texel (row i, col j) of a W×H
