@@ -1,0 +1,115 @@
+"""The initiator's transaction state machine and camera URLs."""
+
+from __future__ import annotations
+
+import pytest
+
+from capture.errors import CameraUrlError, PtpLocalError, PtpProtocolError
+from capture.ptp.codes import OperationCode as OC
+from capture.ptp.session import (IDLE, TRANSITIONS, DataChunk, DataEnd, DataStart, Event,
+                                 Initiator, Response, TxState)
+from capture.urls import parse_camera_url
+
+
+def test_transaction_ids_and_session():
+    i = Initiator()
+    assert i.start(OC.GetDeviceInfo, max_data_in=100) == 0      # outside a session: 0
+    i.receive(DataStart(OC.GetDeviceInfo, 0, 3))
+    i.receive(DataChunk(0, memoryview(b"abc")))
+    i.receive(DataEnd(0))
+    i.receive(Response(0x2001, 0))
+    assert i.state is IDLE
+    assert i.start(OC.OpenSession, (1,)) == 0
+    i.receive(Response(0x2001, 0))
+    assert i.session_id == 1
+    assert [i.start(OC.GetStorageIDs, max_data_in=10), i.receive(Response(0x2001, 1))][0] == 1
+    assert i.start(OC.CloseSession) == 2
+    i.receive(Response(0x2001, 2))
+    assert i.session_id is None
+
+
+def test_events_interleave_anywhere():
+    i = Initiator()
+    i.start(OC.GetDeviceInfo, max_data_in=10)
+    assert i.receive(Event(0x4002, 0, (5,))) == Event(0x4002, 0, (5,))
+    assert i.state is TxState.SENT
+
+
+@pytest.mark.parametrize("events,match", [
+    ([Response(0x2001, 7)], "for transaction 7, expected 0"),
+    ([DataStart(OC.CloseSession, 0, 4)], "data phase this operation does not have"),
+    ([DataEnd(0)], "DataEnd not allowed while sent"),
+])
+def test_violations_move_to_error(events, match):
+    i = Initiator()
+    i.start(OC.CloseSession)
+    with pytest.raises(PtpProtocolError, match=match):
+        for e in events:
+            i.receive(e)
+    assert i.state is TxState.ERROR
+    with pytest.raises(PtpLocalError, match="ERROR"):
+        i.start(OC.GetDeviceInfo)
+
+
+def test_data_limits():
+    i = Initiator()
+    i.start(OC.GetObject, max_data_in=10)
+    with pytest.raises(PtpProtocolError, match="exceeds the 10 bytes expected"):
+        i.receive(DataStart(OC.GetObject, 0, 11))
+    i = Initiator()
+    i.start(OC.GetObject, max_data_in=10)
+    i.receive(DataStart(OC.GetObject, 0, 4))
+    with pytest.raises(PtpProtocolError, match="overran"):
+        i.receive(DataChunk(0, memoryview(b"12345")))
+    i = Initiator()
+    i.start(OC.GetObject, max_data_in=10)
+    i.receive(DataStart(OC.GetObject, 0, 4))
+    i.receive(DataChunk(0, memoryview(b"12")))
+    with pytest.raises(PtpProtocolError, match="ended after 2 of 4"):
+        i.receive(DataEnd(0))
+
+
+def test_one_transaction_at_a_time():
+    i = Initiator()
+    i.start(OC.GetDeviceInfo, max_data_in=10)
+    with pytest.raises(PtpLocalError, match="in progress"):
+        i.start(OC.GetDeviceInfo)
+
+
+def test_transition_table_is_closed():
+    states = {s for s, _ in TRANSITIONS} | set(TRANSITIONS.values())
+    assert TxState.ERROR not in states          # ERROR is terminal: no transition leaves it
+
+
+@pytest.mark.parametrize("url,expect", [
+    ("ptpip://192.168.1.1", ("ptpip", "192.168.1.1", 15740)),
+    ("ptpip://cam.local:1234", ("ptpip", "cam.local", 1234)),
+    ("ptpip://[::1]:15740", ("ptpip", "::1", 15740)),
+    ("usb://04a9:3218", ("usb", 0x04A9, 0x3218, None)),
+    ("usb://04B0:0422/3000123", ("usb", 0x04B0, 0x0422, "3000123")),
+    ("virtual://structure", ("virtual", "structure")),
+])
+def test_urls(url, expect):
+    u = parse_camera_url(url)
+    got = {"ptpip": (u.scheme, u.host, u.port), "usb": (u.scheme, u.vendor_id, u.product_id, u.serial),
+           "virtual": (u.scheme, u.name)}[u.scheme]
+    assert got == expect
+    assert parse_camera_url(str(u)) == u
+
+
+@pytest.mark.parametrize("url,match", [
+    ("192.168.1.1", "expected ptpip://HOST"),
+    ("ptpip://host:99999", "port 99999"),
+    ("usb://canon", "hex ids"),
+    ("virtual://a/b", "virtual://NAME"),
+    ("ftp://x", "unknown scheme 'ftp'"),
+    ("virtual://nobody-registered", None),
+])
+def test_bad_urls(url, match):
+    if match is None:
+        from capture.camera import PtpCamera
+        with pytest.raises(CameraUrlError, match="no in-process camera of that name"):
+            PtpCamera.open(url)
+        return
+    with pytest.raises(CameraUrlError, match=match):
+        parse_camera_url(url)
