@@ -127,6 +127,7 @@ class RunSummary:
     downloads_recovered: int
     timings_s: dict[str, float]
     per_frame_s: list[float]
+    per_shot_s: list[float]
     trigger_skew_us: list[float]
     event_skew_ms: list[float]
     warnings: list[str]
@@ -333,6 +334,7 @@ class SessionRunner:
                                           ("exposure", "trigger", "event_wait", "download",
                                            "fsync", "journal", "analyze", "connect")}
         self.per_frame_s: list[float] = []
+        self.per_shot_s: list[float] = []
         self.trigger_skew_us: list[float] = []
         self.event_skew_ms: list[float] = []
         self.warnings: list[str] = []
@@ -566,8 +568,10 @@ class SessionRunner:
             fs = self.state.frames.get(key)
             if fs is not None and fs.state == "saved" and self.links[key[2]].spec.delete_after_download:
                 self._delete(self.links[key[2]], key)
+        t0 = time.perf_counter()
         for frame in range(n):
             self._run_frame(shot, frame)
+        self.per_shot_s.append(time.perf_counter() - t0)
         self._log({"type": "shot", "shot": shot, "complete": True})
         self._write_session_json()
 
@@ -975,7 +979,8 @@ class SessionRunner:
                              and st.frames[k].state in ("saved", "deleted")),
             frames_this_run=self.frames_this_run, reshoots=self.reshoots,
             downloads_recovered=self.recovered, timings_s=dict(self.timings),
-            per_frame_s=list(self.per_frame_s), trigger_skew_us=list(self.trigger_skew_us),
+            per_frame_s=list(self.per_frame_s), per_shot_s=list(self.per_shot_s),
+            trigger_skew_us=list(self.trigger_skew_us),
             event_skew_ms=list(self.event_skew_ms), warnings=list(self.warnings),
             analysis=dict(self.analysis))
 

@@ -91,10 +91,10 @@ def kill_after_records(args, journal: Path, n_records: int, timeout_s=60.0) -> i
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """An uninterrupted one-shot run, seed 11 (memory-transport rig)."""
+    """An uninterrupted one-shot run, seed 3 (memory-transport rig)."""
     d = tmp_path_factory.mktemp("ref")
     rig = memory_rig(d)
-    r = unlight(*run_args(rig, d / "S", 11))
+    r = unlight(*run_args(rig, d / "S", 3))
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["complete"] and summary["frames_saved"] == 14
     return rig, d / "S", summary
@@ -105,7 +105,7 @@ def test_run_simulate_complete(reference):
     assert_consistent(S, 14)
     assert summary["reshoots"] == 0 and len(summary["per_frame_s"]) == 9
     st = load_session(S)
-    assert st.header["simulate"] is True and st.header["seed"] == 11
+    assert st.header["simulate"] is True and st.header["seed"] == 3
     assert st.shots[0]["cameras"]["probe"]["width"] == 96
 
 
@@ -114,7 +114,7 @@ def test_kill9_mid_bracket_resumes_identical(reference, tmp_path, rng):
     rig, ref, _ = reference
     S = tmp_path / "S"
     k = int(rng.integers(12, 70))
-    kill_after_records(run_args(rig, S, 11), S / "journal.jsonl", k)
+    kill_after_records(run_args(rig, S, 3), S / "journal.jsonl", k)
     st = load_session(S)
     assert not st.complete
     r = unlight("capture", "resume", S, "--json")
@@ -202,5 +202,5 @@ def test_cli_errors_are_one_line(tmp_path, args, message):
 
 def test_run_refuses_an_existing_session(reference):
     rig, S, _ = reference
-    r = unlight(*run_args(rig, S, 11), check=False)
+    r = unlight(*run_args(rig, S, 3), check=False)
     assert r.returncode == 1 and "already holds a session" in r.stderr

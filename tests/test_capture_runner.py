@@ -131,9 +131,9 @@ def test_clean_run_records_everything(tmp_path):
 
 
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
-    run(tmp_path / "A", rig_toml(), seed=5)
-    run(tmp_path / "B", rig_toml(), seed=5)
-    run(tmp_path / "C", rig_toml(), seed=6)
+    run(tmp_path / "A", rig_toml(), seed=3)
+    run(tmp_path / "B", rig_toml(), seed=3)
+    run(tmp_path / "C", rig_toml(), seed=4)
     assert hashes(tmp_path / "A") == hashes(tmp_path / "B")
     assert hashes(tmp_path / "A") != hashes(tmp_path / "C")
 
