@@ -69,9 +69,7 @@ def default_frame_source(vendor: str = "generic", width: int = 96, height: int =
     y, x = np.mgrid[0:height, 0:width]
     radiance = np.stack([5 + 50 * x / width, 5 + 50 * y / height, np.full(x.shape, 20.0)],
                         -1).astype(np.float32)
-    signal = sensor.camera_signal(radiance) if hasattr(sensor, "camera_signal") else None
     rng = np.random.default_rng(seed)
-    del signal
 
     def frame(settings: dict) -> tuple[bytes, str]:
         return sensor.capture(radiance, exposure_s=settings["exposure_s"], f_number=settings["f_number"],
@@ -171,7 +169,8 @@ class VirtualPtpCamera:
         self.captures = 0
         self.props: dict[int, _Prop] = {}
         self._init_props()
-        self.log: list[tuple[str, int]] = []   # (op name, response code) of every operation
+        self.log: list[tuple[str, int]] = []   # (op code, response code) of every operation
+        self._ops = frozenset(self.device_info().operations_supported)
 
     # ------------------------------------------------------------------ properties
     def _add(self, code, dtype, current, *, enum=None, rng=None, get_set=1):
@@ -350,8 +349,7 @@ class VirtualPtpCamera:
         if self.faults.busy_burst > 0:
             self.faults.busy_burst -= 1
             return Reply(RC.DeviceBusy)
-        info = self.device_info()
-        if op not in info.operations_supported:
+        if op not in self._ops:
             return Reply(RC.OperationNotSupported)
 
         if op in (OC.GetStorageIDs, CO.GetStorageIDs):

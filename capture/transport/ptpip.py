@@ -60,7 +60,6 @@ class PtpIpTransport(Transport):
         except BaseException:
             self.close()
             raise
-        self._evt_parser_probe = None
 
     def _connect(self, host, port, timeout_s):
         try:
