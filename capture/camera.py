@@ -286,8 +286,13 @@ class PtpCamera:
         if self._closed:
             return
         self._closed = True
+        init = self.client.initiator
         try:
-            if self.client.initiator.session_id is not None and self.client.initiator.state.name != "ERROR":
+            if init.state.name == "ERROR":
+                # a transaction died half way: ask the device to drop it (USB class Cancel
+                # request, PTP/IP Cancel packet) so the next session starts clean
+                self.transport.cancel(init.tid)
+            elif init.session_id is not None:
                 self.client.close_session()
         except Exception:   # closing a dead link must not mask the error that killed it
             pass

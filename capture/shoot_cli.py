@@ -40,9 +40,14 @@ def cmd_devices(args) -> int:
         error = None
     except TransportError as exc:
         devices, error = [], str(exc)
+    boxes = [] if args.no_serial else _shutter_boxes()
     if args.json:
-        print(json.dumps({"usb": devices, "error": error}, indent=2))
+        print(json.dumps({"usb": devices, "error": error, "shutterboxes": boxes}, indent=2))
         return 0
+    for b in boxes:
+        print(f"{b['url']:32s} shutter box v{b['version']} ({b['channels']} channels, firmware {b['firmware']})")
+    if not boxes and not args.no_serial:
+        print("no shutter boxes found on USB serial ports")
     if error:
         print(f"USB: cannot enumerate: {error}")
     elif not devices:
@@ -51,6 +56,30 @@ def cmd_devices(args) -> int:
     for d in devices:
         print(f"{d['url']:32s} {d['manufacturer']} {d['product']} (bus {d['bus']} address {d['address']})")
     return 0
+
+
+def _shutter_boxes() -> list[dict]:
+    """USB serial ports (ttyUSB/ttyACM/usbserial) that answer the shutter box's HELLO
+    within 0.5 s. Other serial ports are left alone (HELLO could disturb them)."""
+    try:
+        from serial.tools import list_ports
+
+        from capture.shutterbox import ShutterBox
+    except ImportError:
+        return []
+    found = []
+    for port in list_ports.comports():
+        dev = port.device
+        if not any(k in dev for k in ("ttyUSB", "ttyACM", "usbserial", "usbmodem")):
+            continue
+        try:
+            with ShutterBox.open(dev, timeout_s=0.5) as box:
+                info = box.hello()
+        except (UnlightError, OSError):
+            continue
+        found.append({"url": dev, "version": info.version, "channels": info.channels,
+                      "firmware": info.firmware})
+    return found
 
 
 # ------------------------------------------------------------------ shoot
@@ -174,9 +203,11 @@ def cmd_shoot(args) -> int:
 
 
 def register(s):
-    p = s.add_parser("devices", help="list USB PTP cameras",
-                     description="List USB PTP cameras (Still Image interface 6/1/1) via pyusb.")
+    p = s.add_parser("devices", help="list USB PTP cameras and shutter boxes",
+                     description="List USB PTP cameras (Still Image interface 6/1/1) via pyusb, "
+                     "and shutter boxes answering HELLO on USB serial ports.")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--no-serial", action="store_true", help="do not probe serial ports for shutter boxes")
     p.set_defaults(func=cmd_devices)
 
     p = s.add_parser("shoot", help="one camera, one bracket, files downloaded",

@@ -149,3 +149,53 @@ def test_hostile_filename_never_used(tmp_path, transport, name):
         summary = shoot(url, target, [Fraction(1, 60), Fraction(1, 15)], usb_backend=backend, timeout_s=5)
     assert _tree(tmp_path) == ["a/b/out/0000_00.dng", "a/b/out/0000_01.dng"]
     assert summary["frames"][0]["camera_filename"] == repr(name)
+
+
+# ------------------------------------------------------------------ a hostile responder
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+from capture.errors import PtpRemoteError, TransportError  # noqa: E402
+from capture.ptp.client import PtpClient  # noqa: E402
+from capture.ptp.session import UsbFraming  # noqa: E402
+from capture.transport.memory import MemoryTransport, register_responder, unregister_responder  # noqa: E402
+
+
+class _Garbage:
+    """A 'camera' that answers anything with the given bytes, then silence."""
+
+    def __init__(self, pieces):
+        self.pieces = list(pieces)
+
+    def host_write(self, buffers):
+        pass
+
+    def host_read(self, timeout_s):
+        if not self.pieces:
+            raise TransportTimeout("garbage camera: silent")
+        return self.pieces.pop(0)
+
+    def host_read_event(self, timeout_s):
+        return self.pieces.pop(0) if self.pieces else None
+
+    def close(self):
+        pass
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.binary(max_size=64), max_size=6), st.booleans())
+def test_client_against_garbage_never_hangs(pieces, plausible):
+    if plausible:   # a valid-looking header first, then garbage
+        pieces = [UsbFraming.data(0x1001, 0, b"")[0]] + pieces
+    register_responder("garbage", lambda: _Garbage(pieces))
+    try:
+        client = PtpClient(MemoryTransport("garbage"), timeout_s=0.01, busy_deadline_s=0.05)
+        try:
+            client.get_device_info()
+        except (PtpRemoteError, TransportError):   # PtpProtocolError is a PtpRemoteError
+            pass
+        try:
+            client.poll_events(0.0)
+        except (PtpRemoteError, TransportError):
+            pass
+    finally:
+        unregister_responder("garbage")
