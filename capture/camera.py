@@ -207,6 +207,8 @@ class PtpCamera:
                     self._events.extend(pending[i + 1:])
                     handle = ev.params[0]
                     return NewObject(handle, self.object_info(handle), t_ns)
+                if ev.code == EventCode.DeviceInfoChanged:
+                    self._refresh_device_info()
                 self._events.append(ev)
             pending = []
             left = deadline - time.monotonic()
@@ -219,7 +221,15 @@ class PtpCamera:
         self._live()
         out = self._events + list(getattr(self.driver, "drain_pending", lambda: [])())
         self._events = []
-        return out + self.driver.poll_events(0.0)
+        fresh = self.driver.poll_events(0.0)
+        if any(e.code == EventCode.DeviceInfoChanged for e in fresh):
+            self._refresh_device_info()
+        return out + fresh
+
+    def _refresh_device_info(self) -> None:
+        """DeviceInfoChanged: re-read DeviceInfo (identity, operations, properties)."""
+        self.device_info = self.client.get_device_info()
+        self.driver.info = self.device_info
 
     # ------------------------------------------------------------------ objects
     def handles(self) -> list[int]:

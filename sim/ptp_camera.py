@@ -159,6 +159,7 @@ class VirtualPtpCamera:
         self.name = name or f"unlight virtual {vendor} camera"
         self.guid = (b"unlightvcam" + serial.encode()[:5]).ljust(16, b"\0")[:16]
         self.faults = Faults()
+        self.firmware = "1.0-unlight"
         self.lock = threading.RLock()
         self.objects: dict[int, _Object] = {}
         self._next_handle = 0x00010001
@@ -244,7 +245,7 @@ class VirtualPtpCamera:
             maker, model = "Nikon Corporation", "D700 (virtual)"
         return DeviceInfo(100, vext, vver, vdesc, 0, tuple(sorted(set(ops))), tuple(events),
                           tuple(props), (ObjectFormat.DNG,), (ObjectFormat.DNG, ObjectFormat.EXIF_JPEG),
-                          maker, model, "1.0-unlight", self.serial)
+                          maker, model, self.firmware, self.serial)
 
     # ------------------------------------------------------------------ connections
     def connect(self) -> _Conn:
@@ -308,6 +309,12 @@ class VirtualPtpCamera:
             if handle is not None:
                 self._broadcast(Event(EC.CaptureComplete, 0, ()))
             return handle
+
+    def update_firmware(self, version: str) -> None:
+        """Change what DeviceInfo reports (a firmware update) and emit DeviceInfoChanged."""
+        with self.lock:
+            self.firmware = version
+            self._broadcast(Event(EC.DeviceInfoChanged, 0, ()))
 
     def add_object(self, data: bytes, filename: str = "IMG_0000.DNG", fmt: int = ObjectFormat.DNG) -> int:
         """Put a ready-made object on the card (tests, benchmarks)."""
