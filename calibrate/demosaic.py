@@ -21,7 +21,9 @@ a few chunk-sized temporaries. Borders are reflected about the edge photosite
 
 Public objects
 --------------
-- :func:`demosaic_Malvar2004` — (H, W) float32 mosaic + (2, 2) CFA → (H, W, 3) float32
+- :func:`demosaic_hue_Cok1987` — the default: Malvar 2004 green, R/B by colour-ratio
+  (smooth hue) interpolation; (H, W) float32 mosaic + (2, 2) CFA → (H, W, 3) float32
+- :func:`demosaic_Malvar2004` — the linear 5×5 method (green stage of the default)
 - :func:`demosaic_bilinear` — the plain bilinear reference
 
 References
@@ -78,7 +80,7 @@ def _neighbour_offsets(cfa: np.ndarray, dy: int, dx: int, color: int) -> list[tu
 
 
 def demosaic_Malvar2004(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool = True,
-                        out: np.ndarray | None = None) -> np.ndarray:
+                        out: np.ndarray | None = None, channels: tuple[int, ...] = (0, 1, 2)) -> np.ndarray:
     """Malvar–He–Cutler demosaicing of a float Bayer mosaic.
 
     Parameters
@@ -88,6 +90,7 @@ def demosaic_Malvar2004(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool
     rows : int — rows per chunk
     clamp : bool — clamp interpolated values to the same-colour 3×3 neighbour range
     out : (H, W, 3) float32, optional — output buffer
+    channels : which output channels to fill (e.g. ``(1,)``: the green plane only)
 
     Returns
     -------
@@ -108,8 +111,9 @@ def demosaic_Malvar2004(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool
         # pad to a full 2-row halo with reflection (keeps the CFA phase: halo is even)
         top, bot = halo - (r0 - a0), halo - (a1 - r1)
         p = cv2.copyMakeBorder(np.ascontiguousarray(chunk), top, bot, 2, 2, cv2.BORDER_REFLECT_101)
+        keys = _F if channels != (1,) else {"g_at_rb": _F["g_at_rb"]}
         filt = {k: cv2.filter2D(p, cv2.CV_32F, k_, borderType=cv2.BORDER_REFLECT_101)
-                for k, k_ in _F.items()}
+                for k, k_ in keys.items()}
         n = r1 - r0
         for dy in (0, 1):
             for dx in (0, 1):
@@ -117,7 +121,7 @@ def demosaic_Malvar2004(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool
                 ys = slice(halo + dy, halo + n, 2)
                 xs = slice(2 + dx, 2 + w, 2)
                 oy, ox = slice(dy, n, 2), slice(dx, w, 2)
-                for col in (0, 1, 2):
+                for col in channels:
                     if col == site:
                         out[r0:r1][oy, ox, col] = p[ys, xs]
                         continue
@@ -158,3 +162,73 @@ def demosaic_bilinear(mosaic: np.ndarray, cfa) -> np.ndarray:
 
 def _mask(c: np.ndarray, col: int, h: int, w: int) -> np.ndarray:
     return np.tile(c == col, (h // 2, w // 2))
+
+
+
+def _neighbour_range(m: np.ndarray, c: np.ndarray, col: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, min and max of the ``col`` photosites in its 3×3 neighbourhood."""
+    import cv2
+
+    site = np.tile(c == col, ((m.shape[0] + 1) // 2, m.shape[1] // 2))[:m.shape[0]]
+    big = np.float32(np.finfo(np.float32).max)
+    k = np.ones((3, 3), np.uint8)
+    lo = cv2.erode(np.where(site, m, big).astype(np.float32), k, borderType=cv2.BORDER_REFLECT_101)
+    hi = cv2.dilate(np.where(site, m, -big).astype(np.float32), k, borderType=cv2.BORDER_REFLECT_101)
+    return lo, hi
+
+
+def demosaic_hue_Cok1987(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: bool = True,
+                         out: np.ndarray | None = None) -> np.ndarray:
+    """Green by Malvar–He–Cutler 2004, then R and B by smooth hue transition (Cok 1987).
+
+    The green plane is :func:`demosaic_Malvar2004`'s (clamped). R and B at the other sites
+    are ``G × K`` with ``K = X / G`` the colour *ratio* of the same-colour neighbours,
+    interpolated bilinearly (Cok 1987): natural scenes are close to locally constant hue
+    (colour ∝ luminance), so ratios are smooth where differences are not — differences
+    carry the luminance texture, which is what makes linear and colour-difference methods
+    alias on fine texture. Ratio interpolation is scale-invariant (it works unchanged on
+    HDR data) and bounded: K is a convex combination of its neighbours' ratios, so no
+    overshoot at HDR edges. Neighbours where G ≤ 0 or X ≤ 0 (noise in the dark) carry no
+    ratio; where no neighbour does, the Malvar value is kept. On the sensor model's
+    brackets it halves the p95 error of plain Malvar 2004 (docs/hdr.md).
+
+    References
+    ----------
+    - D. R. Cok, "Signal processing method and apparatus for producing interpolated
+      chrominance values in a sampled color image signal", US Patent 4,642,678 (1987).
+    - H. S. Malvar, L.-W. He, R. Cutler, ICASSP 2004, doi:10.1109/ICASSP.2004.1326587.
+    """
+    import cv2
+
+    m, c = _check(mosaic, cfa)
+    h, w = m.shape
+    if out is None:
+        out = np.empty((h, w, 3), np.float32)
+    rows = max(2, rows - rows % 2)
+    pad = 4
+    k = _BILINEAR["rb"]
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a0, a1 = max(0, r0 - pad), min(h, r1 + pad)
+        sub = np.ascontiguousarray(m[a0:a1])
+        cc = np.roll(c, -(a0 % 2), axis=0)
+        mal = demosaic_Malvar2004(sub, cc, rows=sub.shape[0] + (sub.shape[0] % 2))
+        g = mal[..., 1]
+        sh, sw = sub.shape
+        res = np.empty((sh, sw, 3), np.float32)
+        res[..., 1] = g
+        for col in (0, 2):
+            site = np.tile(cc == col, ((sh + 1) // 2, sw // 2))[:sh]
+            valid = site & (g > 0) & (sub > 0)
+            ratio = np.where(valid, sub / np.where(valid, g, 1), 0).astype(np.float32)
+            num = cv2.filter2D(ratio, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT_101)
+            den = cv2.filter2D(valid.astype(np.float32), cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT_101)
+            est = np.where(den > 1e-6, g * num / np.where(den > 1e-6, den, 1), mal[..., col])
+            if clamp:
+                # within the same-colour 3×3 neighbours' range: G and K each are, their
+                # product need not be at an HDR edge (G from one side, K from the other)
+                lo, hi = _neighbour_range(sub, cc, col)
+                est = np.clip(est, lo, hi)
+            res[..., col] = np.where(site, sub, est)
+        out[r0:r1] = res[r0 - a0: r0 - a0 + (r1 - r0)]
+    return out

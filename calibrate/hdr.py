@@ -1,7 +1,7 @@
 """RAW bracket → linear HDR OpenEXR: the pipeline around the pure merge.
 
     decode (calibrate.raw) → merge in the mosaic domain (calibrate.merge) → demosaic once
-    (calibrate.demosaic, Malvar 2004) → camera → linear Rec.709 (calibrate.color) →
+    (calibrate.demosaic: Malvar 2004 green + Cok 1987 hue) → camera → Rec.709 (calibrate.color) →
     [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
 
 Files are opened only here (and in the CLI); every numeric step is a function over arrays.
@@ -30,14 +30,15 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from calibrate.color import apply_matrix, camera_neutral, camera_to_rec709
-from calibrate.demosaic import demosaic_Malvar2004
+from calibrate.demosaic import _check, demosaic_hue_Cok1987
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, merge_mosaic,
                              noise_weights_Granados2010)
 from calibrate.raw import RawError, RawFrame, camera_name, read_exif, read_raw
 from rigs.exposure import format_exposure
 
-DEMOSAIC = "Malvar-He-Cutler 2004 (5x5 linear, clamped to the 3x3 same-colour range)"
+DEMOSAIC = ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition, Cok 1987 "
+            "(bilinear colour-ratio interpolation)")
 
 
 @dataclass
@@ -214,14 +215,12 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
     planes = np.empty((3, h, w), np.float32)
     rows = 256
     # demosaic in row bands straight into the planar buffer (interleaved chunk → planes)
-    from calibrate.demosaic import _check  # noqa: F401 (validates CFA once)
-
-    _check(res.mosaic[:4, :4], frames[0].cfa)
+    _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
     band = np.empty((rows, w, 3), np.float32)
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
         a0, a1 = max(0, r0 - 4), min(h, r1 + 4)
-        sub = demosaic_Malvar2004(res.mosaic[a0:a1], _phase(frames[0].cfa, a0))
+        sub = demosaic_hue_Cok1987(res.mosaic[a0:a1], _phase(frames[0].cfa, a0))
         b = band[: r1 - r0]
         b[...] = sub[r0 - a0: r0 - a0 + (r1 - r0)]
         apply_matrix(b, m709, out=b)

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from calibrate.color import camera_to_rec709, rec709_to_camera
-from calibrate.demosaic import DemosaicError, demosaic_bilinear, demosaic_Malvar2004
+from calibrate.demosaic import (DemosaicError, demosaic_bilinear, demosaic_hue_Cok1987,
+                                demosaic_Malvar2004)
 from calibrate.exr import read_exr
 from calibrate.hdr import flat_field_from_mosaic, hdr_from_files, load_bracket, merge_bracket
 from calibrate.merge import (MergeError, NoiseModel, estimate_noise, measure_exposure_ratios,
@@ -232,6 +233,19 @@ def test_demosaic_malvar_beats_bilinear_on_correlated_texture(cfa):
     e_m = np.abs(demosaic_Malvar2004(mos, c) / img - 1)[2:-2, 2:-2]
     e_b = np.abs(demosaic_bilinear(mos, c) / img - 1)[2:-2, 2:-2]
     assert np.median(e_m) < 0.6 * np.median(e_b)
+    # a photographic texture (±25 %, the benchmark's scene) with slowly varying hue:
+    # colour ratios are smooth where colour differences are not, so Cok's hue
+    # interpolation beats Malvar's R/B
+    # measured in Rec.709, where the colour matrix amplifies independent per-channel errors
+    # (Malvar) but not the common-mode ones of hue interpolation
+    lum = 1 + 0.25 * np.sin(y / 7.0) * np.cos(x / 11.0) + 0.1 * np.sin((x + 2 * y) / 3.0)
+    rec = (lum[..., None] * col).astype(np.float32)
+    m = camera_to_rec709(structure_sensor(8, 8).color_matrix).astype(np.float32)
+    img = rec @ np.linalg.inv(m).T
+    mos = np.take_along_axis(img, np.tile(c, (h // 2, w // 2))[..., None].astype(int), 2)[..., 0]
+    e_m = np.abs(demosaic_Malvar2004(mos, c) @ m.T / rec - 1)[2:-2, 2:-2]
+    e_h = np.abs(demosaic_hue_Cok1987(mos, c) @ m.T / rec - 1)[2:-2, 2:-2]
+    assert np.percentile(e_h, 95) < 0.7 * np.percentile(e_m, 95)
     # measured samples pass through unchanged
     out = demosaic_Malvar2004(mos, c)
     np.testing.assert_array_equal(np.take_along_axis(out, np.tile(c, (h // 2, w // 2))[..., None].astype(int), 2)[..., 0], mos)
@@ -240,8 +254,9 @@ def test_demosaic_malvar_beats_bilinear_on_correlated_texture(cfa):
 def test_demosaic_hdr_edge_does_not_ring():
     m = np.ones((32, 32), np.float32)
     m[12:20, 12:20] = 1e5
-    out = demosaic_Malvar2004(m, np.array([[0, 1], [1, 2]]))
-    assert out.min() >= 1.0 and out.max() <= 1e5
+    for fn in (demosaic_Malvar2004, demosaic_hue_Cok1987):
+        out = fn(m, np.array([[0, 1], [1, 2]]))
+        assert out.min() >= 1.0 and out.max() <= 1e5
     with pytest.raises(DemosaicError):
         demosaic_Malvar2004(m, np.array([[0, 0], [1, 2]]))
 

@@ -1,0 +1,304 @@
+"""Benchmark: RAW bracket → HDR EXR, unlight vs colour-hdri vs a naive numpy merge.
+
+A 7-frame bracket (default 6000×4000 = 24 MP, 2-stop steps 1/8000 … 1/2 s, f/8, ISO 100) is
+made by the sensor model (sim.sensor, Canon-like, shot + read noise, 14-bit) from a known
+synthetic radiance map (1 … 5·10⁵ HDR units, textured, a clipped "sun" disk) and written
+as real DNG files to a temporary directory. Each pipeline then runs in its own subprocess
+(so that its peak resident memory, ``ru_maxrss``, is its own) on the same files:
+
+- **unlight**: ``calibrate.hdr.hdr_from_files`` — decode (rawpy raw_image_visible), merge in
+  the mosaic domain (Granados 2010 weights, exposure-ratio check), Malvar 2004 demosaic,
+  camera → Rec.709, EXR write (float32, ZIP).
+- **colour-hdri**: rawpy ``postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16,
+  use_camera_wb=True, output_color=sRGB, user_flip=0)`` per frame (LibRaw AHD demosaic, its
+  16-bit integer pipeline), scaled to [0, 1], ``colour_hdri.image_stack_to_HDRI`` with its
+  default Debevec 1997 weights, EXR write — as colour-hdri's users feed it.
+- **naive**: the mosaic-domain merge a user writes in numpy: the whole stack as float64, hat
+  weights, ``(raw − black)/span/scale`` averaged, bilinear demosaic, colour matrix, EXR write.
+
+Accuracy: relative error against the ground-truth Rec.709 radiance over pixels well exposed
+(every channel within 5–90 % of full scale) in at least one frame, median and p95. unlight
+and naive are in absolute HDR units (no fit); colour-hdri's output has its own units and
+white balance, so it gets a per-channel least-squares scale to the ground truth first
+(which can only flatter it).
+
+Usage::
+
+    python benchmarks/bench_hdr.py [--quick] [--keep DIR] [--pipelines unlight,colour-hdri,naive]
+
+Prints a table and writes benchmarks/results/hdr.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+EXPOSURES = [Fraction(1, 8000), Fraction(1, 2000), Fraction(1, 500), Fraction(1, 125),
+             Fraction(1, 30), Fraction(1, 8), Fraction(1, 2)]
+F_NUMBER, ISO = 8.0, 100
+
+
+def radiance_rows(h: int, w: int, r0: int, r1: int) -> np.ndarray:
+    """Rows r0:r1 of the ground-truth radiance (deterministic, made in bands)."""
+    y, x = np.mgrid[r0:r1, 0:w].astype(np.float32)
+    u = x / w
+    lum = np.exp(np.log(1.0) + u * np.log(5e5)) * (1 + 0.25 * np.sin(y / 7.0) * np.cos(x / 11.0))
+    lum *= 1 + 0.1 * np.sin((x + 2 * y) / 3.0)
+    col = np.stack([1 + 0.25 * np.sin(y / (h / 7)), np.ones_like(u), 1 + 0.25 * np.cos(x / (w / 5))], -1)
+    rad = (lum[..., None] * col).astype(np.float32)
+    cy, cx, rr = h * 0.3, w * 0.85, max(3, h // 200)
+    sun = (y - cy) ** 2 + (x - cx) ** 2 < rr * rr
+    rad[sun] = 5e9
+    return rad
+
+
+def make_bracket(d: Path, h: int, w: int, seed: int = 7) -> list[Path]:
+    from sim.sensor import structure_sensor
+
+    s = structure_sensor(w, h)
+    sig = np.empty((h, w), np.float32)
+    band = 512
+    for r0 in range(0, h, band):
+        r1 = min(h, r0 + band)
+        sub = structure_sensor(w, r1 - r0 + (r1 - r0) % 2)
+        sig[r0:r1] = sub.camera_signal(radiance_rows(h, w, r0, r1))
+    rng = np.random.default_rng(seed)
+    paths = []
+    for i, t in enumerate(EXPOSURES):
+        p = d / f"IMG_{i:02d}.dng"
+        p.write_bytes(s.capture(sig, exposure_s=t, f_number=F_NUMBER, iso=ISO, rng=rng))
+        paths.append(p)
+    return paths
+
+
+# --------------------------------------------------------------------------------------
+# pipelines (run in a child process)
+# --------------------------------------------------------------------------------------
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def run_unlight(paths, out):
+    from calibrate.hdr import hdr_from_files
+
+    t0 = time.perf_counter()
+    res = hdr_from_files(paths, out)
+    total = time.perf_counter() - t0
+    tm = res["timings"]
+    return {"decode_s": tm["decode_s"], "merge_s": tm["merge_s"],
+            "demosaic_s": tm["demosaic_color_s"], "write_s": tm["write_s"], "total_s": total}
+
+
+def run_colour_hdri(paths, out):
+    import rawpy
+    from colour_hdri import Image, ImageStack, image_stack_to_HDRI
+    from colour_hdri.utilities.image import Metadata
+
+    from calibrate.exr import write_exr
+    from calibrate.raw import read_exif
+
+    t0 = time.perf_counter()
+    stack = ImageStack()
+    for p in paths:
+        ex = read_exif(p)
+        with rawpy.imread(str(p)) as raw:
+            rgb = raw.postprocess(gamma=(1, 1), no_auto_bright=True, output_bps=16,
+                                  use_camera_wb=True, output_color=rawpy.ColorSpace.sRGB,
+                                  user_flip=0)
+        stack.append(Image(str(p), rgb / 65535.0,
+                           Metadata(float(ex["f_number"]), float(ex["exposure_s"]), float(ex["iso"]))))
+        del rgb
+    t1 = time.perf_counter()
+    hdr = image_stack_to_HDRI(stack)
+    t2 = time.perf_counter()
+    write_exr(out, hdr.astype(np.float32))
+    t3 = time.perf_counter()
+    return {"decode_s": t1 - t0, "merge_s": t2 - t1, "demosaic_s": 0.0, "write_s": t3 - t2,
+            "total_s": t3 - t0, "note": "decode includes LibRaw's demosaic and colour (postprocess)"}
+
+
+def run_naive(paths, out):
+    from calibrate.color import camera_to_rec709
+    from calibrate.demosaic import demosaic_bilinear
+    from calibrate.exr import write_exr
+    from calibrate.raw import read_raw
+
+    t0 = time.perf_counter()
+    frames = [read_raw(p) for p in paths]
+    t1 = time.perf_counter()
+    h, w = frames[0].shape
+    num = np.zeros((h, w))
+    den = np.zeros((h, w))
+    for f in frames:
+        bl = np.tile(f.black, (h // 2, w // 2))
+        y = (f.mosaic.astype(np.float64) - bl) / (f.white - bl)
+        wgt = np.clip(np.minimum(y, 1 - y), 0, None) * (y < 0.97)
+        num += wgt * y / f.scale()
+        den += wgt
+    mos = (num / np.maximum(den, 1e-12)).astype(np.float32)
+    t2 = time.perf_counter()
+    rgb = demosaic_bilinear(mos, frames[0].cfa)
+    rgb = rgb @ camera_to_rec709(frames[0].color_matrix).T.astype(np.float32)
+    t3 = time.perf_counter()
+    write_exr(out, rgb)
+    t4 = time.perf_counter()
+    return {"decode_s": t1 - t0, "merge_s": t2 - t1, "demosaic_s": t3 - t2, "write_s": t4 - t3,
+            "total_s": t4 - t0}
+
+
+PIPELINES = {"unlight": run_unlight, "colour-hdri": run_colour_hdri, "naive": run_naive}
+
+
+def child(name: str, d: Path, out: Path) -> None:
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    paths = sorted(d.glob("IMG_*.dng"))
+    # import everything first: the baseline excludes interpreter + libraries
+    import OpenEXR  # noqa: F401
+    import rawpy  # noqa: F401
+
+    import calibrate.hdr  # noqa: F401
+    if name == "colour-hdri":
+        import colour_hdri  # noqa: F401
+    base = _rss_mb()
+    res = PIPELINES[name](paths, out)
+    res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res["baseline_rss_mb"] = base
+    print("RESULT " + json.dumps(res))
+
+
+# --------------------------------------------------------------------------------------
+
+def accuracy(out: Path, h: int, w: int, fit: bool) -> dict:
+    from calibrate.color import rec709_to_camera
+    from calibrate.exr import read_exr
+    from sim.sensor import structure_sensor
+
+    img, _ = read_exr(out)
+    s = structure_sensor(w, h)
+    m = rec709_to_camera(s.color_matrix).astype(np.float32)
+    errs, num, den = [], np.zeros(3), np.zeros(3)
+    band = 500
+    masks = []
+    for r0 in range(0, h, band):
+        r1 = min(h, r0 + band)
+        gt = radiance_rows(h, w, r0, r1)
+        cam = gt @ m.T
+        ok = np.zeros(gt.shape[:2], bool)
+        for t in EXPOSURES:
+            e = cam * s.exposure_factor(t, F_NUMBER, ISO)
+            ok |= (e.min(-1) >= 0.05) & (e.max(-1) <= 0.9)
+        ok[:, :4] = ok[:, -4:] = False
+        if r0 == 0:
+            ok[:4] = False
+        if r1 == h:
+            ok[-4:] = False
+        o = img[r0:r1]
+        if fit:
+            num += (o[ok] * gt[ok]).sum(0)
+            den += (o[ok] ** 2).sum(0)
+        masks.append((r0, r1, ok))
+    k = num / den if fit else np.ones(3)
+    for r0, r1, ok in masks:
+        gt = radiance_rows(h, w, r0, r1)
+        rel = np.abs(img[r0:r1] * k.astype(np.float32) - gt) / gt
+        errs.append(rel[ok].reshape(-1))
+    e = np.concatenate(errs)
+    return {"median_rel_err": float(np.median(e)), "p95_rel_err": float(np.percentile(e, 95)),
+            "pixels": int(sum(ok.sum() for _, _, ok in masks)), "fitted_scale": k.tolist() if fit else None}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="2000×1500 (3 MP) instead of 24 MP")
+    ap.add_argument("--keep", metavar="DIR", help="write (or reuse) the bracket here")
+    ap.add_argument("--pipelines", default="unlight,colour-hdri,naive")
+    ap.add_argument("--child", nargs=3, metavar=("NAME", "DIR", "OUT"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(args.child[0], Path(args.child[1]), Path(args.child[2]))
+        return 0
+    h, w = (1500, 2000) if args.quick else (4000, 6000)
+    tmp = tempfile.TemporaryDirectory(prefix="bench_hdr_")
+    d = Path(args.keep) if args.keep else Path(tmp.name)
+    d.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    paths = sorted(d.glob("IMG_*.dng"))
+    if len(paths) != len(EXPOSURES):
+        paths = make_bracket(d, h, w)
+    gen_s = time.perf_counter() - t0
+    raw_mb = len(EXPOSURES) * h * w * 2 / 2 ** 20
+    print(f"bracket: {len(paths)} DNG frames, {w}×{h} ({w * h / 1e6:.1f} MP), raw mosaics "
+          f"{raw_mb:.0f} MiB, made in {gen_s:.1f} s → {d}", flush=True)
+    results = {}
+    for name in args.pipelines.split(","):
+        out = d / f"out_{name}.exr"
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, __file__, "--child", name, str(d), str(out)],
+                              capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+        if proc.returncode != 0 or line is None:
+            results[name] = {"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
+            print(f"{name}: FAILED {results[name]['error']}", flush=True)
+            continue
+        r = json.loads(line[7:])
+        r["process_wall_s"] = wall
+        r.update(accuracy(out, h, w, fit=(name == "colour-hdri")))
+        results[name] = r
+        print(f"{name}: {r['total_s']:.2f} s, peak {r['peak_rss_mb']:.0f} MiB, "
+              f"median {r['median_rel_err'] * 100:.2f}% p95 {r['p95_rel_err'] * 100:.2f}%", flush=True)
+        out.unlink(missing_ok=True)
+    # table
+    cols = ["decode_s", "merge_s", "demosaic_s", "write_s", "total_s", "peak_rss_mb", "median_rel_err", "p95_rel_err"]
+    print()
+    print(f"{'pipeline':<12}" + "".join(f"{c:>15}" for c in cols) + f"{'peak/raw':>10}")
+    for name, r in results.items():
+        if "error" in r:
+            print(f"{name:<12} failed")
+            continue
+        vals = []
+        for c in cols:
+            v = r[c]
+            vals.append(f"{v * 100:14.2f}%" if "err" in c else f"{v:15.2f}")
+        print(f"{name:<12}" + "".join(vals) + f"{(r['peak_rss_mb'] - r['baseline_rss_mb']) / raw_mb:10.2f}")
+    summary = {"width": w, "height": h, "frames": len(EXPOSURES),
+               "exposures": [str(t) for t in EXPOSURES], "raw_mib": raw_mb, "generate_s": gen_s,
+               "cpu_count": os.cpu_count(), "results": results}
+    if "unlight" in results and "colour-hdri" in results and "error" not in results["unlight"] \
+            and "error" not in results["colour-hdri"]:
+        summary["speedup_vs_colour_hdri"] = results["colour-hdri"]["total_s"] / results["unlight"]["total_s"]
+        summary["unlight_peak_over_raw"] = (results["unlight"]["peak_rss_mb"]
+                                            - results["unlight"]["baseline_rss_mb"]) / raw_mb
+        print(f"\nunlight is {summary['speedup_vs_colour_hdri']:.1f}× faster than colour-hdri end to end; "
+              f"its peak memory above baseline is {summary['unlight_peak_over_raw']:.2f}× the raw bracket")
+    res_dir = ROOT / "benchmarks" / "results"
+    res_dir.mkdir(parents=True, exist_ok=True)
+    name = "hdr_quick.json" if args.quick else "hdr.json"
+    (res_dir / name).write_text(json.dumps(summary, indent=2))
+    print(f"wrote {res_dir / name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
