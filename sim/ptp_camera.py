@@ -150,7 +150,7 @@ class VirtualPtpCamera:
     """
 
     def __init__(self, vendor: str = "generic", frame_source=None, *, serial: str = "UNL0001",
-                 name: str | None = None, ready_polls: int = 2):
+                 name: str | None = None, ready_polls: int = 2, canon_release_on_off: bool = False):
         if vendor not in ("generic", "canon", "nikon"):
             raise ValueError(f"vendor must be generic, canon or nikon, got {vendor!r}")
         self.vendor = vendor
@@ -158,6 +158,7 @@ class VirtualPtpCamera:
         self.serial = serial
         self.name = name or f"unlight virtual {vendor} camera"
         self.guid = (b"unlightvcam" + serial.encode()[:5]).ljust(16, b"\0")[:16]
+        self.canon_release_on_off = canon_release_on_off   # newer EOS: RemoteReleaseOn/Off only
         self.faults = Faults()
         self.firmware = "1.0-unlight"
         self.lock = threading.RLock()
@@ -234,8 +235,9 @@ class VirtualPtpCamera:
         maker, model = "unlight", "Virtual PTP Camera"
         if self.vendor == "canon":
             ops += [CO.GetStorageIDs, CO.GetObjectInfo, CO.GetObject, CO.DeleteObject,
-                    CO.GetPartialObject, CO.RemoteRelease, CO.SetDevicePropValueEx,
+                    CO.GetPartialObject, CO.SetDevicePropValueEx,
                     CO.SetRemoteMode, CO.SetEventMode, CO.GetEvent]
+            ops += [CO.RemoteReleaseOn, CO.RemoteReleaseOff] if self.canon_release_on_off else [CO.RemoteRelease]
             props += [CP.Aperture, CP.ShutterSpeed, CP.ISOSpeed]
             vext, vver, vdesc = VendorExtension.Canon, 100, "canon.com: 1.0"
             maker, model = "Canon Inc.", "Canon EOS 5D Mark II (virtual)"
@@ -473,6 +475,13 @@ class VirtualPtpCamera:
         if op == CO.RemoteRelease:
             code, _ = self._capture()
             return Reply(code, (0,)) if code == RC.OK else Reply(code)
+        if op == CO.RemoteReleaseOn:
+            if p[0] & 2:        # 2 = full press: the shutter fires
+                code, _ = self._capture()
+                return Reply(code)
+            return Reply(RC.OK)
+        if op == CO.RemoteReleaseOff:
+            return Reply(RC.OK)
         # ---- Nikon
         if op == NO.InitiateCaptureRecInSdram:
             code, handle = self._capture()

@@ -311,3 +311,14 @@ def test_check_event_round_trip():
     assert parse_check_event(encode_check_event(evs)) == evs
     with pytest.raises(PtpProtocolError, match="3 events claimed"):
         parse_check_event(b"\x03\x00" + b"\0" * 6)
+
+
+def test_eos_request_object_transfer_record():
+    rec = bytearray(0x1C) + b"IMG_0002.CR2\0\0\0\0"
+    struct.pack_into("<II", rec, 0, len(rec), CanonEvent.RequestObjectTransfer)
+    struct.pack_into("<I", rec, 8, 0x9000_0001)
+    struct.pack_into("<H", rec, 0x0C, ObjectFormat.CANON_CR2)
+    struct.pack_into("<I", rec, 0x14, 25_000_000)
+    (r,) = parse_eos_events(bytes(rec) + struct.pack("<II", 8, 0))
+    assert (r.handle, r.info.format, r.info.compressed_size, r.info.filename) == \
+        (0x90000001, ObjectFormat.CANON_CR2, 25_000_000, "IMG_0002.CR2")

@@ -102,3 +102,11 @@ def test_thumb_and_storage_info():
             c.client.get_thumb(h)
         with pytest.raises(PtpRemoteError, match="InvalidObjectHandle"):
             c.object_info(0xDEAD)
+
+
+def test_canon_release_on_off_bodies(tmp_path):
+    cam = VirtualPtpCamera("canon", canon_release_on_off=True)
+    with serve(cam, "usb") as (url, backend):
+        summary = shoot(url, tmp_path, [Fraction(1, 500)], usb_backend=backend, timeout_s=5)
+    assert _exif(tmp_path / summary["frames"][0]["file"])[0] == Fraction(1, 500)
+    assert ("0x9128", 0x2001) in cam.log and not any(op == "0x910f" for op, _ in cam.log)

@@ -31,6 +31,8 @@ from capture.ptp.session import Event
 
 # ObjectAddedEx record layout (libgphoto2 PTP_ece_OA_*): offsets from the record start
 OA_OBJECT_ID, OA_STORAGE_ID, OA_OFC, OA_SIZE, OA_PARENT, OA_NAME = 0x08, 0x0C, 0x10, 0x1C, 0x20, 0x28
+# RequestObjectTransfer record (capture to the host's SDRAM; libgphoto2 PTP_ece_OI_*)
+OI_OBJECT_ID, OI_OFC, OI_SIZE, OI_NAME = 0x08, 0x0C, 0x14, 0x1C
 
 
 @dataclass(frozen=True)
@@ -78,6 +80,13 @@ def parse_eos_events(data) -> list[EosRecord]:
             info = ObjectInfo(storage_id=storage, format=ofc, compressed_size=osize,
                               parent_object=parent, filename=name)
             out.append(EosRecord(rtype, handle=handle, info=info))
+        elif rtype == CE.RequestObjectTransfer and size > OI_NAME:
+            handle = struct.unpack_from("<I", rec, OI_OBJECT_ID)[0]
+            ofc = struct.unpack_from("<H", rec, OI_OFC)[0]
+            osize = struct.unpack_from("<I", rec, OI_SIZE)[0]
+            name = bytes(rec[OI_NAME:]).split(b"\0", 1)[0].decode("latin-1")
+            out.append(EosRecord(rtype, handle=handle,
+                                 info=ObjectInfo(format=ofc, compressed_size=osize, filename=name)))
         else:
             out.append(EosRecord(rtype, raw=bytes(rec[8:])))
         pos += size
@@ -135,7 +144,7 @@ class CanonEosDriver(GenericDriver):
                 events.append(Event(EventCode.DevicePropChanged, 0, (r.prop,)))
             elif r.type == CE.AvailListChanged:
                 self.avail[r.prop] = tuple(r.values)
-            elif r.type == CE.ObjectAddedEx:
+            elif r.type in (CE.ObjectAddedEx, CE.RequestObjectTransfer):
                 self.object_cache[r.handle] = r.info
                 events.append(Event(EventCode.ObjectAdded, 0, (r.handle,)))
         return events
@@ -177,6 +186,11 @@ class CanonEosDriver(GenericDriver):
                           X.canon_iso_from_code(self.props[CP.ISOSpeed]))
 
     def trigger(self) -> None:
+        if not self.has_op(CO.RemoteRelease) and self.has_op(CO.RemoteReleaseOn):
+            # newer bodies: press fully (3) without AF (0), then release (libgphoto2 eos capture)
+            self.client.transact(CO.RemoteReleaseOn, (3, 0))
+            self.client.transact(CO.RemoteReleaseOff, (3,))
+            return
         resp, _ = self.client.transact(CO.RemoteRelease)
         if resp.params and resp.params[0] != 0:
             raise PtpRemoteError(f"Canon RemoteRelease failed with status 0x{resp.params[0]:X} "
