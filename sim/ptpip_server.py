@@ -85,7 +85,9 @@ class PtpIpServer:
                 self._clients.append(c)
             t = threading.Thread(target=self._serve, args=(c,), name="ptpip-conn", daemon=True)
             t.start()
-            self._threads.append(t)
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+            with self._lock:
+                self._clients = [k for k in self._clients if k.fileno() != -1]
 
     def _recv(self, c: socket.socket) -> bytes | None:
         """Next bytes, or None when the peer closed / the server stops (1 s ticks)."""

@@ -110,3 +110,19 @@ def test_canon_release_on_off_bodies(tmp_path):
         summary = shoot(url, tmp_path, [Fraction(1, 500)], usb_backend=backend, timeout_s=5)
     assert _exif(tmp_path / summary["frames"][0]["file"])[0] == Fraction(1, 500)
     assert ("0x9128", 0x2001) in cam.log and not any(op == "0x910f" for op, _ in cam.log)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("vendor,role", [("canon", "structure"), ("nikon", "probe")])
+def test_shoot_the_virtual_world(tmp_path, vendor, role, mitsuba_variant):
+    """The virtual world's frames (a Mitsuba render through the sensor model) over PTP/IP."""
+    from sim.world import VirtualWorld
+
+    world = VirtualWorld("test", seed=1)
+    cam = VirtualPtpCamera(vendor, world.frame_source(role))
+    with serve(cam, "ptpip") as (url, _):
+        summary = shoot(url, tmp_path, [Fraction(1, 1000), Fraction(1, 60)], f_number=8, iso=100, timeout_s=120)
+    for f, t in zip(summary["frames"], [Fraction(1, 1000), Fraction(1, 60)]):
+        assert _exif(tmp_path / f["file"]) == (t, 8.0, 100)
+        with rawpy.imread(str(tmp_path / f["file"])) as raw:
+            assert raw.raw_image_visible.size > 1000
