@@ -44,6 +44,7 @@ from calibrate.spheres import ProbeError, SphereFit, project_cam
 from rigs.camera import Camera
 from rigs.lighting import env_directions
 
+GROUND_SOURCE_DEG = 4.0
 MASK_NAMES = ("unseen", "camera", "spheres", "board", "sun")
 
 
@@ -307,16 +308,21 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
 def fill_split(env: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """:func:`fill_masked` separately above and below the horizon (row (H−1)/2), so the sky
     is filled from sky and the ground from ground (the horizon is a real discontinuity);
-    a half with under 2 % valid pixels is filled from the whole map."""
+    a half with under 0.2 % valid pixels is filled from the whole map."""
     h = valid.shape[0]
     rows = np.arange(h)[:, None]
     up = np.broadcast_to(rows <= (h - 1) / 2, valid.shape)
     whole = fill_masked(env, valid)
     out = whole.copy()
-    for half in (up, ~up):
-        v = valid & half
-        if v.sum() >= 0.02 * half.sum():
+    # ground sources start a few degrees below the horizon: the horizon band mixes sky in
+    # (pixel blur on the mirror's rim), and a bright source there floods the filled ground
+    below = np.broadcast_to(rows / (h - 1) * 180.0 > 90.0 + GROUND_SOURCE_DEG, valid.shape)
+    for half, src in ((up, up), (~up, below)):
+        v = valid & src
+        if v.sum() < 0.002 * half.sum():
+            v = valid & half  # not enough deep ground: take the band under the horizon
+        if v.sum() >= 0.002 * half.sum():
             f = fill_masked(env, v)
-            out[half] = f[half]
+            out[half & ~valid] = f[half & ~valid]
     out[valid] = np.asarray(env, np.float32)[valid]
     return out

@@ -43,6 +43,8 @@ from rigs.errors import UnlightError
 from rigs.model import ProbeBoard
 
 REC709_Y = np.array([0.2126, 0.7152, 0.0722])
+MIN_EDGE_CONTRAST = 0.2  # |Δ log L| across a silhouette edge point
+PSF_SIGMA_PX = 0.5  # the probe camera's blur (Gaussian σ, pixels) assumed at the black rim
 
 
 class ProbeError(UnlightError):
@@ -143,7 +145,8 @@ class SphereFit:
 
     @classmethod
     def from_edges(cls, edges_px: np.ndarray, camera: Camera, radius_m: float, *, kind: str = "?",
-                   index: int = -1, source: str = "hough", init=None) -> "SphereFit | FailedSphereFit":
+                   index: int = -1, source: str = "hough", init=None,
+                   max_rms_px: float = 1.5) -> "SphereFit | FailedSphereFit":
         """Fit the silhouette cone to edge points (N, 2); a :class:`FailedSphereFit` when it
         cannot be done (too few points, no convergence, a bad residual)."""
         from scipy.optimize import least_squares
@@ -172,8 +175,8 @@ class SphereFit:
         p0 = np.array([0.0, 0.0, alpha0])
         keep = np.ones(len(d), bool)
         try:
-            for scale in (1.0, 0.35):
-                r = least_squares(lambda p: resid(p)[keep], p0, loss="soft_l1", f_scale=scale)
+            for scale in (1.0, 0.5, 0.3):
+                r = least_squares(lambda p: resid(p)[keep], p0, loss="cauchy", f_scale=scale)
                 p0 = r.x
                 res = resid(p0)
                 mad = 1.4826 * np.median(np.abs(res[keep])) + 0.02
@@ -187,8 +190,9 @@ class SphereFit:
         a, alpha = axis_of(p0), float(p0[2])
         if not 0 < alpha < math.pi / 2 or a[2] <= 0:
             return FailedSphereFit(f"{kind} sphere: fitted cone is not in front of the camera")
-        rms = float(np.sqrt(np.mean(resid(p0)[keep] ** 2)))
-        if rms > 1.5:
+        # robust spread of the inliers (1.4826 × MAD ≈ σ for Gaussian edge noise)
+        rms = float(1.4826 * np.median(np.abs(resid(p0)[keep])))
+        if rms > max_rms_px:
             return FailedSphereFit(f"{kind} sphere: edge fit residual {rms:.2f} px is too large")
         dist = radius_m / math.sin(alpha)
         c_px = project_cam(camera, a * dist)[0]
@@ -272,6 +276,13 @@ def _edge_points(lum: np.ndarray, cx: float, cy: float, r: float, *, n_rays: int
     off = np.where(np.abs(den) > 1e-30, 0.5 * (g0 - g2) / np.where(den == 0, 1, den), 0.0)
     rr = rho[k2] + np.clip(off, -1, 1) * step
     ok = strength > 0.25 * np.median(strength) + 1e-6
+    # a silhouette is a real step: log-radiance contrast of ≥ MIN_EDGE_CONTRAST between
+    # 1–2 px inside and 1–2 px outside (the board against the sphere's own shadow is none)
+    a1, a2 = int(round(1.0 / step)), int(round(2.0 / step))
+    ii = np.clip(k2[:, None] - np.arange(a1, a2)[None, :], 0, len(rho) - 1)
+    oo = np.clip(k2[:, None] + np.arange(a1, a2)[None, :], 0, len(rho) - 1)
+    contrast = np.abs(prof[rows[:, None], oo].mean(axis=1) - prof[rows[:, None], ii].mean(axis=1))
+    ok &= contrast > MIN_EDGE_CONTRAST
     pts = np.stack([cx + np.cos(th) * rr, cy + np.sin(th) * rr], axis=1)
     if exclude is not None:
         xi = np.clip(np.round(pts[:, 0]).astype(int), 0, exclude.shape[1] - 1)
@@ -280,11 +291,44 @@ def _edge_points(lum: np.ndarray, cx: float, cy: float, r: float, *, n_rays: int
     return pts[ok], strength[ok]
 
 
-def _refine(lum, camera, radius_m, cx, cy, r, *, kind="?", index=-1, source="hough", exclude=None):
+def fresnel_rim_bias_px(radius_px: float, ior: float, sigma_px: float = PSF_SIGMA_PX) -> float:
+    """Where the edge locator finds a glossy dielectric sphere's silhouette, relative to the
+    true one (pixels; negative = inside).
+
+    Near the rim the coating's Fresnel reflectance F(θ) rises to 1 at grazing, where the
+    sphere mirrors what lies just behind its silhouette — the same board it is seen
+    against. So across the silhouette the radiance, relative to the background, is F(θ(u))
+    inside (sin θ = u / R) and 1 outside; blurred by a Gaussian PSF of ``sigma_px`` the step
+    of largest slope sits inside the silhouette. This 1-D model gives the offset, which the
+    black sphere's edge points are corrected by.
+    """
+    R = float(radius_px)
+    u = np.arange(R - 8, R + 8, 0.005)
+    ci = np.sqrt(np.clip(1 - (u / R) ** 2, 0, 1))
+    st = np.sqrt(1 - ci ** 2) / ior
+    ct = np.sqrt(np.clip(1 - st ** 2, 0, 1))
+    f = 0.5 * (((ci - ior * ct) / (ci + ior * ct)) ** 2 + ((ior * ci - ct) / (ior * ci + ct)) ** 2)
+    f = np.where(u < R, f, 1.0)
+    k = np.arange(-4 * sigma_px, 4 * sigma_px + 1e-9, 0.005)
+    g = np.exp(-k ** 2 / (2 * sigma_px ** 2))
+    P = np.convolve(f, g / g.sum(), "same")
+    d = np.gradient(P)
+    m = (u > R - 3) & (u < R + 1.5)
+    return float(u[np.argmax(np.where(m, d, -np.inf))] - R)
+
+
+def _refine(lum, camera, radius_m, cx, cy, r, *, kind="?", index=-1, source="hough", exclude=None,
+            rim_ior: float | None = None):
     fit = None
-    for band in (0.12, 0.05):
+    for band, max_rms in ((0.12, 4.0), (0.05, 1.0), (0.04, 1.0)):
         pts, _ = _edge_points(lum, cx, cy, r, band=band, exclude=exclude)
-        fit = SphereFit.from_edges(pts, camera, radius_m, kind=kind, index=index, source=source)
+        if rim_ior is not None:
+            bias = fresnel_rim_bias_px(r, rim_ior)
+            dvec = pts - np.array([cx, cy])
+            dn = np.linalg.norm(dvec, axis=1, keepdims=True)
+            pts = np.array([cx, cy]) + dvec / dn * (dn - bias)
+        fit = SphereFit.from_edges(pts, camera, radius_m, kind=kind, index=index, source=source,
+                                   max_rms_px=max_rms)
         if not fit:
             return fit
         # the ellipse's centre is not the projected sphere centre: re-centre on the outline
@@ -410,7 +454,7 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
     fits = []
     for i, (x, y, r, src) in enumerate(cands):
         fit = _refine(lum, camera, board.spheres[i].radius_m, x, y, r, kind=kinds[i], index=i,
-                      source=src, exclude=exclude)
+                      source=src, exclude=exclude, rim_ior=_rim_ior(board.spheres[i]) if hinted else None)
         if not fit:
             raise ProbeError(f"probe sphere {i} ({kinds[i]}) near pixel ({x:.0f}, {y:.0f}) not found: "
                              f"{fit.reason}")
@@ -420,10 +464,11 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
     out = []
     for i, c in enumerate(order):
         f = fits[c]
-        if board.spheres[i].radius_m != f.radius_m:  # re-fit with the right diameter
+        if board.spheres[i].radius_m != f.radius_m or (_rim_ior(board.spheres[i]) and not hinted):
+            # re-fit with the right diameter and, for the black sphere, its Fresnel rim
             cx, cy, r = _outline_circle(f, camera)
             f = _refine(lum, camera, board.spheres[i].radius_m, cx, cy, r, kind=kinds[i], index=i,
-                        source=f.source, exclude=exclude)
+                        source=f.source, exclude=exclude, rim_ior=_rim_ior(board.spheres[i]))
             if not f:
                 raise ProbeError(f"probe sphere {i} ({kinds[i]}) not found: {f.reason}")
         app = dict(looks[c])
@@ -432,6 +477,15 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
                              f.rms_px, f.n_edges, f.source, app))
     _check_appearance(out)
     return out
+
+
+def _rim_ior(s) -> float | None:
+    """The black sphere's coating index from its normal-incidence reflectance (else None)."""
+    if s.kind != "black":
+        return None
+    r0 = float(np.mean(s.reflectance)) if s.reflectance is not None else 0.04
+    r0 = min(max(r0, 1e-4), 0.25)
+    return (1 + math.sqrt(r0)) / (1 - math.sqrt(r0))
 
 
 def _radius_from_hints(board: ProbeBoard, camera: Camera, s) -> float:
@@ -445,18 +499,18 @@ def _radius_from_hints(board: ProbeBoard, camera: Camera, s) -> float:
 
 
 def _best_row(found, n):
-    found = sorted(found, key=lambda c: -c[2])
+    """The n Hough candidates (in vote order) that best look like the board: similar radii
+    (the spheres share a diameter), not overlapping, strong votes; left to right."""
+    found = list(found[:10])
     best = None
-    for combo in itertools.combinations(range(min(len(found), 8)), n):
-        rs = np.array([found[i][2] for i in combo])
-        spread = rs.std() / rs.mean()
-        overlap = any(math.hypot(found[a][0] - found[b][0], found[a][1] - found[b][1])
-                      < 0.9 * (found[a][2] + found[b][2]) for a, b in itertools.combinations(combo, 2))
-        if overlap:
+    for combo in itertools.combinations(range(len(found)), n):
+        c = np.array([found[i] for i in combo])
+        if any(math.hypot(*(c[a, :2] - c[b, :2])) < 0.9 * (c[a, 2] + c[b, 2])
+               for a, b in itertools.combinations(range(n), 2)):
             continue
-        key = (spread, -sum(combo))
-        if best is None or spread < best[0] - 0.05:
-            best = (spread, combo)
+        score = c[:, 2].std() / c[:, 2].mean() + 0.02 * sum(combo)
+        if best is None or score < best[0]:
+            best = (score, combo)
     if best is None:
         raise ProbeError("probe image: sphere candidates overlap; give center_px hints in the rig")
     return sorted((found[i] for i in best[1]), key=lambda c: c[0])

@@ -335,10 +335,10 @@ def render_probe(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard, spp
 
 def _render_passes(scene, sensor: int, lanes: int, spp: int, seed: int) -> np.ndarray:
     """Render in passes of at most PASS_SAMPLES samples (mi.render holds W·H·spp lanes at
-    once); the per-pass count is a power of two, which multijitter factors exactly."""
+    once); the per-pass count is a perfect square, which multijitter factors exactly."""
     from solve.scene import render
 
     per = max(1, min(spp, PASS_SAMPLES // max(lanes, 1)))
-    per = 2 ** int(math.floor(math.log2(per)))
+    per = int(math.isqrt(per)) ** 2
     passes = max(1, math.ceil(spp / per))
     return render(scene, sensor=sensor, spp=per, seed=seed, passes=passes).astype(np.float64)
