@@ -270,16 +270,19 @@ class PtpCamera:
             if progress:
                 progress(n, size)
             return n
+        unknown = size == 0xFFFFFFFF    # ObjectInfo's u32 cannot say: read until a short chunk
         done = offset
         while done < size:
             want = min(chunk_size, size - done)
             n = self.driver.get_partial(handle, done, want, write)
-            if n <= 0:
+            if n <= 0 and not unknown:
                 raise PtpProtocolError(f"GetPartialObject({handle:#x}, {done}) returned no data "
                                        f"before the {size} bytes ObjectInfo announced")
             done += n
             if progress:
                 progress(done, size)
+            if unknown and n < want:
+                break
         return done
 
     def delete(self, handle: int) -> None:

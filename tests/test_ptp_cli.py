@@ -4,6 +4,7 @@ runs them (subprocesses, loopback only)."""
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
@@ -55,9 +56,12 @@ def test_shoot_against_sim_camera_over_ptpip(tmp_path, vendor):
         r = run("capture", "shoot", info["url"], "-o", str(tmp_path / "out"), "--exposure", "1/60")
         assert r.returncode == 0, r.stderr
         assert (tmp_path / "out" / "0001_00.dng").exists() and "1 frame(s) written" in r.stdout
+        sim.send_signal(signal.SIGINT)          # Ctrl-C: stops cleanly, exit 0
+        assert sim.wait(timeout=10) == 0
     finally:
-        sim.terminate()
-        sim.wait(timeout=10)
+        if sim.poll() is None:
+            sim.terminate()
+            sim.wait(timeout=10)
 
 
 def _free_port():

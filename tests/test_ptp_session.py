@@ -113,3 +113,26 @@ def test_bad_urls(url, match):
         return
     with pytest.raises(CameraUrlError, match=match):
         parse_camera_url(url)
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_events = st.one_of(
+    st.builds(DataStart, st.just(0x1009), st.integers(0, 3), st.one_of(st.none(), st.integers(0, 20))),
+    st.builds(lambda t, b: DataChunk(t, memoryview(b)), st.integers(0, 3), st.binary(max_size=8)),
+    st.builds(DataEnd, st.integers(0, 3)),
+    st.builds(Response, st.sampled_from([0x2001, 0x2019, 0x2002]), st.integers(0, 3)),
+    st.builds(Event, st.just(0x4002), st.integers(0, 3), st.just((1,))))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_events, max_size=8), st.integers(0, 16))
+def test_any_event_sequence_is_accepted_or_a_protocol_error(events, max_in):
+    i = Initiator()
+    i.start(OC.GetObject, (1,), max_data_in=max_in)
+    try:
+        for e in events:
+            i.receive(e)
+            assert i.data_received <= max_in
+    except PtpProtocolError:
+        assert i.state is TxState.ERROR
