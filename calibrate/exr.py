@@ -66,7 +66,8 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
     attributes : dict, optional
         Header attributes (names must not clash with the EXR's required ones).
     channels : dict of name → (H, W) array, optional
-        Extra channels, e.g. ``{"clipped": mask.astype(np.float32)}``.
+        Extra channels, e.g. ``{"clipped": mask}``; boolean masks are stored as half
+        floats (0 or 1, exact), other arrays like the image.
     half : bool
         Store 16-bit half floats (previews only: HDR radiance overflows half at 65504).
     compression : {"zip", "piz", "none"}
@@ -110,7 +111,7 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
         c = np.asarray(c)
         if c.shape != hw:
             raise ExrError(f"{path}: channel {name!r} has shape {c.shape}, expected {hw}")
-        chans[name] = np.ascontiguousarray(c, dtype=dtype)
+        chans[name] = np.ascontiguousarray(c, dtype=np.float16 if c.dtype == bool else dtype)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     # OpenEXR writes by file name: write to a temporary sibling, then rename atomically.

@@ -171,7 +171,7 @@ def hdr_attributes(frames: Sequence[RawFrame], merge: MergeResult,
     return attrs
 
 
-def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: NoiseModel | None = None,
+def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise: NoiseModel | None = None,
                   weighting_function=noise_weights_Granados2010, ratio_tolerance: float = 0.02,
                   check_ratios: bool = True, flat: np.ndarray | None = None,
                   color_matrix=None, camera=None, release_stack: bool = False,
@@ -180,7 +180,10 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
 
     Parameters
     ----------
-    stack, frames : from :func:`load_bracket`
+    stack, frames : from :func:`load_bracket`. Pass ``stack`` as a one-element list
+        ``[stack]`` (keeping no other reference to it, nor frames whose ``mosaic`` views it)
+        and the list is emptied after the merge, so the raw bracket is freed before the
+        demosaic allocates the output (what :func:`hdr_from_files` does).
     noise : NoiseModel, optional — estimated from the data when None
     weighting_function : injectable weights (see :mod:`calibrate.merge`)
     ratio_tolerance : relative metadata/measured disagreement that triggers a correction
@@ -188,7 +191,7 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
     color_matrix : (3, 3) XYZ (D65) → camera, overriding the files'
     camera : rigs.camera.Camera, optional — when it has ``dist``, lens distortion is removed
         (cv2.undistort on the float image, same K)
-    release_stack : bool — the caller gives up ``stack`` (it is deleted after the merge)
+    release_stack : bool — deprecated spelling of passing ``[stack]``
     """
     timings = {} if timings is None else timings
     check_bracket(frames)
@@ -204,12 +207,14 @@ def merge_bracket(stack: np.ndarray, frames: Sequence[RawFrame], *, noise: Noise
     white = np.array([f.white for f in frames])
     scale = np.array([f.scale() for f in frames])
     t0 = time.perf_counter()
-    res = merge_mosaic(stack, black, white, scale, noise=noise,
+    arr = stack[0] if isinstance(stack, list) else stack
+    res = merge_mosaic(arr, black, white, scale, noise=noise,
                        weighting_function=weighting_function, check_ratios=check_ratios,
                        ratio_tolerance=ratio_tolerance, flat=flat, clip_fill=clip_fill)
     timings["merge_s"] = time.perf_counter() - t0
-    if release_stack:
-        del stack
+    del arr
+    if isinstance(stack, list):
+        stack.clear()  # the last reference: the raw bracket is freed here
     t0 = time.perf_counter()
     h, w = res.mosaic.shape
     planes = np.empty((3, h, w), np.float32)
@@ -318,8 +323,11 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     t0 = time.perf_counter()
     stack, frames = load_bracket(paths, overrides=overrides, progress=progress)
     timings["decode_s"] = time.perf_counter() - t0
-    hdr = merge_bracket(stack, frames, release_stack=True, timings=timings, **merge_kw)
+    # keep the metadata, drop the views into the stack, hand the stack over to be freed
+    frames = [f.with_(mosaic=np.broadcast_to(np.uint16(0), f.shape)) for f in frames]
+    holder = [stack]
     del stack
+    hdr = merge_bracket(holder, frames, timings=timings, **merge_kw)
     if out is not None:
         t0 = time.perf_counter()
         write_hdr(out, hdr, half=half)

@@ -213,12 +213,13 @@ def _sample_rows(h: int, budget_rows: int) -> np.ndarray:
 
 
 def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
-                   max_rows: int = 256) -> NoiseModel:
+                   max_rows: int = 128, max_samples: int = 300_000) -> NoiseModel:
     """Estimate ``var = a·μ + b`` per frame from the images themselves.
 
-    For every same-colour pair of horizontal neighbours two photosites apart, the half
-    squared difference estimates the noise variance at their mean level (texture adds to
-    it; a robust, median-centred MAD per level bin keeps edges from dominating). A weighted
+    For every photosite, the second difference of its same-colour horizontal neighbours
+    (two photosites apart), ``p[x−2] − 2p[x] + p[x+2]``, has variance 6σ² at that level
+    plus what scene curvature adds (linear gradients cancel); a robust, median-centred MAD
+    per level bin keeps edges from dominating. A weighted
     least-squares line through (level, variance) over log-spaced level bins gives ``a``
     and ``b``. Frames where the fit fails keep a conservative default (a = span/40000 e⁻,
     b = 4 DN²) and the model's source says "default".
@@ -229,6 +230,7 @@ def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
     black : (F, 2, 2) or (2, 2); white : (F,) or scalar
     high : float — ignore levels above this fraction of full scale
     max_rows : int — rows sampled per frame
+    max_samples : int — neighbour pairs used per frame
     """
     stack = np.asarray(stack)
     black, white, _ = _check_inputs(stack, black, white, np.ones(stack.shape[0]))
@@ -241,10 +243,15 @@ def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
         span = float(white[i] - black[i].mean())
         y = sub - bl
         clip = sub >= (bl + high * span)
-        d = (y[:, 2:] - y[:, :-2])
-        m = 0.5 * (y[:, 2:] + y[:, :-2])
-        good = ~(clip[:, 2:] | clip[:, :-2])
+        # second differences of same-colour neighbours cancel linear gradients of the
+        # scene: d = p[x−2] − 2 p[x] + p[x+2], Var(d) = 6 σ² for independent noise
+        d = y[:, :-4] - 2 * y[:, 2:-2] + y[:, 4:]
+        m = y[:, 2:-2]
+        good = ~(clip[:, :-4] | clip[:, 2:-2] | clip[:, 4:])
         d, m = d[good], m[good]
+        if d.size > max_samples:  # an even spread of triples is plenty for 24 level bins
+            step = d.size // max_samples + 1
+            d, m = d[::step], m[::step]
         edges = np.concatenate([[-np.inf], np.geomspace(max(2.0, span * 1e-4), high * span, 24)])
         lv, vv, nn = [], [], []
         which = np.digitize(m, edges)
@@ -256,7 +263,7 @@ def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
             dk = d[sel]
             med = np.median(dk)
             mad = np.median(np.abs(dk - med))
-            var = (1.4826 * mad) ** 2 / 2.0
+            var = (1.4826 * mad) ** 2 / 6.0
             lv.append(float(np.median(m[sel])))
             vv.append(var)
             nn.append(n)
@@ -411,8 +418,6 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     if low_dn is None:
         low_dn = 3.0 * float(np.sqrt(np.max(b)))
     span_f = (white - black.mean(axis=(1, 2)))  # (F,) DN of full scale (tile mean)
-    s32 = scale_used.astype(np.float32)
-    order_desc = np.argsort(-scale_used, kind="stable")  # longest first
     out = np.empty((h, w), np.float32)
     clipped = np.empty((h, w), bool)
     used = np.empty((h, w), np.uint8)
@@ -420,49 +425,73 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     fill = np.ones((2, 2), np.float32) if clip_fill is None else np.asarray(clip_fill, np.float32)
     if fill.shape != (2, 2) or not np.all((fill > 0) & (fill <= 1)):
         raise MergeError(f"clip_fill: expected (2, 2) values in (0, 1], got {fill.tolist()}")
-    rows = max(2, rows - rows % 2)
+    rows = max(2, min(rows, h) - min(rows, h) % 2)
+    # per-frame tiles of black, 1/span and the clipping threshold for one chunk of rows
+    # (every chunk starts on an even row, so the same tiles serve every chunk)
+    bl_t = _tile(black, rows, w).astype(np.float32)                       # (F, rows, W)
+    span_t = np.float32(white).reshape(f, 1, 1) - bl_t
+    thr_t = bl_t + np.float32(high) * span_t
+    inv_span_t = (1.0 / span_t).astype(np.float32)
+    del span_t
+    inv_s = (1.0 / scale_used).astype(np.float32)
+    dn_per_x = (scale_used * span_f).astype(np.float32)   # predicted DN per HDR unit
+    hi_dn = (high * span_f).astype(np.float32)
+    # weights as a function of the predicted signal: w = c / (a·μ + b) (Granados Eq. 7),
+    # evaluated through the injectable weighting function on the predicted μ
+    order_asc = [int(i) for i in np.argsort(scale_used, kind="stable")]
+    ys = np.empty((f, rows, w), np.float32)
+    uc = np.empty((f, rows, w), bool)
+    tmp = np.empty((rows, w), np.float32)
     n_good = 0
-    fshape = (f, 1, 1)
-    sc = s32.reshape(fshape)
     for r0 in range(0, h, rows):
         r1 = min(h, r0 + rows)
-        raw = stack[:, r0:r1].astype(np.float32)
-        bl = _tile(black, r1 - r0, w).astype(np.float32)           # (F, r, W)
-        span = np.float32(white).reshape(fshape) - bl               # DN of full scale
-        sig = raw - bl                                              # DN above black
-        y = sig / span                                              # fraction of full scale
-        unclipped = raw < (bl + np.float32(high) * span)
-        # pass 1: estimate X0 with weights at the measured signal
-        w1 = weighting_function(np.maximum(sig, 0), scale_used, span_f, a, b)
-        w1 = np.where(unclipped, w1, np.float32(0))
-        num = (w1 * (y / sc)).sum(axis=0, dtype=np.float64)
-        den = w1.sum(axis=0, dtype=np.float64)
-        x0 = np.where(den > 0, num / np.where(den > 0, den, 1), 0).astype(np.float32)
-        x0 = np.maximum(x0, 0)
-        # pass 2: weights and exclusions at the predicted signal
-        mu = x0[None] * sc * span                                   # predicted DN
-        ok = unclipped & (mu < np.float32(high) * span)
-        # the longest usable frame for each photosite is always kept (darkest parts)
-        anyok = ok.any(axis=0)
-        longest = np.full(x0.shape, -1, np.int16)
-        for i in order_desc[::-1]:  # shortest → longest: the last assignment wins
-            longest = np.where(ok[i], np.int16(i), longest)
-        keep_dark = np.arange(f, dtype=np.int16).reshape(fshape) == longest[None]
-        ok &= (mu >= np.float32(low_dn)) | keep_dark
-        w2 = weighting_function(mu, scale_used, span_f, a, b)
-        w2 = np.where(ok, w2, np.float32(0))
-        num = (w2 * (y / sc)).sum(axis=0, dtype=np.float64)
-        den = w2.sum(axis=0, dtype=np.float64)
+        n = r1 - r0
+        x0 = np.zeros((n, w), np.float32)     # estimate from the longest unclipped frame
+        x0p = np.zeros((n, w), np.float32)    # … and from the next shorter one
+        best = np.full((n, w), -1, np.int16)
+        t = tmp[:n]
+        for i in order_asc:  # shortest → longest: the last unclipped frame wins
+            raw = stack[i, r0:r1]
+            u = uc[i, :n]
+            np.less(raw, thr_t[i, :n], out=u)
+            y = ys[i, :n]
+            np.subtract(raw, bl_t[i, :n], out=y, dtype=np.float32)
+            y *= inv_span_t[i, :n]
+            np.copyto(x0p, x0, where=u)
+            np.multiply(y, inv_s[i], out=t)
+            np.copyto(x0, t, where=u)
+            best[u] = i
+        np.maximum(x0, 0, out=x0)
+        num = np.zeros((n, w), np.float64)
+        den = np.zeros((n, w), np.float64)
+        cnt = np.zeros((n, w), np.uint8)
+        good = np.zeros((n, w), bool)
+        mu_all = x0[None] * dn_per_x.reshape(f, 1, 1)    # predicted DN above black, (F, n, W)
+        w_all = weighting_function(mu_all, scale_used, span_f, a, b)
+        for i in order_asc:
+            u = uc[i, :n]
+            mu = mu_all[i]
+            is_best = best == i
+            ok = u & ((mu >= low_dn) | is_best)
+            # the best frame is dropped when the next shorter frame predicts it at or past
+            # the threshold: deciding from its own noisy value would truncate its noise
+            # distribution near saturation and bias the mean low
+            ok &= ~(is_best & (x0p > 0) & (x0p * dn_per_x[i] >= hi_dn[i]))
+            wgt = np.where(ok, w_all[i], np.float32(0))
+            num += wgt * (ys[i, :n] * inv_s[i])
+            den += wgt
+            cnt += ok
+            good |= ok & (mu >= low_dn)
         x = np.where(den > 0, num / np.where(den > 0, den, 1), lower_bound).astype(np.float32)
-        clip_all = ~anyok
+        clip_all = best < 0
         if clip_all.any():
-            x = np.where(clip_all, lower_bound * _tile(fill, r1 - r0, w), x)
+            x = np.where(clip_all, lower_bound * _tile(fill, n, w), x)
         if flat is not None:
             x /= np.asarray(flat[r0:r1], np.float32)
         out[r0:r1] = x
         clipped[r0:r1] = clip_all
-        used[r0:r1] = ok.sum(axis=0).astype(np.uint8)
-        n_good += int(((mu >= np.float32(low_dn)) & ok).any(axis=0).sum())
+        used[r0:r1] = cnt
+        n_good += int(good.sum())
     frac = float(clipped.mean())
     if frac == 1.0:
         raise MergeError("no usable photosite: every photosite is clipped in every frame")
