@@ -11,6 +11,7 @@ DATASET_MAX    the largest dataset accepted (16 MiB): bigger announced lengths a
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
 
@@ -46,6 +47,8 @@ class PtpClient:
         self.busy_deadline_s = busy_deadline_s
         self.events: deque[Event] = deque()
         self.busy_retries = 0
+        # one transaction at a time: a runner thread may drain events while another downloads
+        self.lock = threading.RLock()
 
     # ------------------------------------------------------------------ transactions
     def transact(self, code: int, params=(), data_out=None, *, sink=None, max_in: int = 0,
@@ -55,8 +58,9 @@ class PtpClient:
         deadline = time.monotonic() + self.busy_deadline_s
         delay = 0.01
         while True:
-            resp, data, received = self._once(code, params, data_out, sink, max_in,
-                                              timeout_s or self.timeout_s)
+            with self.lock:
+                resp, data, received = self._once(code, params, data_out, sink, max_in,
+                                                  timeout_s or self.timeout_s)
             if resp.code == RC.DeviceBusy and busy_retry and received == 0:
                 if time.monotonic() + delay < deadline:
                     self.busy_retries += 1
@@ -106,6 +110,10 @@ class PtpClient:
     # ------------------------------------------------------------------ events
     def poll_events(self, timeout_s: float = 0.0) -> list[Event]:
         """Events queued so far plus those arriving within ``timeout_s`` (first wait only)."""
+        with self.lock:
+            return self._poll_events(timeout_s)
+
+    def _poll_events(self, timeout_s: float) -> list[Event]:
         out = list(self.events)
         self.events.clear()
         wait = 0.0 if out else timeout_s
