@@ -84,7 +84,7 @@ class Display(QuietDisplay):
         for cid, link in runner.links.items():
             self._row(cid)["role"] = link.spec.role
         if any(l.spec.shutterbox_channel is not None for l in runner.links.values()):
-            self._row("shutterbox")["role"] = "trigger"
+            self._row("shutterbox")["role"] = "box"
         self._live = Live(self._render(), console=self.console, refresh_per_second=4,
                           transient=False, get_renderable=self._render)
         self._live.start()
@@ -103,21 +103,28 @@ class Display(QuietDisplay):
             shot, shots, frames = self._shot
             t = Table(title=f"unlight capture — shot {shot + 1}/{shots}, {frames} frames"
                       f"  ({time.monotonic() - self._t0:.0f} s)", expand=False)
-            for col in ("camera", "role", "state", "frame", "download", "clipped", "black"):
-                t.add_column(col)
+            t.add_column("camera", no_wrap=True, min_width=9)
+            t.add_column("state", no_wrap=True, min_width=9)
+            t.add_column("shot/frame exposure", no_wrap=True, overflow="ellipsis")
+            t.add_column("download", no_wrap=True, overflow="ellipsis")
+            t.add_column("clip%", justify="right", no_wrap=True)
+            t.add_column("black%", justify="right", no_wrap=True)
             for cid, r in self._rows.items():
                 st = {"connected": "[green]connected[/]", "waiting": "[bold red]WAITING[/]",
                       "error": "[red]error[/]", "connecting": "[yellow]connecting[/]"}.get(
                     r["state"], r["state"])
                 if r["total"]:
                     frac = r["done"] / r["total"]
-                    bar = "█" * int(frac * 12) + "·" * (12 - int(frac * 12))
-                    dl = f"{bar} {r['done'] / 1e6:.1f}/{r['total'] / 1e6:.1f} MB"
+                    bar = "█" * int(frac * 6) + "·" * (6 - int(frac * 6))
+                    size = (f"{r['total'] / 1e6:.1f}MB" if r["total"] >= 1e6
+                            else f"{r['total'] / 1e3:.0f}kB")
+                    dl = f"{bar} {size}"
                 else:
                     dl = ""
-                c = "" if r["clipped"] is None else f"{r['clipped']:.2%}"
-                b = "" if r["black"] is None else f"{r['black']:.2%}"
-                t.add_row(cid, r["role"], st, r["frame"], dl, c, b)
+                c = "" if r["clipped"] is None else f"{100 * r['clipped']:.1f}"
+                b = "" if r["black"] is None else f"{100 * r['black']:.1f}"
+                name = "box" if cid == "shutterbox" else cid
+                t.add_row(name, st, r["frame"], dl, c, b)
             parts: list[Any] = [t]
             for cid, r in self._rows.items():
                 if r["state"] == "waiting" and r["msg"]:
@@ -141,8 +148,8 @@ class Display(QuietDisplay):
             for cid in cameras:
                 q = requested.get(cid, {})
                 nd = f" ND{q['nd']:g}" if q.get("nd") else ""
-                self._row(cid)["frame"] = (f"{shot}/{frame}  {q.get('exposure_s', '?')} s "
-                                           f"f/{q.get('f_number', 0):g} ISO {q.get('iso', '?')}{nd}")
+                self._row(cid)["frame"] = (f"{shot}/{frame} {q.get('exposure_s', '?')}s "
+                                           f"f/{q.get('f_number', 0):g} {q.get('iso', '?')}{nd}")
                 self._row(cid)["done"] = self._row(cid)["total"] = 0
 
     def download_progress(self, camera: str, done: int, total: int) -> None:
@@ -165,6 +172,7 @@ class Display(QuietDisplay):
         from rich.table import Table
 
         s = summary
+        self.console.print()
         t = Table(title=f"session {s.session_dir}: {'complete' if s.complete else 'INCOMPLETE'}")
         t.add_column("")
         t.add_column("", justify="right")
