@@ -78,6 +78,16 @@ def structure_camera(view: int, width: int, height: int, *, n_views: int | None 
                   look_at(eye, np.asarray(VIEW_TARGET, np.float64)))
 
 
+def _code_tag(*modules: str) -> str:
+    """A short hash of sim modules' source: cached meshes and textures follow code changes."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for m in modules:
+        h.update((Path(__file__).with_name(f"{m}.py")).read_bytes())
+    return h.hexdigest()[:10]
+
+
 def _role(role: str) -> str:
     if role not in ROLES:
         raise WorldError(f"virtual world: unknown camera role {role!r} (expected structure or probe)")
@@ -199,7 +209,7 @@ class VirtualWorld:
             if self._mesh_path is None:
                 from sim.building import labels_path, write_ply
 
-                p = self.cache.dir / f"temple-{self.settings.detail}.ply"
+                p = self.cache.dir / f"temple-{self.settings.detail}-{_code_tag('building')}.ply"
                 if not (p.is_file() and labels_path(p).is_file()):
                     write_ply(self.mesh, p)
                 self._mesh_path = p
@@ -214,7 +224,8 @@ class VirtualWorld:
                 from sim.texture import albedo_texture
 
                 px = self.settings.texture_px
-                p = self.cache.dir / f"albedo-{self.settings.detail}-{px}-s{self.seed}-v1.exr"
+                tag = _code_tag("building", "texture")
+                p = self.cache.dir / f"albedo-{self.settings.detail}-{px}-s{self.seed}-{tag}.exr"
                 if p.is_file():
                     self._albedo, _ = read_exr(p, extra_channels=False)
                 else:
