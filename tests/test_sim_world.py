@@ -46,8 +46,20 @@ def test_structure_render_is_sane_sunlit_brighter_than_shadow(world):
     e_max = L.sun.irradiance[1] + L.meta["sky_illuminance_lux"] * 2
     assert np.percentile(g[h["hit"]], 99) < 0.86 * e_max / np.pi
     assert 200 < np.median(g[lit]) < 40_000
-    # the sky behind the temple is the env's radiance (≈ a few thousand cd/m²)
-    assert 500 < np.median(g[~h["hit"]]) < 20_000
+    # the sky behind the temple is the env map seen along the camera's rays (orientation of
+    # the env convention through Mitsuba), away from the temple's silhouette
+    from scipy.ndimage import binary_dilation
+
+    from rigs.lighting import sample_env
+
+    sky = ~binary_dilation(h["hit"], iterations=2)
+    sky[-2:] = sky[:2] = False
+    assert sky.sum() > 100
+    _, d = cam.rays()
+    expect = sample_env(L.env, d.reshape(cam.height, cam.width, 3))
+    ratio = img[sky] / expect[sky]
+    assert np.allclose(np.median(ratio, axis=0), 1.0, atol=0.03)
+    assert 500 < np.median(g[sky]) < 20_000
 
 
 def test_render_cache_hits_on_second_call(world):
