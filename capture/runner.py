@@ -30,10 +30,12 @@ Public objects
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import os
 import platform
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -42,7 +44,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from rigs.atomic import atomic_open
+from rigs.atomic import fsync_dir
 from rigs.errors import SessionError, UnlightError
 from rigs.exposure import format_exposure
 from rigs.model import BracketPlan, CameraSpec, Rig
@@ -856,62 +858,94 @@ class SessionRunner:
         return int(obj.event_time_ns or 0)
 
     def _download(self, link: _Link, key, handle: int, info) -> bool:
-        """Download ``handle`` to the frame's path (atomic, size-checked, hashed), journal
-        ``saved``, delete from the card when the rig says so. Retries after a disconnect."""
+        """Download ``handle`` to the frame's path, journal ``saved``, delete it from the card
+        when the rig says so.
+
+        The bytes go to a temporary file beside the target while being hashed; the size is
+        checked against the ObjectInfo, then fsync, rename, fsync of the directory (a reader
+        never sees half a file). After a disconnect the camera is waited for and the download
+        continues where it stopped (GetPartialObject from the bytes already on disk), after
+        checking that the handle still names the same object."""
         shot, frame, cid = key
         ext = _object_ext(int(info.format))
         rel = raw_path(cid, shot, frame, ext)
         dest = self.dir / rel
         expected = int(info.compressed_size)
-        for attempt in range(1, self.opt.download_attempts + 1):
-            cam = self._ensure_camera(link)
-            if attempt > 1:  # after a reconnect: is the handle still this object?
-                again = cam.object_info(handle)
-                if (int(again.compressed_size), int(again.format)) != (expected, int(info.format)):
-                    break
-            t0 = time.perf_counter()
-            t1 = t0
-            try:
-                with atomic_open(dest) as f:
-                    w = _HashingWriter(f)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".part", dir=dest.parent)
+        f = os.fdopen(fd, "wb")
+        w = _HashingWriter(f)
 
-                    def progress(done, total=expected, *_):
-                        self.display.download_progress(cid, int(done), int(total or expected))
+        def progress(done, total=expected, *_):
+            self.display.download_progress(cid, int(done), int(total or expected))
 
-                    self.display.download_progress(cid, 0, expected)
-                    cam.download(handle, w, progress=progress)
-                    t1 = time.perf_counter()
-                    if w.n != expected:
-                        raise BracketError(f"camera {cid}: object {handle}: downloaded {w.n} bytes, "
-                                           f"the camera announced {expected}")
-                t2 = time.perf_counter()
-                self.timings["download"] += t1 - t0
-                self.timings["fsync"] += t2 - t1
-            except BracketError as exc:
-                self._note(str(exc), "warning", camera=cid)
-                continue
-            except Exception as exc:  # noqa: BLE001
-                if _is_link_error(exc):
+        try:
+            for attempt in range(1, self.opt.download_attempts + 1):
+                cam = self._ensure_camera(link)
+                if attempt > 1:  # after a reconnect: does the handle still name this object?
+                    again = cam.object_info(handle)
+                    if (int(again.compressed_size), int(again.format)) != (expected, int(info.format)):
+                        self._note(f"camera {cid}: object {handle} changed while it was away "
+                                   f"(size/format); shooting the frame again", "warning", camera=cid)
+                        break
+                    if w.n:
+                        self._note(f"camera {cid}: continuing the download of shot {shot} frame "
+                                   f"{frame} at byte {w.n} of {expected}", camera=cid)
+                t0 = time.perf_counter()
+                self.display.download_progress(cid, w.n, expected)
+                try:
+                    cam.download(handle, w, offset=w.n, progress=progress, size=expected)
+                except Exception as exc:  # noqa: BLE001
+                    self.timings["download"] += time.perf_counter() - t0
+                    if not _is_link_error(exc):
+                        raise
                     self._drop_camera(link, f"disconnected during download: {exc}")
                     self._note(f"camera {cid}: disconnected while downloading shot {shot} frame "
-                               f"{frame} ({exc}); will download again when it is back", "warning",
-                               camera=cid)
+                               f"{frame} ({w.n} of {expected} bytes on disk: {exc}); will continue "
+                               f"when it is back", "warning", camera=cid)
                     continue
-                raise
-            self._frame("saved", key, file=rel, sha256=w.h.hexdigest(), size=w.n,
-                        ext=ext)
-            self.frames_this_run += 1
-            self.display.download_progress(cid, expected, expected)
-            if self.opt.analyze:
-                t0 = time.perf_counter()
-                self.analysis[f"{shot}/{frame}/{cid}"] = _analyze_quietly(dest)
-                self.timings["analyze"] += time.perf_counter() - t0
-            if link.spec.delete_after_download:
-                self._delete(link, key)
-            return True
-        self._frame("failed", key, error=f"download failed {self.opt.download_attempts} times",
-                    reshoot=True)
-        return False
+                t1 = time.perf_counter()
+                self.timings["download"] += t1 - t0
+                if w.n != expected:
+                    self._note(f"camera {cid}: object {handle}: downloaded {w.n} bytes, the camera "
+                               f"announced {expected}; downloading again", "warning", camera=cid)
+                    f.seek(0)
+                    f.truncate()
+                    w = _HashingWriter(f)
+                    continue
+                f.flush()
+                os.fsync(f.fileno())
+                f.close()
+                os.replace(tmp, dest)
+                fsync_dir(dest.parent)
+                self.timings["fsync"] += time.perf_counter() - t1
+                self._frame("saved", key, file=rel, sha256=w.h.hexdigest(), size=w.n, ext=ext)
+                self.frames_this_run += 1
+                self.display.download_progress(cid, expected, expected)
+                if self.opt.analyze:
+                    t0 = time.perf_counter()
+                    self.analysis[f"{shot}/{frame}/{cid}"] = _analyze_quietly(dest)
+                    self.timings["analyze"] += time.perf_counter() - t0
+                    self._check_reach(shot, frame, cid)
+                if link.spec.delete_after_download:
+                    self._delete(link, key)
+                return True
+            self._frame("failed", key, error=f"download of object {handle} failed "
+                        f"{self.opt.download_attempts} times", reshoot=True)
+            return False
+        finally:
+            if not f.closed:
+                f.close()
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+
+    def _check_reach(self, shot: int, frame: int, cid: str) -> None:
+        """Right after the frame that decides it: does the bracket reach the sun (the probe's
+        darkest frame has no clipped photosite — approximately: the sun on the mirror ball)
+        and the shadows (at most 1 % black photosites in the structure's brightest frame)?"""
+        w = _reach_warning(self.links[cid], shot, frame, self.analysis.get(f"{shot}/{frame}/{cid}"))
+        if w:
+            self._note(w, "warning", camera=cid, shot=shot, frame=frame, check="bracket-reach")
 
     def _delete(self, link: _Link, key) -> None:
         """Delete a saved frame's object from the card, only after checking the file on disk
@@ -958,8 +992,6 @@ class SessionRunner:
         missing = [k for k in keys if not self._done(k)]
         if missing:
             raise BracketError(f"{len(missing)} frames not captured, first {missing[0]}")
-        for w in _bracket_warnings(self):
-            self._note(w, "warning")
         from capture.resume import quarantine_orphans
         moved = quarantine_orphans(self.dir, self.state)
         if moved:
@@ -981,7 +1013,10 @@ class SessionRunner:
             downloads_recovered=self.recovered, timings_s=dict(self.timings),
             per_frame_s=list(self.per_frame_s), per_shot_s=list(self.per_shot_s),
             trigger_skew_us=list(self.trigger_skew_us),
-            event_skew_ms=list(self.event_skew_ms), warnings=list(self.warnings),
+            event_skew_ms=list(self.event_skew_ms),
+            warnings=[n["message"] for n in (st.notes if st else [])
+                      if n.get("check") == "bracket-reach" and n["message"] not in self.warnings]
+            + list(self.warnings),
             analysis=dict(self.analysis))
 
 
@@ -1002,33 +1037,18 @@ def _analyze_quietly(path: Path) -> dict[str, Any] | None:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
-def _bracket_warnings(runner: SessionRunner) -> list[str]:
-    """Does the bracket reach the sun (probe: the darkest frame has no clipped photosite) and
-    the shadows (structure: the brightest frame has few black photosites)?"""
-    out = []
-
-    def analysis(shot: int, frame: int, cid: str):
-        k = f"{shot}/{frame}/{cid}"
-        fs = runner.state.frames.get((shot, frame, cid))
-        if k not in runner.analysis and runner.opt.analyze and fs is not None and fs.file:
-            runner.analysis[k] = _analyze_quietly(runner.dir / fs.file)
-        return runner.analysis.get(k)
-
-    for cid, link in runner.links.items():
-        p = link.plan
-        eff = [float(p.exposures_s[i]) * p.nd_transmittance(i) / p.f_number ** 2 for i in range(p.frames)]
-        darkest, brightest = eff.index(min(eff)), eff.index(max(eff))
-        for shot in range(runner.shots):
-            if link.spec.role == "probe":
-                a = analysis(shot, darkest, cid)
-                if a and a.get("clipped", 0) > 0:
-                    out.append(f"shot {shot}: probe {cid}'s darkest frame ({darkest}) is still "
-                               f"clipped ({a['clipped']:.2%} of photosites): the bracket does not "
-                               f"reach the sun (add ND or a shorter exposure)")
-            else:
-                a = analysis(shot, brightest, cid)
-                if a and a.get("black", 0) > 0.01:
-                    out.append(f"shot {shot}: {cid}'s brightest frame ({brightest}) still has "
-                               f"{a['black']:.2%} black photosites: the bracket does not reach "
-                               f"the shadows (add a longer exposure)")
-    return out
+def _reach_warning(link: _Link, shot: int, frame: int, a: dict[str, Any] | None) -> str | None:
+    """The warning for ``frame`` if it is the one that shows the bracket falls short."""
+    if not a or "clipped" not in a:
+        return None
+    p, cid = link.plan, link.spec.id
+    eff = [float(p.exposures_s[i]) * p.nd_transmittance(i) / p.f_number ** 2 for i in range(p.frames)]
+    darkest, brightest = eff.index(min(eff)), eff.index(max(eff))
+    if link.spec.role == "probe" and frame == darkest and a["clipped"] > 0:
+        return (f"shot {shot}: probe {cid}'s darkest frame ({frame}) is still clipped "
+                f"({a['clipped']:.3%} of photosites): the bracket does not reach the sun "
+                f"(add ND or a shorter exposure)")
+    if link.spec.role == "structure" and frame == brightest and a["black"] > 0.01:
+        return (f"shot {shot}: {cid}'s brightest frame ({frame}) still has {a['black']:.2%} "
+                f"black photosites: the bracket does not reach the shadows (add a longer exposure)")
+    return None

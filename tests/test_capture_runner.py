@@ -160,6 +160,9 @@ def test_disconnect_mid_download_downloads_again_not_reshoots(tmp_path):
     f = st.frames[(0, 2, "structure")]
     assert f.attempts == 1 and not f.reshoot and s.reshoots == 0
     assert any("disconnected while downloading" in n.get("message", "") for n in st.notes)
+    # GetPartialObject picks up where the link dropped: bytes already on disk are kept
+    cont = [n["message"] for n in st.notes if "continuing the download" in n.get("message", "")]
+    assert cont and " at byte 0 " not in cont[0], cont
     assert hashes(tmp_path / "S") == hashes(ref)
 
 
