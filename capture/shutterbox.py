@@ -10,6 +10,7 @@ Public objects
 --------------
 - :class:`ShutterBox` — ``open(url)``, ``hello()``, ``fire(channels, hold_ms)``,
   ``bulb(channels, duration_ms)``, ``status()``, ``release()``, ``close()``
+- :func:`find_shutterboxes` — which serial ports have a box on them (``capture devices``)
 - :class:`BoxInfo`, :class:`FireResult`, :class:`BoxStatus`, :class:`Reply`
 - :func:`encode_command`, :func:`parse_reply`, :func:`channel_mask`
 - errors: :class:`ShutterBoxError` (base), :class:`ShutterBoxTimeout` (no answer),
@@ -413,3 +414,35 @@ class ShutterBox:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def find_shutterboxes(ports: Iterable[str] | None = None, *, baud: int = 115200,
+                      open_timeout_s: float = 2.5) -> list[tuple[str, BoxInfo]]:
+    """The serial ports that answer ``HELLO`` as an unlight shutter box.
+
+    Parameters
+    ----------
+    ports : iterable of str, optional
+        Ports or URLs to try; default: every USB serial port pyserial lists (ports without a
+        USB vendor id — built-in UARTs, Bluetooth — are not probed: they may be other
+        devices that a stray ``HELLO`` would confuse).
+    open_timeout_s : float
+        Per port; an Arduino needs 1-2 s after the port opens (DTR reset).
+
+    Returns
+    -------
+    list of (port, BoxInfo)
+    """
+    if ports is None:
+        from serial.tools import list_ports
+
+        ports = [p.device for p in list_ports.comports() if getattr(p, "vid", None) is not None]
+    found = []
+    for port in ports:
+        try:
+            with ShutterBox.open(port, baud=baud, open_timeout_s=open_timeout_s) as box:
+                if box.info is not None:
+                    found.append((port, box.info))
+        except ShutterBoxError:
+            continue
+    return found

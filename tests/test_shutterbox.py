@@ -451,3 +451,14 @@ def test_cli_sim_shutterbox_serves_until_terminated():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_find_shutterboxes_probes_only_what_answers():
+    from capture.shutterbox import find_shutterboxes
+
+    box = VirtualShutterBox(channels=3).start()
+    try:
+        found = find_shutterboxes([box.path, "loop://", "/nonexistent/tty"], open_timeout_s=0.3)
+        assert [(p, i.channels) for p, i in found] == [(box.path, 3)]
+    finally:
+        box.stop()
