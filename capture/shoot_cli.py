@@ -18,7 +18,6 @@ import json
 import re
 import sys
 import time
-from fractions import Fraction
 from pathlib import Path
 
 from rigs.errors import UnlightError

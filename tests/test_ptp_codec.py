@@ -14,7 +14,7 @@ from capture.ptp.canon import EosRecord, encode_eos_events, parse_eos_events
 from capture.ptp.codec import (FORM_ENUM, FORM_NONE, FORM_RANGE, Container, DeviceInfo,
                                DevicePropDesc, ObjectInfo, Reader, StorageInfo)
 from capture.ptp.codes import (CanonEvent, DataType, EventCode, ObjectFormat, OperationCode,
-                               ResponseCode, op_name, response_name)
+                               op_name, response_name)
 from capture.ptp.nikon import encode_check_event, parse_check_event
 from capture.ptp.ptpip import PtpIpFraming, PtpIpParser
 from capture.ptp.session import (NEED_DATA, Command, ContainerParser, DataChunk, DataEnd,

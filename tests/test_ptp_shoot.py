@@ -126,3 +126,13 @@ def test_shoot_the_virtual_world(tmp_path, vendor, role, mitsuba_variant):
         assert _exif(tmp_path / f["file"]) == (t, 8.0, 100)
         with rawpy.imread(str(tmp_path / f["file"])) as raw:
             assert raw.raw_image_visible.size > 1000
+
+
+def test_shoot_delete_and_next_shot(tmp_path):
+    cam = VirtualPtpCamera("nikon")
+    with serve(cam, "memory") as (url, _):
+        shoot(url, tmp_path, [Fraction(1, 60)], delete=True)
+        assert cam.objects == {}
+        s2 = shoot(url, tmp_path, [Fraction(1, 60), Fraction(1, 30)])
+    assert s2["shot"] == 1 and len(cam.objects) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0000_00.dng", "0001_00.dng", "0001_01.dng"]

@@ -5,7 +5,6 @@ registry, DeviceInfoChanged."""
 from __future__ import annotations
 
 import socket
-import struct
 
 import pytest
 

@@ -23,7 +23,7 @@ Photography Devices", clauses 5 (datatypes), 5.5 (datasets), D.7 (USB generic co
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codes import ContainerType, DataType

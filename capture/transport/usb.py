@@ -36,7 +36,6 @@ def default_backend():
     """libusb-1.0 from the ``libusb_package`` wheel (no system package needed)."""
     try:
         import libusb_package
-        import usb.backend.libusb1
     except ImportError as exc:
         raise TransportError(f"USB support needs pyusb and libusb-package: {exc}") from None
     be = libusb_package.get_libusb1_backend()
