@@ -39,8 +39,8 @@ def register(s):
                    help="shot of the default schedule: 3 views × (sunny-morning, sunny-afternoon, "
                         "overcast) → 0..8 (default 0)")
     p.add_argument("--lighting", default=None,
-                   help="override the shot's lighting preset (sunny-morning, sunny-afternoon, "
-                        "hazy, overcast, sunset)")
+                   help="a lighting preset instead of the schedule (sunny-morning, sunny-afternoon, "
+                        "hazy, overcast, sunset); --shot then picks the structure view")
     p.add_argument("--quick", action="store_true", help="small images, fewer samples")
     p.add_argument("--quality", choices=("test", "quick", "default", "reference"), default=None,
                    help="render quality (default: default; --quick means quick)")

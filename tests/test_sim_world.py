@@ -163,3 +163,19 @@ def test_bracket_cli_writes_dngs_radiance_and_manifest(world, tmp_path, capsys):
             assert r.raw_image_visible.shape == rad.shape[:2]
     assert main(["sim", "bracket", "--out", str(out), "--shot", "42"]) == 1
     assert "--shot" in capsys.readouterr().err
+
+
+def test_ground_truth_export(world, tmp_path):
+    from calibrate.exr import read_exr
+    from rigs.lighting import load_sun
+    from sim.building import read_ply
+
+    paths = world.write_ground_truth(tmp_path / "truth")
+    mesh = read_ply(paths["mesh"])
+    assert mesh.n_triangles == world.mesh.n_triangles and len(mesh.charts) == len(world.mesh.charts)
+    albedo, _ = read_exr(paths["albedo"])
+    assert np.array_equal(albedo, world.albedo)
+    assert set(paths["lighting"]) == {"sunny-morning", "sunny-afternoon", "overcast"}
+    assert paths["lighting"]["overcast"]["sun"] is None
+    sun = load_sun(paths["lighting"]["sunny-morning"]["sun"])
+    assert sun.to_sun == pytest.approx(world.lighting_named("sunny-morning").sun.to_sun)
