@@ -29,9 +29,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+CPU: list[float] = [0.0]
+
+
 def _t(fn):
-    t0 = time.perf_counter()
+    """Wall seconds of fn(); the process CPU seconds (all threads) go to CPU[0]: on a
+    shared machine CPU time says more than wall time."""
+    t0, c0 = time.perf_counter(), time.process_time()
     out = fn()
+    CPU[0] = time.process_time() - c0
     return out, time.perf_counter() - t0
 
 
@@ -56,13 +62,15 @@ def main() -> int:
     for lvl in levels:
         m, dt = _t(lambda: build_temple(lvl if not lvl.isdigit() else int(lvl)))
         rows.append({"what": f"build_temple({lvl})", "size": f"{m.n_triangles} tris, {len(m.charts)} charts",
-                     "seconds": round(dt, 3)})
+                     "seconds": round(dt, 3), "cpu_s": round(CPU[0], 3)})
     mesh = build_temple(st.detail)
     _, dt = _t(lambda: albedo_texture(mesh, st.texture_px))
-    rows.append({"what": "albedo_texture", "size": f"{st.texture_px}²", "seconds": round(dt, 3)})
+    rows.append({"what": "albedo_texture", "size": f"{st.texture_px}²", "seconds": round(dt, 3),
+                 "cpu_s": round(CPU[0], 3)})
     w, h = st.env_size
     _, dt = _t(lambda: lighting("sunny-afternoon", width=w, height=h))
-    rows.append({"what": "lighting(sunny-afternoon)", "size": f"{w}×{h}", "seconds": round(dt, 3)})
+    rows.append({"what": "lighting(sunny-afternoon)", "size": f"{w}×{h}", "seconds": round(dt, 3),
+                 "cpu_s": round(CPU[0], 3)})
 
     with tempfile.TemporaryDirectory(prefix="bench-sim-") as cache:
         warm = VirtualWorld("test", cache_dir=cache)
@@ -72,15 +80,17 @@ def main() -> int:
         img, dt = _t(lambda: world.radiance("structure", 3))
         W, H = st.structure_size
         rows.append({"what": "structure view (sunny-afternoon)", "size": f"{W}×{H} @ {st.spp} spp, depth {st.max_depth}",
-                     "seconds": round(dt, 2), "msamples_per_s": round(W * H * st.spp / dt / 1e6, 2)})
+                     "seconds": round(dt, 2), "cpu_s": round(CPU[0], 2),
+                     "msamples_per_s": round(W * H * st.spp / dt / 1e6, 2)})
         _, dt = _t(lambda: world.radiance("structure", 6))
         rows.append({"what": "structure view (overcast)", "size": f"{W}×{H} @ {st.spp} spp, depth {st.max_depth}",
-                     "seconds": round(dt, 2), "msamples_per_s": round(W * H * st.spp / dt / 1e6, 2)})
+                     "seconds": round(dt, 2), "cpu_s": round(CPU[0], 2),
+                     "msamples_per_s": round(W * H * st.spp / dt / 1e6, 2)})
         _, dt = _t(lambda: world.radiance("probe", 3))
         PW, PH = st.probe_size
         rows.append({"what": "probe view (sunny-afternoon)",
                      "size": f"{PW}×{PH} @ {st.probe_spp} spp, spheres {st.probe_sphere_spp} spp",
-                     "seconds": round(dt, 2)})
+                     "seconds": round(dt, 2), "cpu_s": round(CPU[0], 2)})
         _, dt = _t(lambda: world.radiance("structure", 3))
         rows.append({"what": "structure view, cached", "size": f"{W}×{H}", "seconds": round(dt, 3)})
         world.set_shot(3)
@@ -91,12 +101,14 @@ def main() -> int:
                      "seconds": round(dt, 3)})
 
     width = max(len(r["what"]) for r in rows)
-    print(f"sim benchmark ({quality} sizes, {variant}, {os.cpu_count()} CPUs)")
+    print(f"sim benchmark ({quality} sizes, {variant}, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f})")
     for r in rows:
         extra = f"  {r['msamples_per_s']} Msamples/s" if "msamples_per_s" in r else ""
-        print(f"  {r['what']:<{width}}  {r['size']:<44} {r['seconds']:>8} s{extra}")
+        cpu = f"  (cpu {r['cpu_s']} s)" if "cpu_s" in r else ""
+        print(f"  {r['what']:<{width}}  {r['size']:<44} {r['seconds']:>8} s{cpu}{extra}")
     res = {"stage": "sim", "quick": args.quick, "quality": quality, "variant": variant_info(),
-           "cpus": os.cpu_count(), "rows": rows}
+           "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2), "rows": rows}
     out = ROOT / "benchmarks" / "results" / "sim.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")

@@ -127,3 +127,17 @@ def test_presets_and_save(tmp_path):
     assert lighting("overcast", width=128, height=64).save(tmp_path / "o")["sun"] is None
     with pytest.raises(SkyError, match="unknown lighting preset 'noon'"):
         lighting("noon")
+
+
+def test_sun_position_agrees_with_calibrates_independent_ephemeris():
+    # calibrate/ephemeris.py is a separate implementation (no parallax, no ΔT): the two
+    # must agree to its stated ~0.02° over the day
+    from calibrate.ephemeris import solar_azimuth_elevation
+
+    tz = timezone(timedelta(hours=3))
+    for hour in (7, 9, 12, 15, 18):
+        when = datetime(2004, 6, 15, hour, 10, tzinfo=tz)
+        p = sun_position(when, 37.9715, 23.7267, elevation_m=150.0)
+        az, el = solar_azimuth_elevation(when, 37.9715, 23.7267)
+        assert el == pytest.approx(p.elevation_deg, abs=0.03)
+        assert (az - p.azimuth_deg + 180) % 360 - 180 == pytest.approx(0.0, abs=0.05)
