@@ -12,7 +12,7 @@ Measured (each Mitsuba variant in its own subprocess: the variant is per process
    rays + sun visibility), per splat (weights + footprint), per iteration (all photos), and
    for llvm_ad_rgb the whole solve to convergence (target: < 5 min on 2 cores);
 2. how one iteration's time grows with photo resolution, texture resolution and triangle
-   count (3 sizes each, llvm_ad_rgb, 3 photos).
+   count (3 sizes each, llvm_ad_rgb, 3 photos; the second iteration, after the JIT warm-up).
 
 Prints a table and writes benchmarks/results/solve.json.
 
@@ -84,7 +84,8 @@ def worker(args) -> None:
     from solve.iterate import SolveSettings, prepare_photo, solve_albedo
 
     inp = load_scene_json(args.scene)
-    s = SolveSettings(iterations=args.iterations, spp=args.spp, final_render=False)
+    s = SolveSettings(iterations=args.iterations, spp=args.spp, final_render=False,
+                      min_iterations=min(2, args.iterations))
     out = {"variant": variant, "photos": len(inp.photos), "size": [inp.photos[0].camera.width,
                                                                      inp.photos[0].camera.height],
            "texture": inp.texture_size[0]}
@@ -101,9 +102,13 @@ def worker(args) -> None:
     out["solve_s"] = time.perf_counter() - t0 + out["geometry_pass_s"]
     its = [h for h in r.history if not h.get("final")]
     out["iterations"] = len(its)
-    out["iteration_s"] = float(np.mean([h["seconds"] for h in its]))
-    out["render_s"] = float(np.mean([t for h in its for t in h["render_s"]]))
-    out["update_s"] = float(np.mean([h["update_s"] for h in its]))
+    # the first iteration includes the JIT compilation of the render kernels (llvm/cuda):
+    # steady-state times are the mean over the later iterations when there are any
+    warm = its[1:] if len(its) > 1 else its
+    out["first_iteration_s"] = its[0]["seconds"]
+    out["iteration_s"] = float(np.mean([h["seconds"] for h in warm]))
+    out["render_s"] = float(np.mean([t for h in warm for t in h["render_s"]]))
+    out["update_s"] = float(np.mean([h["update_s"] for h in warm]))
     out["residual"] = [h["residual"] for h in its]
     out["change"] = [h["change"] for h in its]
     out["converged"] = r.converged
@@ -168,7 +173,7 @@ def main(argv=None) -> int:
                 # 3 photos: one viewpoint under each lighting
                 sc = make_scene(d, size, tex, det, min(cfg["photo_spp"], 36), cfg["env"], shots=[0, 3, 6])
                 print(f"[bench_solve] sweep {kind}={val} ...", flush=True)
-                rows.append({"value": val, **run_worker(sc, "llvm_ad_rgb", cfg["spp"], 1)})
+                rows.append({"value": val, **run_worker(sc, "llvm_ad_rgb", cfg["spp"], 2)})
             results["sweeps"][kind] = rows
     results["machine"]["load_avg_end"] = os.getloadavg()
     results["stage"] = "solve"
@@ -213,7 +218,7 @@ def print_table(r: dict) -> None:
         print(f"{v['variant']:<12} {v['photos']:>6} {v['triangles']:>7} {v['render_s']:>9.2f} {v['raycast_s']:>9.2f} "
               f"{v['splat_s']:>8.3f} {v['iteration_s']:>8.1f} {v['iterations']:>5} {v['solve_s']:>8.1f}")
     for kind, rows in r.get("sweeps", {}).items():
-        print(f"\niteration time vs {kind} (llvm_ad_rgb, 3 photos, 1 iteration)")
+        print(f"\niteration time vs {kind} (llvm_ad_rgb, 3 photos, 2nd iteration: JIT warm)")
         print(f"{kind:>12} {'tris':>7} {'render s':>9} {'raycast s':>9} {'splat s':>8} {'iter s':>8}")
         for row in rows:
             if "error" in row:

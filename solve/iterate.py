@@ -81,6 +81,10 @@ class SolveSettings:
     boundary_falloff : apply the occlusion/shadow falloffs (False: cos × valid only)
     weights : WeightSettings
     final_render : render once more after the last update (final residual maps)
+    average_last : once the residual has stopped improving, the result is the mean of the
+        last ``average_last`` iterates (all on the plateau): near the fixed point each
+        iterate is ρ*·(1 + ε_k) with nearly independent render noise ε_k, so averaging
+        them cuts the noise by ≈ √average_last without bias (1: no averaging)
     """
 
     iterations: int = 8
@@ -98,6 +102,7 @@ class SolveSettings:
     boundary_falloff: bool = True
     weights: WeightSettings = field(default_factory=WeightSettings)
     final_render: bool = True
+    average_last: int = 3
 
     def __post_init__(self) -> None:
         def bad(k, v, why):
@@ -306,6 +311,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     def mean_res(res: list[float]) -> float:
         return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
 
+    iterates: list[np.ndarray] = []
     for it in range(s.iterations):
         t_it = time.perf_counter()
         res, render_s = render_all(it, False)
@@ -335,7 +341,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
         rho = new
-        renderer.set_albedo(rho.reshape(th, tw, 3))
+        iterates.append(rho)
         residual = mean_res(res)
         rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change,
                "updated_texels": int(upd.sum()), "render_s": render_s,
@@ -350,6 +356,14 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                 stop_reason, converged = "residual stopped improving", True
         if converged:
             break
+        renderer.set_albedo(rho.reshape(th, tw, 3))
+    averaged = 1
+    if stop_reason == "residual stopped improving" and s.average_last > 1:
+        averaged = min(s.average_last, len(iterates))
+        rho = np.mean(iterates[-averaged:], axis=0)
+    if history:
+        history[-1]["averaged_iterates"] = averaged
+    renderer.set_albedo(rho.reshape(th, tw, 3))
     if s.final_render:
         t_it = time.perf_counter()
         res, render_s = render_all(len(history), True)

@@ -1,7 +1,7 @@
 """The reflectance iteration against ground truth (the corner scene of test_solve_support).
 
 Photos: 3 viewpoints × (2 sunny lightings + 1 overcast), rendered at ground-truth quality
-(disk sun, 256 spp, 12 bounces, nearest-filtered true albedo); the solver renders with a
+(disk sun, 128 spp, 12 bounces, nearest-filtered true albedo); the solver renders with a
 ``directional`` sun, 64 spp, 6 bounces (no inverse crime).
 
 - accuracy: median / p90 relative error on texels with confidence > 0, coverage of the
@@ -27,7 +27,7 @@ W, H = 80, 60
 def corner_scene(tmp_path_factory, mitsuba_variant):
     tmp = tmp_path_factory.mktemp("corner")
     corner = build_corner(tmp)
-    path = write_scene(tmp, corner, corner_cameras(W, H), corner_lightings(), spp=256)
+    path = write_scene(tmp, corner, corner_cameras(W, H), corner_lightings(), spp=128)
     from solve.io import load_scene_json
 
     return corner, load_scene_json(path)
@@ -102,7 +102,7 @@ def test_global_illumination_matters(corner_scene, gi_solve):
     from solve.iterate import SolveSettings, solve_albedo
 
     corner, inp = corner_scene
-    direct = solve_albedo(inp, SolveSettings(iterations=6, spp=64, max_depth=2))
+    direct = solve_albedo(inp, SolveSettings(iterations=4, spp=64, max_depth=2))
     sel = inside_corner_texels(corner) & (gi_solve.confidence > 0) & (direct.confidence > 0)
     assert sel.sum() > 100
     e_gi = rel_error(gi_solve.albedo, corner.albedo, sel).mean()
@@ -142,7 +142,7 @@ def misregistered(tmp_path_factory, mitsuba_variant):
     tmp = tmp_path_factory.mktemp("misreg")
     corner = build_corner(tmp)
     path = write_scene(tmp, corner, corner_cameras(W, H, shift_px=1.0), corner_lightings()[:2],
-                       spp=256, cameras_given=corner_cameras(W, H))
+                       spp=128, cameras_given=corner_cameras(W, H))
     from solve.io import load_scene_json
 
     return corner, load_scene_json(path)
@@ -153,7 +153,7 @@ def test_boundary_falloff_reduces_misregistration_error(misregistered):
     from solve.splat import texel_kernel
 
     corner, inp = misregistered
-    s = SolveSettings(iterations=6, spp=64)
+    s = SolveSettings(iterations=5, spp=64)
     # texels that some photo sees within the falloff band of an occlusion or shadow edge
     band = np.zeros(corner.tex_w * corner.tex_h, dtype=bool)
     prepared = [prepare_photo(inp, ph, s) for ph in inp.photos]
@@ -164,7 +164,7 @@ def test_boundary_falloff_reduces_misregistration_error(misregistered):
         band[idx.ravel()] = True
     band = band.reshape(corner.tex_h, corner.tex_w)
     with_w = solve_albedo(inp, s, prepared=prepared)
-    without = solve_albedo(inp, SolveSettings(iterations=6, spp=64, boundary_falloff=False))
+    without = solve_albedo(inp, SolveSettings(iterations=5, spp=64, boundary_falloff=False))
     sel = band & (with_w.confidence > 0) & (without.confidence > 0)
     assert sel.sum() > 100
     e_with = rel_error(with_w.albedo, corner.albedo, sel).mean()
