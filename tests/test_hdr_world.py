@@ -19,7 +19,7 @@ def test_world_bracket_recovers_rendered_radiance(tmp_path, role, mitsuba_varian
     from sim.bracket_cli import write_bracket
     from sim.world import VirtualWorld
 
-    world = VirtualWorld("test", seed=3, cache_dir=tmp_path / "cache")
+    world = VirtualWorld("quick", seed=3, cache_dir=tmp_path / "cache")
     out = tmp_path / role
     manifest = write_bracket(world, role, 0, out)
     frames = manifest["frames"]
@@ -37,12 +37,13 @@ def test_world_bracket_recovers_rendered_radiance(tmp_path, role, mitsuba_varian
         e = cam * k
         ok |= (e.min(-1) >= 0.05) & (e.max(-1) <= 0.9)
     # the demosaic cannot be right across silhouette edges of a few-pixel render: compare
-    # where the truth is locally smooth (3×3 max/min within 30 %)
+    # where the truth (a Monte Carlo render: per-pixel noise the demosaic cannot know) is
+    # locally smooth in every channel (3×3 max/min within 15 %)
     import cv2
 
-    lum = truth.mean(-1).astype(np.float32)
     k3 = np.ones((3, 3), np.uint8)
-    smooth = cv2.dilate(lum, k3) <= 1.3 * np.maximum(cv2.erode(lum, k3), 1e-12)
+    smooth = np.all([cv2.dilate(truth[..., c], k3) <= 1.15 * np.maximum(cv2.erode(truth[..., c], k3), 1e-12)
+                     for c in range(3)], axis=0)
     mask = ok & smooth & (meta["channels"]["clipped"] == 0)
     mask[:3] = mask[-3:] = False
     mask[:, :3] = mask[:, -3:] = False
