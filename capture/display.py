@@ -58,6 +58,13 @@ class QuietDisplay:
     def frame_done(self, shot: int, frame: int, analysis: dict[str, Any]) -> None: ...
     def message(self, level: str, text: str) -> None: ...
 
+    def prompt(self, text: str) -> None:
+        """Ask the operator to do something and wait for Enter."""
+        import sys
+
+        print(f"unlight: {text}", file=sys.stderr, flush=True)
+        sys.stdin.readline()
+
 
 class Display(QuietDisplay):
     """The live field display (rich.live.Live on stderr)."""
@@ -166,6 +173,19 @@ class Display(QuietDisplay):
     def message(self, level: str, text: str) -> None:
         with self._lock:
             self._messages.append((level, text))
+
+    def prompt(self, text: str) -> None:
+        """Pause the live table, ask, wait for Enter, carry on."""
+        live = self._live
+        if live is not None:
+            live.stop()
+        try:
+            self.console.print(f"[bold yellow]▶ {text}[/]")
+            input()
+        finally:
+            if live is not None:
+                live.start()
+        self.message("info", f"operator: {text.split(',')[0]} — done")
 
     def summary(self, summary: Any) -> None:
         """The final table (after :meth:`stop`)."""

@@ -114,7 +114,28 @@ class Hooks:
         """Called before the exposures of a frame are set (also before a reshoot)."""
 
     def nd_change(self, camera: str, nd_from: float | None, nd_to: float) -> None:
-        """A camera's bracket needs a different ND filter from this frame on."""
+        """A camera's bracket needs a different ND filter from this frame on (called before
+        the frame's exposure is set; a field rig asks the operator to change the filter)."""
+
+
+class FieldHooks(Hooks):
+    """Real rigs: ask the operator to change ND filters when the bracket says so.
+
+    Parameters
+    ----------
+    ask : callable(str) -> None
+        Shows the request and returns once the filter is on (the display's ``prompt``);
+        None: only journal and show a note (filters on motorised wheels, or unattended).
+    """
+
+    def __init__(self, ask=None):
+        self.ask = ask
+
+    def nd_change(self, camera: str, nd_from: float | None, nd_to: float) -> None:
+        if self.ask is None:
+            return
+        what = "remove the ND filter from" if nd_to == 0 else f"put the ND {nd_to:g} filter on"
+        self.ask(f"{what} camera {camera}, then press Enter")
 
 
 @dataclass
@@ -329,7 +350,8 @@ class SessionRunner:
         self.box: ShutterBox | None = None
         self._box_free_at = 0.0
         self._tries: dict[tuple[int, int, str], int] = {}
-        self._jlock = threading.Lock()
+        self._resumed = False
+        self._jlock = threading.RLock()  # journal + in-memory state move together
         self._rig_toml = rig_toml
         self._header_extra = dict(header_extra or {})
         self.timings: dict[str, float] = {k: 0.0 for k in
@@ -357,8 +379,9 @@ class SessionRunner:
 
     def _frame(self, typ: str, fs_key: tuple[int, int, str], **fields: Any) -> None:
         shot, frame, cam = fs_key
-        self._log({"type": typ, "shot": shot, "frame": frame, "camera": cam, **fields})
-        self._apply(typ, fs_key, fields)
+        with self._jlock:
+            self._log({"type": typ, "shot": shot, "frame": frame, "camera": cam, **fields})
+            self._apply(typ, fs_key, fields)
 
     def _apply(self, typ: str, key, fields: dict[str, Any]) -> None:
         """Keep the in-memory state in step with the journal (same rules as rebuild)."""
@@ -409,6 +432,7 @@ class SessionRunner:
                     f"{h.get('plan')!r}; use `unlight capture resume {self.dir}` or another --out")
             self.journal = Journal(jpath)
             self.state = state
+            self._resumed = True
         else:
             self.dir.mkdir(parents=True, exist_ok=True)
             self.journal = Journal(jpath)
@@ -672,7 +696,9 @@ class SessionRunner:
             link = self.links[cid]
             nd = link.plan.nd[frame]
             if link.nd != nd:
-                self.hooks.nd_change(cid, link.nd, nd)
+                # a resumed run does not know which filter the lens wears after the crash
+                if link.nd is not None or nd != 0 or self._resumed:
+                    self.hooks.nd_change(cid, link.nd, nd)
                 if link.nd is not None:
                     self._note(f"camera {cid}: ND {link.nd:g} → {nd:g} from shot {shot} frame {frame}",
                                camera=cid)

@@ -52,6 +52,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a camera's new object after a release")
     p.add_argument("--reconnect-timeout", type=float, default=300.0, metavar="S",
                    help="seconds to wait for a camera or box that went away (default 300)")
+    p.add_argument("--no-prompt", action="store_true",
+                   help="do not stop to ask for ND filter changes (filters handled otherwise); "
+                   "also the default when stdin is not a terminal")
 
 
 def _options(args):
@@ -84,7 +87,7 @@ def _real_wiring(rig):
 
         def open_box():
             return ShutterBox.open(sb.port, baud=sb.baud)
-    return connect, open_box, None
+    return connect, open_box
 
 
 def _sim_quality(args) -> str:
@@ -94,19 +97,21 @@ def _sim_quality(args) -> str:
 
 
 def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir):
-    from capture.runner import Hooks, SessionRunner
+    from capture.runner import FieldHooks, SessionRunner
 
     sim = None
+    display = _display(args)
     if simulate:
         from sim.rig import SimulatedRig  # the only place capture reaches into sim
 
-        sim = SimulatedRig(rig, plan=plan, seed=seed, quality=quality)
+        sim = SimulatedRig(rig, plan=plan, seed=seed, quality=quality, shots=shots)
         connect, open_box, hooks = sim.connect, sim.open_box, sim.hooks
     else:
-        connect, open_box, hooks = _real_wiring(rig)
-    display = _display(args)
+        connect, open_box = _real_wiring(rig)
+        ask = None if (args.no_prompt or not sys.stdin.isatty()) else display.prompt
+        hooks = FieldHooks(ask)
     runner = SessionRunner(session_dir, rig, rig_toml=rig_toml, plan=plan, shots=shots,
-                           connect=connect, open_box=open_box, hooks=hooks or Hooks(),
+                           connect=connect, open_box=open_box, hooks=hooks,
                            display=display, options=_options(args), header_extra=header)
     try:
         summary = None

@@ -85,10 +85,15 @@ class SimulatedRig:
     quick : bool
         The world's ``"quick"`` quality (small images); ``UNLIGHT_SIM_QUALITY`` overrides
         (tests use ``"test"``).
+    quality : str, optional
+        The world's quality preset, overriding ``quick``.
+    shots : int
+        How many shots the session has (the world gets enough viewpoints for each to be a
+        different (view, lighting); 9 or fewer: the world's default 3 views × 3 lightings).
     """
 
     def __init__(self, rig: Rig, *, plan: str | None = None, seed: int = 0, quick: bool = False,
-                 quality: str | None = None):
+                 quality: str | None = None, shots: int = 9):
         from sim.ptp_camera import VirtualPtpCamera
         from sim.shutterbox import VirtualShutterBox
         from sim.world import VirtualWorld
@@ -98,7 +103,13 @@ class SimulatedRig:
         self.lock = threading.RLock()
         self.current = (0, 0)
         self.nd: dict[str, float] = {}
-        self.world = VirtualWorld(quality or _quality_from_env(quick), rig=rig, seed=self.seed)
+        # the world's default schedule is views × 3 lightings, lighting-major: enough views
+        # that every shot of the session is its own (view, lighting)
+        from sim.world import DEFAULT_LIGHTINGS
+
+        views = max(3, -(-int(shots) // len(DEFAULT_LIGHTINGS)))
+        self.world = VirtualWorld(quality or _quality_from_env(quick), rig=rig, seed=self.seed,
+                                  views=views)
         self.cameras: dict[str, VirtualPtpCamera] = {}
         self.urls: dict[str, str] = {}
         self._servers: dict[str, Any] = {}

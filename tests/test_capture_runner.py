@@ -355,3 +355,31 @@ def test_existing_session_of_another_plan_is_refused(tmp_path):
     with pytest.raises(SessionError, match="already a session of rig 'virtual' plan 'sunny'"):
         SessionRunner(tmp_path / "S", rig, rig_toml="", plan="cloudy", shots=1,
                       connect=lambda s: None, open_box=lambda: None).run()
+
+
+def test_field_hooks_ask_for_nd_filter_changes(tmp_path):
+    """A real rig: the operator is asked to put on / take off the ND filter when the probe's
+    bracket changes density (the sunny plan: ND 3 for frames 0-2, none from frame 3)."""
+    from capture.runner import FieldHooks
+
+    asked = []
+    text = rig_toml()
+    rig = load(text)
+    sim = SimulatedRig(rig, seed=3, quality="test")
+
+    class Both(FieldHooks):  # the real rig's hooks, with the virtual world moved along
+        def shot_info(self, shot):
+            return sim.hooks.shot_info(shot)
+
+        def before_frame(self, shot, frame, requested):
+            sim.hooks.before_frame(shot, frame, requested)
+
+    try:
+        runner = SessionRunner(tmp_path / "S", rig, rig_toml=text, plan="sunny", shots=2,
+                               connect=sim.connect, open_box=sim.open_box,
+                               hooks=Both(asked.append), options=RunOptions(**FAST))
+        assert runner.run().complete
+    finally:
+        sim.close()
+    assert asked == ["put the ND 3 filter on camera probe, then press Enter",
+                     "remove the ND filter from camera probe, then press Enter"] * 2
