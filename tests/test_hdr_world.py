@@ -54,3 +54,51 @@ def test_world_bracket_recovers_rendered_radiance(tmp_path, role, mitsuba_varian
                       "clipped_fraction": res["clipped_fraction"]}))
     assert med < 0.01 and p95 < 0.04, (med, p95)
     assert meta["exposures"] == [f["exposure_s"] for f in frames]
+
+
+@pytest.mark.slow
+def test_world_session_to_lighting(tmp_path, mitsuba_variant):
+    """A session journal of one virtual-world shot → HDR per camera → the probe code's
+    lighting recovery: the sun comes back in direction and irradiance."""
+    import hashlib
+    import math
+
+    from calibrate.session import calibrate_session
+    from rigs.exposure import format_exposure
+    from rigs.session import Journal, raw_path
+    from sim.world import VirtualWorld
+
+    world = VirtualWorld("quick", seed=3, cache_dir=tmp_path / "cache")
+    s = tmp_path / "S"
+    s.mkdir()
+    j = Journal(s / "journal.jsonl")
+    j.append({"type": "session", "version": 1, "rig": world.rig.to_dict(), "plan": "sunny", "shots": 1})
+    j.append({"type": "shot", "shot": 0,
+              "cameras": {r: world.camera(r, 0).to_dict() for r in ("structure", "probe")}})
+    for role in ("structure", "probe"):
+        for k, (st, blob) in enumerate(world.bracket(role, shot=0)):
+            nd = -math.log10(st["nd_transmittance"])
+            req = {"exposure_s": format_exposure(st["exposure_s"]), "f_number": st["f_number"],
+                   "iso": st["iso"], "nd": nd}
+            base = {"shot": 0, "frame": k, "camera": role}
+            j.append({"type": "planned", **base, "requested": req})
+            j.append({"type": "exposure_set", **base, "reported": req})
+            j.append({"type": "fired", **base})
+            j.append({"type": "matched", **base, "handle": k})
+            rel = raw_path(role, 0, k, "dng")
+            (s / rel).parent.mkdir(parents=True, exist_ok=True)
+            (s / rel).write_bytes(blob)
+            j.append({"type": "saved", **base, "file": rel, "sha256": hashlib.sha256(blob).hexdigest(),
+                      "size": len(blob)})
+    j.close()
+    res = calibrate_session(s)
+    assert not res["failures"], res["failures"]
+    lit = res["lighting"]["0000"]
+    assert lit["ok"] and (s / "calibrated" / "lighting" / "0000" / "env.exr").is_file()
+    true_sun = world.lighting(0).sun
+    got = np.array(lit["sun"]["to_sun"])
+    ang = np.degrees(np.arccos(np.clip(got @ np.array(true_sun.to_sun), -1, 1)))
+    assert ang < 2.0, ang
+    np.testing.assert_allclose(lit["sun"]["irradiance"], true_sun.irradiance, rtol=0.1)
+    summary = json.loads((s / "calibrated" / "calibration.json").read_text())
+    assert summary["shots"]["0000"]["probe"]["ok"] and summary["shots"]["0000"]["structure"]["ok"]
