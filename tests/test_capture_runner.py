@@ -66,14 +66,14 @@ class FaultHooks(SimHooks):
 FAST = dict(hold_ms=5, object_timeout_s=5.0, reconnect_timeout_s=5.0, reconnect_poll_s=0.1)
 
 
-def run(session_dir, text, *, shots=1, seed=3, actions=None, sim=None, **opts):
+def run(session_dir, text, *, shots=1, seed=3, actions=None, sim=None, display=None, **opts):
     rig = load(text)
     own = sim is None
     sim = sim or SimulatedRig(rig, seed=seed, quality="test")
     hooks = FaultHooks(sim, actions or {})
     runner = SessionRunner(session_dir, rig, rig_toml=text, plan=None, shots=shots,
                            connect=sim.connect, open_box=sim.open_box, hooks=hooks,
-                           options=RunOptions(**{**FAST, **opts}),
+                           display=display, options=RunOptions(**{**FAST, **opts}),
                            header_extra={"simulate": True, "seed": seed, "quality": "test"})
     try:
         return runner.run(), sim, hooks
@@ -189,11 +189,20 @@ def test_card_full_stops_then_resume_completes(tmp_path):
 
 
 def test_box_that_stops_answering_then_comes_back(tmp_path):
-    def mute(sim):
-        sim.box.mute = True
-        threading.Timer(2.3, lambda: setattr(sim.box, "mute", False)).start()
+    from capture.display import QuietDisplay
 
-    s, sim, _ = run(tmp_path / "S", rig_toml(), actions={(0, 3): mute})
+    holder = {}
+
+    class PlugBackIn(QuietDisplay):  # the operator sees the warning and fixes the cable
+        def message(self, level, text):
+            if "shutter box is not answering" in text:
+                holder["sim"].box.mute = False
+
+    def mute(sim):
+        holder["sim"] = sim
+        sim.box.mute = True
+
+    s, sim, _ = run(tmp_path / "S", rig_toml(), actions={(0, 3): mute}, display=PlugBackIn())
     st, _ = assert_complete(tmp_path / "S")
     for cid in ("structure", "probe"):
         f = st.frames[(0, 3, cid)]
