@@ -163,3 +163,56 @@ def test_errors():
         write_dng(np.zeros((4, 4), np.float32), make="a", model="b", cfa="RGGB", black_level=0,
                   white_level=1, color_matrix=np.eye(3), as_shot_neutral=[1, 1, 1],
                   exposure_s=Fraction(1, 2), f_number=2, iso=100)
+
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(w=st.integers(11, 40).map(lambda v: 2 * v), h=st.integers(11, 30).map(lambda v: 2 * v),
+       cfa=st.sampled_from(sorted(CFA_PATTERNS)), black=st.integers(0, 4000),
+       white_gap=st.integers(100, 12000), num=st.integers(1, 60), den=st.integers(1, 16000),
+       seed=st.integers(0, 2 ** 32 - 1))
+def test_dng_roundtrip_property(tmp_path, w, h, cfa, black, white_gap, num, den, seed):
+    """Any mosaic, CFA, levels and exposure: LibRaw and exifread read back exactly what the
+    writer was given. (LibRaw refuses images under 22 photosites a side, as dcraw does.)"""
+    white = min(16383, black + white_gap)
+    rng = np.random.default_rng(seed)
+    mosaic = rng.integers(0, white + 1, (h, w), dtype=np.uint16)
+    t = Fraction(num, den)
+    data = write_dng(mosaic, make="Unlight", model="Prop", cfa=cfa, black_level=black,
+                     white_level=white, color_matrix=np.eye(3) * 0.9 + 0.01,
+                     as_shot_neutral=[0.5, 1, 0.7], exposure_s=t, f_number=2.8, iso=100)
+    p = tmp_path / f"p_{seed}.dng"
+    p.write_bytes(data)
+    with rawpy.imread(str(p)) as r:
+        np.testing.assert_array_equal(r.raw_image_visible, mosaic)
+        assert r.white_level == white
+        assert list(r.black_level_per_channel) == [black] * 4
+        desc = r.color_desc.decode()
+        assert "".join(desc[i] for i in r.raw_colors_visible[:2, :2].reshape(-1)) == cfa
+    tags = exifread.process_file(io.BytesIO(data), details=False)
+    v = tags["EXIF ExposureTime"].values[0]
+    assert Fraction(v.num, v.den) == t
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=8))
+def test_damaged_dng_reads_or_raises_rawerror(tmp_path, cut, flips):
+    """Truncated or corrupted bytes: read_raw returns a frame or raises RawError, nothing else."""
+    from calibrate.raw import RawError, read_raw
+
+    s = structure_sensor(32, 16)
+    data = bytearray(s.capture(np.full((16, 32, 3), 50.0, np.float32), exposure_s=Fraction(1, 50),
+                               f_number=4, iso=100, rng=np.random.default_rng(0)))
+    data = data[: max(1, int(len(data) * cut))] if cut < 1 else data
+    for pos, val in flips:
+        data[min(len(data) - 1, int(pos * len(data)))] = val
+    p = tmp_path / "d.dng"
+    p.write_bytes(bytes(data))
+    try:
+        fr = read_raw(p)
+    except RawError:
+        return
+    assert fr.mosaic.dtype == np.uint16 and fr.mosaic.ndim == 2
