@@ -6,7 +6,7 @@ reflection of the camera ray goes to ω. In the camera frame (camera at the orig
 centre C, radius ρ, both from :class:`calibrate.spheres.SphereFit`: D = ρ / sin α), the
 view ray is v = P / |P| and the law of reflection ω = v − 2 (v·n) n makes the normal the
 bisector n = (ω − v) / |ω − v|. The fixed point P = C + ρ n(v(P)) converges geometrically
-(contraction ≈ ρ / D ≈ 0.04 per step), so 8 iterations reach 1e-10 rad. P is projected with
+(contraction ≈ ρ / D ≈ 0.04 per step), so 6 iterations reach ~1e-8 rad. P is projected with
 the camera's K (and distortion) and the image is sampled bilinearly (``cv2.remap``), divided
 by the mirror's reflectance — constant, or the conductor Fresnel term at the incidence angle
 when the rig gives n and k (Born & Wolf; the exact unpolarised formula).
@@ -74,7 +74,7 @@ class MirrorEnv:
         return ~m
 
 
-def mirror_points(omega_cam: np.ndarray, centre: np.ndarray, radius: float, iterations: int = 8):
+def mirror_points(omega_cam: np.ndarray, centre: np.ndarray, radius: float, iterations: int = 6):
     """Sphere points whose reflection of the camera ray (camera at the origin) goes to ω.
 
     Parameters
@@ -89,17 +89,21 @@ def mirror_points(omega_cam: np.ndarray, centre: np.ndarray, radius: float, iter
     """
     omega = np.asarray(omega_cam, dtype=np.float64)
     c = np.asarray(centre, dtype=np.float64)
+
+    def norm(a):
+        return np.sqrt(np.einsum("ij,ij->i", a, a))[:, None]
+
     v = np.broadcast_to(c / np.linalg.norm(c), omega.shape).copy()
     for _ in range(iterations):
         n = omega - v
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        n /= np.maximum(norm(n), 1e-12)
         p = c + radius * n
-        v = p / np.linalg.norm(p, axis=1, keepdims=True)
+        v = p / norm(p)
     n = omega - v
-    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    nn = norm(n)
     n = n / np.maximum(nn, 1e-12)
     p = c + radius * n
-    v_new = p / np.linalg.norm(p, axis=1, keepdims=True)
+    v_new = p / norm(p)
     ok = (np.einsum("ij,ij->i", -v, n) > 1e-3) & (nn[:, 0] > 1e-6) \
         & (np.linalg.norm(v_new - v, axis=1) < 1e-6)
     return p, n, v, ok
@@ -131,9 +135,10 @@ def _ray_hits_sphere(o, d, c, r):
 
 
 def _occluder_masks(fit: SphereFit, camera: Camera, others, board_radius_m, dilate_px: float = 2.0):
-    """Image masks (H, W) bool of mirror pixels whose reflected ray hits another sphere, or
-    the board (the horizontal plane through the lowest sphere bottom, within
-    ``board_radius_m`` of the row's middle), dilated by ``dilate_px``."""
+    """Masks of mirror pixels whose reflected ray hits another sphere, or the board (the
+    horizontal plane through the lowest sphere bottom, within ``board_radius_m`` of the
+    row's middle), dilated by ``dilate_px``: ((x0, y0), spheres, board or None) on the
+    crop around the mirror whose top-left pixel is (x0, y0)."""
     import cv2
 
     from calibrate.spheres import pixel_rays
@@ -142,7 +147,10 @@ def _occluder_masks(fit: SphereFit, camera: Camera, others, board_radius_m, dila
     r = fit.radius_px * 1.2 + 3
     x0, x1 = max(0, int(cx - r)), min(camera.width, int(cx + r) + 1)
     y0, y1 = max(0, int(cy - r)), min(camera.height, int(cy + r) + 1)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
+    # big spheres: decide on a coarser grid (≥ ~100 px radius) and upsample; the dilation
+    # below runs at full resolution
+    step = max(1, int(round(fit.radius_px / 100)))
+    yy, xx = np.mgrid[y0:y1:step, x0:x1:step]
     d = pixel_rays(camera, np.stack([xx.ravel(), yy.ravel()], axis=1))
     c = fit.centre_cam
     b = d @ c
@@ -172,12 +180,13 @@ def _occluder_masks(fit: SphereFit, camera: Camera, others, board_radius_m, dila
     k = 2 * int(math.ceil(dilate_px)) + 1
     ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
 
-    def full(m):
-        out = np.zeros((camera.height, camera.width), np.uint8)
-        out[y0:y1, x0:x1] = m.reshape(yy.shape)
-        return cv2.dilate(out, ker) > 0
+    def crop(m):
+        m = m.reshape(yy.shape).astype(np.uint8)
+        if step > 1:
+            m = np.repeat(np.repeat(m, step, axis=0), step, axis=1)[: y1 - y0, : x1 - x0]
+        return cv2.dilate(m, ker) > 0
 
-    return full(hit_s), (full(hit_b) if hit_b is not None else None)
+    return (x0, y0), crop(hit_s), (crop(hit_b) if hit_b is not None else None)
 
 
 def fill_masked(env: np.ndarray, valid: np.ndarray, *, levels: int | None = None) -> np.ndarray:
@@ -187,9 +196,9 @@ def fill_masked(env: np.ndarray, valid: np.ndarray, *, levels: int | None = None
     import cv2
 
     h, w = valid.shape
-    sin_t = np.sin(np.linspace(0, np.pi, h))[:, None].astype(np.float64)
-    wgt = valid.astype(np.float64) * np.maximum(sin_t, 1e-3)
-    val = np.asarray(env, dtype=np.float64)
+    sin_t = np.sin(np.linspace(0, np.pi, h))[:, None]
+    wgt = (valid * np.maximum(sin_t, 1e-3)).astype(np.float32)
+    val = np.asarray(env, dtype=np.float32)
     pyr = []
     cur_v, cur_w = val * wgt[..., None], wgt.copy()
     nlev = levels or int(math.log2(min(h, w))) - 1
@@ -278,21 +287,23 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
     masks["camera"] = (omega @ to_cam > math.cos(math.radians(camera_cone_deg))).reshape(H, W)
     # neighbours and board: decided per image pixel (forward reflection), then dilated by
     # the pixel filter's reach so their blurred edges go too, and pulled back to the env
-    spheres_px, board_px = _occluder_masks(fit, camera, other_spheres,
-                                           None if keep_board else board_radius_m, dilate_px=rim_px)
+    (ox, oy), spheres_px, board_px = _occluder_masks(fit, camera, other_spheres,
+                                                     None if keep_board else board_radius_m, dilate_px=rim_px)
+    cmapx, cmapy = mapx - np.float32(ox), mapy - np.float32(oy)
+
     def to_env(m_img):
         if m_img is None:
             return np.zeros((H, W), bool)
-        e = cv2.remap(m_img.astype(np.float32), mapx, mapy, cv2.INTER_LINEAR,
+        e = cv2.remap(m_img.astype(np.float32), cmapx, cmapy, cv2.INTER_LINEAR,
                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         return e > 0
 
     masks["spheres"] = to_env(spheres_px) & ~masks["unseen"]
     masks["board"] = to_env(board_px) & ~masks["unseen"]
     if sun_mask_px is not None:
-        sm = cv2.remap(np.asarray(sun_mask_px, np.float32), mapx, mapy, cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        masks["sun"] = sm > 0
+        sm = np.asarray(sun_mask_px)
+        sh, sw = spheres_px.shape
+        masks["sun"] = to_env(sm[oy:oy + sh, ox:ox + sw]) if sm.shape == img.shape[:2] else to_env(None)
     else:
         masks["sun"] = np.zeros((H, W), bool)
     out = MirrorEnv(env.astype(np.float32), masks, np.stack([mapx, mapy], axis=-1),
@@ -312,8 +323,8 @@ def fill_split(env: np.ndarray, valid: np.ndarray) -> np.ndarray:
     h = valid.shape[0]
     rows = np.arange(h)[:, None]
     up = np.broadcast_to(rows <= (h - 1) / 2, valid.shape)
-    whole = fill_masked(env, valid)
-    out = whole.copy()
+    out = np.array(env, dtype=np.float32, copy=True)
+    whole = None
     # ground sources start a few degrees below the horizon: the horizon band mixes sky in
     # (pixel blur on the mirror's rim), and a bright source there floods the filled ground
     below = np.broadcast_to(rows / (h - 1) * 180.0 > 90.0 + GROUND_SOURCE_DEG, valid.shape)
@@ -323,6 +334,9 @@ def fill_split(env: np.ndarray, valid: np.ndarray) -> np.ndarray:
             v = valid & half  # not enough deep ground: take the band under the horizon
         if v.sum() >= 0.002 * half.sum():
             f = fill_masked(env, v)
-            out[half & ~valid] = f[half & ~valid]
+        else:
+            whole = fill_masked(env, valid) if whole is None else whole
+            f = whole
+        out[half & ~valid] = f[half & ~valid]
     out[valid] = np.asarray(env, np.float32)[valid]
     return out

@@ -43,6 +43,8 @@ from rigs.errors import UnlightError
 from rigs.model import ProbeBoard
 
 REC709_Y = np.array([0.2126, 0.7152, 0.0722])
+MAX_RMS_FRACTION = 0.008  # edge-fit residual allowed: max(1 px, this × radius)
+HOUGH_MAX_SIZE = 1024  # candidates are searched on an image at most this big
 MIN_EDGE_CONTRAST = 0.2  # |Δ log L| across a silhouette edge point
 PSF_SIGMA_PX = 0.5  # the probe camera's blur (Gaussian σ, pixels) assumed at the black rim
 
@@ -227,6 +229,13 @@ def _tonemap8(lum: np.ndarray) -> np.ndarray:
 def _hough_candidates(lum: np.ndarray, n: int, r_range=None) -> list[tuple[float, float, float]]:
     import cv2
 
+    # candidates only: search a ≤ HOUGH_MAX_SIZE image (the edge fit runs at full size)
+    H0, W0 = lum.shape
+    scale = min(1.0, HOUGH_MAX_SIZE / max(H0, W0))
+    if scale < 1.0:
+        lum = cv2.resize(lum, (max(1, round(W0 * scale)), max(1, round(H0 * scale))), interpolation=cv2.INTER_AREA)
+        if r_range is not None:
+            r_range = (r_range[0] * scale, r_range[1] * scale)
     img = cv2.GaussianBlur(_tonemap8(lum), (0, 0), 1.5)
     h, w = img.shape
     lo, hi = r_range or (max(8, int(min(h, w) * 0.03)), int(min(h, w) * 0.45))
@@ -238,7 +247,8 @@ def _hough_candidates(lum: np.ndarray, n: int, r_range=None) -> list[tuple[float
             found = [tuple(map(float, x)) for x in c[0]]
             if len(found) >= n:
                 break
-    return found
+    # back to full-resolution pixel coordinates (centres of pixels are integers)
+    return [((x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5, r / scale) for x, y, r in found]
 
 
 def _edge_points(lum: np.ndarray, cx: float, cy: float, r: float, *, n_rays: int = 360,
@@ -253,14 +263,22 @@ def _edge_points(lum: np.ndarray, cx: float, cy: float, r: float, *, n_rays: int
     """
     import cv2
 
-    floor = np.percentile(lum[lum > 0], 0.1) if np.any(lum > 0) else 1e-12
-    lum = np.maximum(lum, floor).astype(np.float32)
-    logl = np.log(lum)
     th = np.arange(n_rays) * 2 * np.pi / n_rays
     half = max(3.0, band * r)
     rho = np.arange(r - half, r + half + step / 2, step)
-    xs = (cx + np.cos(th)[:, None] * rho[None, :]).astype(np.float32)
-    ys = (cy + np.sin(th)[:, None] * rho[None, :]).astype(np.float32)
+    # work on the crop the rays cover (big images: never touch the whole frame)
+    m = int(math.ceil(r + half + 4))
+    H0, W0 = lum.shape
+    x0, x1 = max(0, int(cx) - m), min(W0, int(cx) + m + 1)
+    y0, y1 = max(0, int(cy) - m), min(H0, int(cy) + m + 1)
+    crop = lum[y0:y1, x0:x1]
+    pos = crop[crop > 0]
+    floor = np.percentile(pos, 0.1) if pos.size else 1e-12
+    lumc = np.maximum(crop, floor).astype(np.float32)
+    logl = np.log(lumc)
+    xs = (cx - x0 + np.cos(th)[:, None] * rho[None, :]).astype(np.float32)
+    ys = (cy - y0 + np.sin(th)[:, None] * rho[None, :]).astype(np.float32)
+    lum = lumc
     prof = cv2.remap(logl, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     lin = cv2.remap(lum, xs, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     g = np.abs(np.gradient(prof, step, axis=1))
@@ -320,7 +338,9 @@ def fresnel_rim_bias_px(radius_px: float, ior: float, sigma_px: float = PSF_SIGM
 def _refine(lum, camera, radius_m, cx, cy, r, *, kind="?", index=-1, source="hough", exclude=None,
             rim_ior: float | None = None):
     fit = None
-    for band, max_rms in ((0.12, 4.0), (0.05, 1.0), (0.04, 1.0)):
+    # the residual allowed grows with the sphere (blur and texture scale with it)
+    tol = max(1.0, MAX_RMS_FRACTION * r)
+    for band, max_rms in ((0.12, 4.0 * tol), (0.05, tol), (0.04, tol)):
         pts, _ = _edge_points(lum, cx, cy, r, band=band, exclude=exclude)
         if rim_ior is not None:
             bias = fresnel_rim_bias_px(r, rim_ior)
@@ -359,7 +379,8 @@ def _appearance(lum: np.ndarray, fit: SphereFit, camera: Camera) -> dict:
     h, w = lum.shape
     x0, x1 = max(0, int(cx - r)), min(w, int(cx + r) + 1)
     y0, y1 = max(0, int(cy - r)), min(h, int(cy + r) + 1)
-    yy, xx = np.mgrid[y0:y1, x0:x1]
+    step = max(1, int(r // 60))  # statistics need no more than ~10⁴ pixels
+    yy, xx = np.mgrid[y0:y1:step, x0:x1:step]
     inside = (xx - cx) ** 2 + (yy - cy) ** 2 < (0.85 * r) ** 2
     px = np.stack([xx[inside], yy[inside]], axis=1).astype(np.float64)
     v = np.maximum(lum[yy[inside], xx[inside]].astype(np.float64), 1e-12)

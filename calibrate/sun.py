@@ -106,6 +106,17 @@ def _crop(fit: SphereFit, camera: Camera, scale: float = 1.0):
     return x0, y0, xx, yy
 
 
+def _crop_luminance(image, x0, y0, xx, yy, pad: int = 0) -> np.ndarray:
+    """Luminance indexed like the full frame but computed only on the crop (+ ``pad``);
+    the array ends at the crop's bottom-right corner, zeros above and left of it."""
+    h, w = image.shape[:2]
+    a0, b0 = max(0, y0 - pad), max(0, x0 - pad)
+    a1, b1 = min(h, int(yy.max()) + 1 + pad), min(w, int(xx.max()) + 1 + pad)
+    lum = np.zeros((a1, b1), np.float32)
+    lum[a0:a1, b0:b1] = luminance(image[a0:a1, b0:b1])
+    return lum
+
+
 def _inside(fit: SphereFit, camera: Camera, xx, yy, frac: float) -> np.ndarray:
     """Pixels whose ray is within ``frac`` of the silhouette cone's angular radius."""
     d = pixel_rays(camera, np.stack([xx.ravel(), yy.ravel()], axis=1))
@@ -131,8 +142,8 @@ def _centroid(lum: np.ndarray, peak_yx, half: int = 2) -> tuple[np.ndarray, floa
 def black_highlight(image: np.ndarray, fit: SphereFit, camera: Camera, *,
                     clipped_mask: np.ndarray | None = None) -> SunObservation:
     """The sun's highlight on the black sphere: peak, sub-pixel centroid, direction."""
-    lum = luminance(image)
     x0, y0, xx, yy = _crop(fit, camera)
+    lum = _crop_luminance(image, x0, y0, xx, yy, pad=8)
     inside = _inside(fit, camera, xx, yy, 0.97)
     sub = np.where(inside, lum[yy, xx], 0.0)
     med = float(np.median(lum[yy, xx][inside]))
@@ -158,8 +169,8 @@ def sun_mask_image(image: np.ndarray, fit: SphereFit, camera: Camera, *,
     pixels (or None when the mirror shows no sun)."""
     import cv2
 
-    lum = luminance(image)
     x0, y0, xx, yy = _crop(fit, camera, 1.05)
+    lum = _crop_luminance(image, x0, y0, xx, yy)
     inside = _inside(fit, camera, xx, yy, 1.0)
     vals = lum[yy, xx]
     med = float(np.median(vals[inside]))
@@ -169,7 +180,7 @@ def sun_mask_image(image: np.ndarray, fit: SphereFit, camera: Camera, *,
     cl = None
     if clipped_mask is not None:
         cl = np.zeros(lum.shape, bool)
-        cm = np.asarray(clipped_mask, bool)
+        cm = np.asarray(clipped_mask, bool)[: lum.shape[0], : lum.shape[1]]
         cl[yy[inside], xx[inside]] = cm[yy[inside], xx[inside]]
         blob[cl] = 1
     n, labels = cv2.connectedComponents(blob, connectivity=8)
@@ -178,11 +189,15 @@ def sun_mask_image(image: np.ndarray, fit: SphereFit, camera: Camera, *,
         m = labels == i
         if lum[m].max() > SUN_CORE_RATIO * med or (cl is not None and np.any(cl[m])):
             core |= m
+    full = image.shape[:2]
     if not core.any():
-        return np.zeros(lum.shape, bool), None
+        return np.zeros(full, bool), None
     k = 2 * dilate_px + 1
     spoilt = cv2.dilate(core.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
-    return spoilt, core
+    out_s, out_c = np.zeros(full, bool), np.zeros(full, bool)
+    out_s[: spoilt.shape[0], : spoilt.shape[1]] = spoilt
+    out_c[: core.shape[0], : core.shape[1]] = core
+    return out_s, out_c
 
 
 def mirror_blob(image: np.ndarray, fit: SphereFit, camera: Camera, core: np.ndarray | None, *,
@@ -191,7 +206,8 @@ def mirror_blob(image: np.ndarray, fit: SphereFit, camera: Camera, core: np.ndar
     else the radiance-weighted centroid of the blob; → direction."""
     if core is None:
         return SunObservation("mirror", False)
-    lum = luminance(image)
+    x0, y0, xx, yy = _crop(fit, camera, 1.05)
+    lum = _crop_luminance(image, x0, y0, xx, yy)
     yv, xv = np.nonzero(core)
     clipped = clipped_mask is not None and bool(np.any(np.asarray(clipped_mask, bool)[yv, xv]))
     if clipped:
@@ -230,13 +246,16 @@ class IrradianceFit:
 
 
 def diffuse_samples(fit: SphereFit, camera: Camera, *, rim_deg: float = 15.0, min_normal_up: float = 0.05,
-                    to_sun=None, others=(), margin_px: float = 2.0):
+                    to_sun=None, others=(), margin_px: float = 2.0, max_pixels: int = 40000):
     """Pixels of the diffuse sphere used for the fit and their world normals.
 
     Excludes normals within ``rim_deg`` of grazing (and ``margin_px`` of the silhouette),
     normals with world y < ``min_normal_up`` (board-lit, in the board's shadow), and pixels
-    whose view of the sun another sphere blocks."""
+    whose view of the sun another sphere blocks. At most about ``max_pixels`` pixels (a
+    regular grid) are used."""
     x0, y0, xx, yy = _crop(fit, camera)
+    step = max(1, int(math.sqrt(xx.size / max_pixels)))  # big images: a regular subsample
+    xx, yy = xx[::step, ::step], yy[::step, ::step]
     px = np.stack([xx.ravel(), yy.ravel()], axis=1).astype(np.float64)
     d = pixel_rays(camera, px)
     c = fit.centre_cam

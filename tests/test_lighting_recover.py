@@ -1,7 +1,7 @@
 """Lighting recovery against sim/probe.py renders with a known sky and sun (issue 7).
 
 Three skies (sunny afternoon, hazy noon, overcast) rendered once per test session at
-512×384 (16 spp, 128 extra spp on each sphere). Each is recovered with and without the
+512×384 (4 spp, 100 extra spp on each sphere). Each is recovered with and without the
 rig's pixel hints; the sunny one also with the sun emulated as clipped by the sensor
 (values above the clip level replaced by it, the ``clipped`` mask given). Tolerances
 (issue 7): sun direction 0.25°, sun irradiance 3 % per channel, sky radiance 3 % median on
@@ -22,7 +22,7 @@ from rigs.lighting import env_directions, sample_env
 from rigs.model import load_rig
 
 SKIES = ("sunny-afternoon", "hazy", "overcast")
-W, H, SPP, SPHERE_SPP = 512, 384, 16, 128
+W, H, SPP, SPHERE_SPP = 512, 384, 4, 100
 CLIP_LEVEL = 3.0e6  # above the black highlight (~1e6), below the mirror's sun (~1e7)
 
 
@@ -139,10 +139,10 @@ def test_diffuse_sphere_rerendered(name, rig, probe_camera, mitsuba_variant):
 
     L, img, res = recovered(name, False, rig, probe_camera, mitsuba_variant)
     d, layout, crops = probe_scene_dict(res.env, res.sun, camera=probe_camera, board=rig.probe, spp=16,
-                                        sphere_spp=256, seed=11)
+                                        sphere_spp=144, seed=11)
     k = [i for i, s in enumerate(layout.spheres) if s.kind == "diffuse"][0]
     sensor, (x0, y0, x1, y1) = crops[k]
-    crop = render(load_scene(d), sensor=sensor, spp=256, seed=5)
+    crop = render(load_scene(d), sensor=sensor, spp=144, seed=5)
     px = res.irradiance_fit.pixels.astype(int)
     obs = img[px[:, 1], px[:, 0]].astype(np.float64)
     ren = crop[px[:, 1] - y0, px[:, 0] - x0].astype(np.float64)
