@@ -136,6 +136,7 @@ class RatioCheck:
     correction : (F,) multiplicative correction applied to each frame's scale (1 = metadata kept)
     corrected : (F,) bool — frames whose scale was replaced by the measured one
     tolerance : float
+    notes : list of str — disagreements that could not be attributed to one frame
     """
 
     order: list[int]
@@ -145,9 +146,10 @@ class RatioCheck:
     correction: list[float]
     corrected: list[bool]
     tolerance: float
+    notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {"order": self.order, "metadata": self.metadata,
+        return {"order": self.order, "metadata": self.metadata, "notes": self.notes,
                 "measured": [None if not np.isfinite(v) else v for v in self.measured],
                 "samples": self.samples, "correction": self.correction,
                 "corrected": self.corrected, "tolerance": self.tolerance}
@@ -341,8 +343,18 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
             seg[k + 1] = seg[k]
         else:
             seg[k + 1] = seg[k] + 1
+    notes: list[str] = []
     for sgi in np.unique(seg):
         sel = seg == sgi
+        if sel.sum() < 3:
+            # two frames linked by one ratio: a disagreement cannot say which one is off
+            if sel.sum() == 2 and abs(np.expm1(dev[sel][1] - dev[sel][0])) > tolerance:
+                a_, b_ = [order[k] for k in np.flatnonzero(sel)]
+                notes.append(f"frames {a_} and {b_}: measured ratio differs from the metadata by "
+                             f"{np.expm1(dev[sel][1] - dev[sel][0]) * 100:+.1f}%, but with two "
+                             f"frames it cannot tell which is off: metadata kept")
+            dev[sel] = 0.0
+            continue
         dev[sel] -= np.median(dev[sel])
     corr_sorted = np.where(np.abs(np.expm1(dev)) > tolerance, np.exp(dev), 1.0)
     correction = [1.0] * f
@@ -350,7 +362,7 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
     for k, i in enumerate(order):
         correction[i] = float(corr_sorted[k])
         corrected[i] = bool(corr_sorted[k] != 1.0)
-    return RatioCheck(order, meta, meas, counts, correction, corrected, tolerance)
+    return RatioCheck(order, meta, meas, counts, correction, corrected, tolerance, notes)
 
 
 def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | None = None,
@@ -411,6 +423,7 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     if check_ratios and f > 1:
         ratios = measure_exposure_ratios(stack, black, white, scale_meta, tolerance=ratio_tolerance)
         scale_used = scale_meta * np.asarray(ratios.correction)
+        notes.extend(ratios.notes)
         for i, c in enumerate(ratios.corrected):
             if c:
                 notes.append(f"frame {i}: measured exposure differs from the metadata by "

@@ -305,3 +305,14 @@ def test_undistort_given_intrinsics(tmp_path):
     # the centre is unchanged, the corners move
     np.testing.assert_allclose(hdr.rgb[30:34, 46:50], plain.rgb[30:34, 46:50], rtol=0.02)
     assert not np.allclose(hdr.rgb[2:8, 2:8], plain.rgb[2:8, 2:8], rtol=0.02)
+
+
+def test_two_frame_disagreement_is_reported_not_guessed(tmp_path):
+    s = structure_sensor(W, H)
+    rad = synthetic_radiance(dynamic_range=300) * 30
+    paths = write_bracket(tmp_path, s, rad, [Fraction(1, 500), Fraction(1, 125)])
+    res = hdr_from_files(paths, tmp_path / "o.exr", overrides=[{}, {"exposure_s": Fraction(1, 100)}])
+    r = res["exposure_ratios"]
+    assert r["corrected"] == [False, False]
+    assert r["measured"][0] == pytest.approx(4.0, rel=5e-3)
+    assert any("cannot tell which" in n for n in res["notes"])
