@@ -295,6 +295,7 @@ class _Link:
     state: str = "closed"       # closed, connecting, connected, waiting, error
     message: str = ""
     nd: float | None = None     # the ND filter the camera wears now (as last announced)
+    ever_connected: bool = False
 
 
 class SessionRunner:
@@ -470,12 +471,15 @@ class SessionRunner:
             if time.monotonic() + self.opt.reconnect_poll_s > deadline:
                 link.state = "error"
                 self.display.camera_state(link.spec.id, "error", err)
+                how = ("did not come back within" if link.ever_connected
+                       else "is not connected: waited")
                 raise CameraLostError(
-                    f"camera {link.spec.id} ({link.spec.url}) did not come back within "
+                    f"camera {link.spec.id} ({link.spec.url}) {how} "
                     f"{self.opt.reconnect_timeout_s:g} s ({err}); the session is safe: run "
                     f"`unlight capture resume {self.dir}` when it is back")
             time.sleep(self.opt.reconnect_poll_s)
         link.cam = cam
+        link.ever_connected = True
         link.state, link.message = "connected", ""
         ident = _jsonable(getattr(cam, "identity", None))
         self._log({"type": "camera", "camera": link.spec.id, "role": link.spec.role,
