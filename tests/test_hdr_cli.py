@@ -102,7 +102,17 @@ def test_cli_hdr_errors_one_line(tmp_path, capsys, case, pattern, shared_fixture
     assert not (tmp_path / "x.exr").exists()
 
 
-def _write_session(root, *, corrupt=None, with_cameras=True):
+def _zero_exposure_time(data: bytes) -> bytes:
+    import struct
+
+    b = bytearray(data)
+    entry = b.find(struct.pack("<HHI", 33434, 5, 1))  # the ExposureTime IFD entry
+    (off,) = struct.unpack("<I", b[entry + 8:entry + 12])
+    b[off:off + 8] = struct.pack("<II", 0, 1)
+    return bytes(b)
+
+
+def _write_session(root, *, corrupt=None, noexp=None, with_cameras=True):
     """A session directory as capture writes it: journal records walking each frame through
     planned → exposure_set → fired → matched → saved, RAW files under raw/<camera>/."""
     rig = load_rig(preset_path("virtual"))
@@ -135,6 +145,8 @@ def _write_session(root, *, corrupt=None, with_cameras=True):
                 rel = raw_path(cam, shot, k, "dng")
                 if corrupt == (shot, cam, k):
                     data = data[: len(data) // 3]
+                if noexp == (shot, cam, k):
+                    data = _zero_exposure_time(data)
                 (root / rel).parent.mkdir(parents=True, exist_ok=True)
                 (root / rel).write_bytes(data)
                 j.append({"type": "saved", **base, "file": rel, "sha256": hashlib.sha256(data).hexdigest(),
@@ -146,7 +158,7 @@ def _write_session(root, *, corrupt=None, with_cameras=True):
 def test_cli_session(tmp_path, capsys):
     s = tmp_path / "S"
     s.mkdir()
-    rad = _write_session(s, corrupt=(1, "structure", 1))
+    rad = _write_session(s, corrupt=(1, "structure", 1), noexp=(0, "probe", 1))
     code = main(["calibrate", "session", str(s), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0
@@ -170,6 +182,10 @@ def test_cli_session(tmp_path, capsys):
         lit = summary["lighting"][shot]
         assert lit.get("ok") or lit.get("skipped") or lit.get("error")
     assert out["output"] == str(cal)
+    # a frame without an EXIF exposure time used the journal's reported one, and said so
+    probe0 = summary["shots"]["0000"]["probe"]
+    assert any("exposure_s not in EXIF, used the reported value 1/8000" in n for n in probe0["notes"])
+    assert probe0["frames"][1]["exposure_source"] == "override"
 
 
 def test_cli_session_errors(tmp_path, capsys):
