@@ -462,3 +462,31 @@ def test_find_shutterboxes_probes_only_what_answers():
         assert [(p, i.channels) for p, i in found] == [(box.path, 3)]
     finally:
         box.stop()
+
+
+def test_wire_random_garbage_never_confuses_the_box(box_path):
+    """Random bytes (seeded): at most one reply per LF, every reply a valid line, and the
+    box answers HELLO after a resync LF — for the firmware's C++ parser too."""
+    import numpy as np
+
+    rng = np.random.default_rng(1234)
+    r = Raw(box_path)
+    try:
+        for _ in range(25):
+            n = int(rng.integers(0, 200))
+            data = bytes(rng.integers(0, 256, n, dtype=np.uint8))
+            if rng.random() < 0.5:  # sprinkle newlines so short garbage lines happen
+                data = data.replace(bytes([int(rng.integers(0, 256))]), b"\n")
+            r.send(data + b"\nHELLO\n")
+            want = data.count(b"\n") + 2
+            lines = []
+            deadline = time.monotonic() + 3
+            while time.monotonic() < deadline and not (lines and lines[-1].startswith("OK HELLO")):
+                lines += r.lines(1, timeout_s=0.5)
+            assert lines and lines[-1].startswith("OK HELLO unlight-shutterbox 1"), lines
+            assert len(lines) <= want
+            for line in lines:
+                rep = parse_reply(line)
+                assert rep.ok or 1 <= rep.code <= 5
+    finally:
+        r.close()
