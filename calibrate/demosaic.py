@@ -189,7 +189,7 @@ def demosaic_hue_Cok1987(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: boo
     alias on fine texture. Ratio interpolation is scale-invariant (it works unchanged on
     HDR data) and bounded: K is a convex combination of its neighbours' ratios, so no
     overshoot at HDR edges. Neighbours where G ≤ 0 or X ≤ 0 (noise in the dark) carry no
-    ratio; where no neighbour does, the Malvar value is kept. On the sensor model's
+    ratio; where no neighbour does, the bilinear value is used. On the sensor model's
     brackets it halves the p95 error of plain Malvar 2004 (docs/hdr.md).
 
     References
@@ -212,7 +212,7 @@ def demosaic_hue_Cok1987(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: boo
         a0, a1 = max(0, r0 - pad), min(h, r1 + pad)
         sub = np.ascontiguousarray(m[a0:a1])
         cc = np.roll(c, -(a0 % 2), axis=0)
-        mal = demosaic_Malvar2004(sub, cc, rows=sub.shape[0] + (sub.shape[0] % 2))
+        mal = demosaic_Malvar2004(sub, cc, rows=sub.shape[0] + (sub.shape[0] % 2), channels=(1,))
         g = mal[..., 1]
         sh, sw = sub.shape
         res = np.empty((sh, sw, 3), np.float32)
@@ -223,7 +223,9 @@ def demosaic_hue_Cok1987(mosaic: np.ndarray, cfa, *, rows: int = 512, clamp: boo
             ratio = np.where(valid, sub / np.where(valid, g, 1), 0).astype(np.float32)
             num = cv2.filter2D(ratio, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT_101)
             den = cv2.filter2D(valid.astype(np.float32), cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT_101)
-            est = np.where(den > 1e-6, g * num / np.where(den > 1e-6, den, 1), mal[..., col])
+            bil = cv2.filter2D(np.where(site, sub, 0).astype(np.float32), cv2.CV_32F, k,
+                               borderType=cv2.BORDER_REFLECT_101)
+            est = np.where(den > 1e-6, g * num / np.where(den > 1e-6, den, 1), bil)
             if clamp:
                 # within the same-colour 3×3 neighbours' range: G and K each are, their
                 # product need not be at an HDR edge (G from one side, K from the other)
