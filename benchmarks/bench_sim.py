@@ -7,7 +7,7 @@ Times (wall clock, this machine's cores shared) for
 - the temple mesh at each detail level (triangles, charts) and its albedo texture;
 - the Preetham sky + sun at the quality's env size;
 - one structure view and one probe view at the quality's sizes ("default": structure
-  600×400 @ 144 spp, probe 512×384 @ 64 spp with 256 spp on the sphere crops; "--quick": the
+  600×400 @ 100 spp, probe 512×384 @ 64 spp with 256 spp on the sphere crops; "--quick": the
   demo's quick sizes), each rendered fresh (empty cache) after a JIT warm-up render;
 - exposing one DNG frame from the cached radiance.
 

@@ -36,7 +36,7 @@ from rigs.errors import UnlightError
 from rigs.lighting import Sun
 
 RENDER_VERSION = 1
-PASS_SAMPLES = 4_000_000
+PASS_SAMPLES = 6_000_000
 
 
 class RenderError(UnlightError):
@@ -72,7 +72,7 @@ QUALITY: dict[str, RenderSettings] = {
     # `unlight demo --quick`: small images, still ground truth (the solver uses fewer spp)
     "quick": RenderSettings((192, 128), 64, (256, 192), 16, 64, 6, 512, (512, 256), "default"),
     # the full demo
-    "default": RenderSettings((600, 400), 144, (512, 384), 64, 256, 6, 1024, (1024, 512), "default"),
+    "default": RenderSettings((600, 400), 100, (512, 384), 64, 256, 6, 1024, (1024, 512), "default"),
     # offline references
     "reference": RenderSettings((1200, 800), 1024, (1024, 768), 256, 1024, 8, 2048, (2048, 1024), "high"),
 }
@@ -151,7 +151,16 @@ class RadianceCache:
 
 
 def _pass_plan(width: int, height: int, spp: int) -> tuple[int, int]:
-    """(spp per pass, passes): passes of ≤ PASS_SAMPLES samples with a square spp each."""
+    """(spp per pass, passes): passes of ≤ PASS_SAMPLES samples, preferring a square spp
+    per pass (``multijitter`` stratifies squares exactly)."""
+    import math
+
+    for passes in range(1, spp + 1):
+        if spp % passes:
+            continue
+        per = spp // passes
+        if width * height * per <= PASS_SAMPLES and math.isqrt(per) ** 2 == per:
+            return per, passes
     per = spp
     passes = 1
     while width * height * per > PASS_SAMPLES and per > 1:
