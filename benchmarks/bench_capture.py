@@ -7,7 +7,8 @@ PTP/IP on loopback, both fired by the virtual shutter box on a pty) with a 9-fra
 the real one (journal fsyncs, atomic writes into a temporary directory); the virtual world's
 radiance is rendered (or read from the cache) before the timed frames.
 
-Where the time goes (seconds summed over the run): exposure setting, trigger (including the
+Where the time goes (seconds summed over the run): exposure setting (with the listing of the
+card before the release; all cameras in parallel), trigger (including the
 wait for the previous release's contacts to open: ``hold_ms``), object event wait, download,
 fsync (the file's fsync + rename + directory fsync) and journal (a record appended and
 fsynced per frame step), analyze (rawpy check of every frame for the display).

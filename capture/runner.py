@@ -710,38 +710,38 @@ class SessionRunner:
         self.hooks.before_frame(shot, frame, requested)
         self.display.frame_started(shot, frame, cids, requested)
 
-        # 1. exposure on every camera
+        # 1-2. every camera at once: its exposure, then the handles it has right before the
+        # release (events drained first) — the new object is the one not among them
         t0 = time.perf_counter()
-        live: list[str] = []
-        for cid in cids:
+        known: dict[str, set[int]] = {}
+        errs: dict[str, tuple[BaseException, str]] = {}
+
+        def prepare(cid: str) -> None:
             link, key = self.links[cid], (shot, frame, cid)
+            doing = "setting the exposure"
             try:
                 cam = self._ensure_camera(link)
                 p = link.plan
                 rep = cam.set_exposure(exposure_s=p.exposures_s[frame], f_number=p.f_number, iso=p.iso)
                 self._frame("exposure_set", key, reported=_jsonable(rep))
-                live.append(cid)
-            except (CameraLostError, CardFullError):
-                raise
-            except Exception as exc:  # noqa: BLE001
-                self._camera_failed(link, key, exc, "setting the exposure")
-        self.timings["exposure"] += time.perf_counter() - t0
-        if not live:
-            return
+                doing = "listing the card"
+                cam.drain_events()
+                known[cid] = set(cam.handles())
+            except BaseException as exc:  # noqa: BLE001 - sorted out after the join
+                errs[cid] = (exc, doing)
 
-        # 2. the handles each camera has right before the release (events drained first)
-        known: dict[str, set[int]] = {}
-        ready: list[str] = []
-        for cid in live:
-            link, key = self.links[cid], (shot, frame, cid)
-            try:
-                link.cam.drain_events()
-                known[cid] = set(link.cam.handles())
-                ready.append(cid)
-            except (CameraLostError, CardFullError):
-                raise
-            except Exception as exc:  # noqa: BLE001
-                self._camera_failed(link, key, exc, "listing the card")
+        threads = [threading.Thread(target=prepare, args=(c,), name=f"prepare-{c}") for c in cids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        self.timings["exposure"] += time.perf_counter() - t0
+        for exc, _ in errs.values():
+            if isinstance(exc, (CameraLostError, CardFullError)) or not isinstance(exc, Exception):
+                raise exc
+        for cid, (exc, doing) in errs.items():
+            self._camera_failed(self.links[cid], (shot, frame, cid), exc, doing)
+        ready = [c for c in cids if c in known]
         if not ready:
             return
 

@@ -149,13 +149,14 @@ def test_busy_bursts_are_ridden_out(tmp_path):
     assert_complete(tmp_path / "S")
 
 
-def test_disconnect_mid_download_downloads_again_not_reshoots(tmp_path):
+@pytest.mark.parametrize("transport", ["memory", "usb", "ptpip"])
+def test_disconnect_mid_download_downloads_again_not_reshoots(tmp_path, transport):
     def drop(sim):
         sim.cameras["structure"].faults.disconnect_at_byte = 3000
 
     ref = tmp_path / "ref"
     run(ref, rig_toml())
-    s, sim, _ = run(tmp_path / "S", rig_toml(), actions={(0, 2): drop})
+    s, sim, _ = run(tmp_path / "S", rig_toml(transport_structure=transport), actions={(0, 2): drop})
     st, _ = assert_complete(tmp_path / "S")
     f = st.frames[(0, 2, "structure")]
     assert f.attempts == 1 and not f.reshoot and s.reshoots == 0
