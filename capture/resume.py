@@ -28,7 +28,7 @@ from typing import Any
 
 from rigs.errors import RigError, SessionError
 from rigs.model import Rig, parse_rig
-from rigs.session import JOURNAL, SessionState, load_session
+from rigs.session import JOURNAL, SessionState, load_session, read_journal
 
 
 @dataclass
@@ -142,6 +142,9 @@ def prepare_resume(session_dir: str | os.PathLike) -> ResumeInfo:
     d = Path(session_dir)
     if not (d / JOURNAL).is_file():
         raise SessionError(f"{d}: no {JOURNAL}: not a capture session (or not started)")
+    if not read_journal(d / JOURNAL)[0]:
+        raise SessionError(f"{d}: the run was stopped before it wrote its first journal record; "
+                           f"start it again with `unlight capture run … --out {d}`")
     state = load_session(d)
     h = state.header
     text = h.get("rig_toml")

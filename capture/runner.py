@@ -422,9 +422,8 @@ class SessionRunner:
 
     def _open_journal(self) -> None:
         jpath = self.dir / JOURNAL
-        existing = jpath.exists() and jpath.stat().st_size > 0
-        if existing:
-            records, _ = read_journal(jpath)
+        records = read_journal(jpath)[0] if jpath.exists() else []
+        if records:  # (a journal torn before its header was whole counts as none)
             state = rebuild(records, source=str(jpath))
             h = state.header
             if h.get("rig", {}).get("name") != self.rig.name or h.get("plan") != self.plan_name:

@@ -139,8 +139,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     rig_toml = Path(args.rig).read_text(encoding="utf-8")
     plan = args.plan or (rig.plan_names[0] if rig.plan_names else None)
     rig.plan(plan)  # a bad plan name fails here with the list of plans
+    from rigs.session import read_journal
+
     out = Path(args.out)
-    if (out / "journal.jsonl").exists():
+    if (out / "journal.jsonl").exists() and read_journal(out / "journal.jsonl")[0]:
         raise SessionError(f"{out}: already holds a session; continue it with "
                            f"`unlight capture resume {out}` or choose another --out")
     if args.shots < 1:

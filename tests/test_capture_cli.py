@@ -204,3 +204,16 @@ def test_run_refuses_an_existing_session(reference):
     rig, S, _ = reference
     r = unlight(*run_args(rig, S, 3), check=False)
     assert r.returncode == 1 and "already holds a session" in r.stderr
+
+
+def test_killed_before_the_header_starts_again(tmp_path):
+    """A run killed before its first record was whole: resume says to start again, and run
+    accepts the directory."""
+    rig = memory_rig(tmp_path)
+    S = tmp_path / "S"
+    S.mkdir()
+    (S / "journal.jsonl").write_bytes(b'{"type": "sess')  # torn header
+    r = unlight("capture", "resume", S, check=False)
+    assert r.returncode == 1 and "before it wrote its first journal record" in r.stderr
+    unlight(*run_args(rig, S, 3))
+    assert_consistent(S, 14)
