@@ -87,25 +87,31 @@ def mirror_points(omega_cam: np.ndarray, centre: np.ndarray, radius: float, iter
     P : (N, 3) points; n : (N, 3) unit normals; v : (N, 3) unit view rays;
     ok : (N,) bool — the point faces the camera (−v·n > 0) and the solve converged.
     """
-    omega = np.asarray(omega_cam, dtype=np.float64)
+    # float32 halves the memory traffic; its 6e-8 rounding is 1e-5 px on the sphere
+    dt = np.float32 if np.asarray(omega_cam).dtype == np.float32 else np.float64
+    omega = np.asarray(omega_cam, dtype=dt)
     c = np.asarray(centre, dtype=np.float64)
-
-    def norm(a):
-        return np.sqrt(np.einsum("ij,ij->i", a, a))[:, None]
-
-    v = np.broadcast_to(c / np.linalg.norm(c), omega.shape).copy()
-    for _ in range(iterations):
-        n = omega - v
-        n /= np.maximum(norm(n), 1e-12)
-        p = c + radius * n
-        v = p / norm(p)
-    n = omega - v
-    nn = norm(n)
-    n = n / np.maximum(nn, 1e-12)
-    p = c + radius * n
-    v_new = p / norm(p)
-    ok = (np.einsum("ij,ij->i", -v, n) > 1e-3) & (nn[:, 0] > 1e-6) \
-        & (np.linalg.norm(v_new - v, axis=1) < 1e-6)
+    ox, oy, oz = omega[:, 0], omega[:, 1], omega[:, 2]  # component arrays: fewer temporaries
+    cn = c / np.linalg.norm(c)
+    vx, vy, vz = (np.full(len(omega), cn[i], dtype=dt) for i in range(3))
+    radius = dt(radius)
+    c = c.astype(dt)
+    for _ in range(iterations + 1):
+        nx, ny, nz = ox - vx, oy - vy, oz - vz
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        inv = radius / np.maximum(nn, 1e-12)
+        px, py, pz = c[0] + nx * inv, c[1] + ny * inv, c[2] + nz * inv
+        ip = 1.0 / np.sqrt(px * px + py * py + pz * pz)
+        v_prev = (vx, vy, vz)
+        vx, vy, vz = px * ip, py * ip, pz * ip
+    # the last pass recomputed v from P: (v_prev, n, P) are consistent, v its update
+    v = np.stack(v_prev, axis=1)
+    n = np.stack([nx, ny, nz], axis=1) / np.maximum(nn, 1e-12)[:, None]
+    p = np.stack([px, py, pz], axis=1)
+    step = np.sqrt((vx - v_prev[0]) ** 2 + (vy - v_prev[1]) ** 2 + (vz - v_prev[2]) ** 2)
+    nn = nn[:, None]
+    tol = 1e-6 if dt is np.float64 else 2e-6
+    ok = (np.einsum("ij,ij->i", -v, n) > 1e-3) & (nn[:, 0] > 1e-6) & (step < tol)
     return p, n, v, ok
 
 
@@ -259,7 +265,7 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
         raise ProbeError(f"mirror sphere fit failed: {fit.reason}")
     R = camera.world_from_camera[:3, :3]
     dirs_w = env_directions(W, H).reshape(-1, 3)
-    omega = dirs_w @ R  # world → camera: R^T ω (row vectors)
+    omega = (dirs_w @ R).astype(np.float32)  # world → camera: R^T ω (row vectors)
     c = fit.centre_cam
     rho = fit.radius_m
     p, n, v, ok = mirror_points(omega, c, rho)

@@ -51,6 +51,7 @@ from rigs.camera import Camera
 
 HIGHLIGHT_MIN_RATIO = 50.0  # peak / median of the black sphere for a sun highlight
 SUN_THRESHOLD = 8.0  # mirror pixels above this × the mirror's median belong to the sun blob
+TRIM_SIGMAS = 4.0  # diffuse pixels off the model by more than this × robust σ are dropped
 SUN_CORE_RATIO = 200.0  # …and a blob must reach this × the median to be the sun
 
 
@@ -185,10 +186,17 @@ def sun_mask_image(image: np.ndarray, fit: SphereFit, camera: Camera, *,
         blob[cl] = 1
     n, labels = cv2.connectedComponents(blob, connectivity=8)
     core = np.zeros(lum.shape, bool)
+    # the sun is one blob: the component with the most clipped photosites, else the most
+    # energy (a path-tracing firefly or a glint is a lone bright pixel, the sun is not)
+    best, best_key = None, None
     for i in range(1, n):
         m = labels == i
         if lum[m].max() > SUN_CORE_RATIO * med or (cl is not None and np.any(cl[m])):
-            core |= m
+            key = (int(cl[m].sum()) if cl is not None else 0, float(lum[m].sum()))
+            if best_key is None or key > best_key:
+                best, best_key = m, key
+    if best is not None:
+        core = best
     full = image.shape[:2]
     if not core.any():
         return np.zeros(full, bool), None
@@ -315,6 +323,13 @@ def solve_irradiance(image: np.ndarray, fit: SphereFit, camera: Camera, sky_env:
         d_sun = np.maximum(0, nw @ np.asarray(to_sun, float)) / math.pi
         y = obs - d_sky
         alpha = (d_sun[:, None] * y).sum(axis=0) / max((d_sun ** 2).sum(), 1e-30)
+        # one trimming round: light the model cannot have (the sun reflected onto the sphere
+        # by its neighbours, a caustic) or sensor defects must not pull the fit
+        r = np.abs(y - d_sun[:, None] * alpha).mean(axis=1)
+        keep = r < TRIM_SIGMAS * 1.4826 * np.median(r) + 1e-12
+        if keep.sum() >= 30:
+            px, nw, obs, d_sky, d_sun, y = px[keep], nw[keep], obs[keep], d_sky[keep], d_sun[keep], y[keep]
+            alpha = (d_sun[:, None] * y).sum(axis=0) / max((d_sun ** 2).sum(), 1e-30)
         alpha = np.maximum(alpha, 0)
         pred = d_sky + d_sun[:, None] * alpha[None, :]
         A = np.stack([np.zeros_like(d_sun), d_sun], axis=1)
