@@ -682,7 +682,17 @@ class SessionRunner:
             return False
         self._note(f"shot {key[0]} frame {key[1]} {key[2]}: object {fs.handle} still on the "
                    f"camera: downloading it instead of shooting again", camera=key[2])
-        return self._download(link, key, fs.handle, info)
+        try:
+            return self._download(link, key, fs.handle, info)
+        except (CameraLostError, CardFullError, SessionError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - the camera refused: shoot the frame again
+            if self.state.frames[key].state == "matched":
+                self._frame("failed", key, error=f"downloading object {fs.handle}: "
+                            f"{type(exc).__name__}: {exc}", reshoot=True)
+            if _is_link_error(exc):
+                self._drop_camera(link, str(exc))
+            return False
 
     def _reconnect(self, link: _Link) -> bool:
         self._ensure_camera(link)
