@@ -111,3 +111,8 @@ def test_atomic_write_leaves_old_file_on_error(tmp_path):
             raise RuntimeError("crash")
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]
+
+
+def test_atomic_files_have_ordinary_permissions(tmp_path):
+    atomic_write_bytes(tmp_path / "g.bin", b"x")
+    assert (tmp_path / "g.bin").stat().st_mode & 0o777 == 0o644
