@@ -77,7 +77,9 @@ class SunObservation:
         return {"source": self.source, "detected": bool(self.detected),
                 "to_sun": None if self.to_sun is None else [float(v) for v in self.to_sun],
                 "centroid_px": None if self.centroid_px is None else [float(v) for v in self.centroid_px],
-                "peak_ratio": float(self.peak_ratio), "clipped": bool(self.clipped), **self.extra}
+                # a clipped peak has no measured ratio (it is a lower bound): null
+                "peak_ratio": float(self.peak_ratio) if math.isfinite(self.peak_ratio) else None,
+                "clipped": bool(self.clipped), **self.extra}
 
 
 def reflect_pixel(fit: SphereFit, camera: Camera, px) -> np.ndarray:
