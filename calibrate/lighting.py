@@ -28,7 +28,6 @@ Public objects
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time as _time
@@ -39,8 +38,8 @@ from pathlib import Path
 import numpy as np
 
 from calibrate.mirror import MASK_NAMES, unwrap_mirror
-from calibrate.spheres import ProbeError, SphereFit, find_spheres
-from calibrate.sun import (IrradianceFit, SunObservation, angle_deg, black_highlight, mirror_blob,
+from calibrate.spheres import ProbeError, find_spheres
+from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob,
                            solve_irradiance, sun_mask_image)
 from rigs.atomic import atomic_write_bytes, atomic_write_json
 from rigs.camera import Camera

@@ -9,7 +9,9 @@ Edge points are the maxima of the radial derivative of log radiance (parabolic s
 refinement) along 360 rays; the cone is fitted by robust least squares (``soft_l1``), edge
 points that do not agree (the board contact, the sphere's shadow, clipped highlights on the
 rim) are trimmed and the fit repeated. The distance follows from the apparent angular radius
-and the known diameter: D = r / sin α.
+and the known diameter: D = r / sin α. The black sphere's edge points are corrected for its
+Fresnel rim (:func:`fresnel_rim_bias_px`): at grazing its coating mirrors the board behind
+it, which moves the visible step ~0.25 px inside the silhouette.
 
 Which sphere is which is told by appearance — black: darkest; diffuse: smoothest shading
 (least high-frequency energy in log radiance); mirror: the rest (sky texture, widest range)
@@ -26,14 +28,13 @@ Public objects
   :class:`FailedSphereFit`
 - :func:`find_spheres` (image, board, camera) → list of SphereFit in the board's order
 - :func:`sphere_normals` (fit, camera, pixels) → unit normals (camera frame) of the pixels
-- :func:`luminance`
+- :func:`fresnel_rim_bias_px`, :func:`pixel_rays`, :func:`project_cam`, :func:`luminance`
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np

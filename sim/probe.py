@@ -41,7 +41,8 @@ Public objects (stable names; sim/world.py and the calibrate tests call them)
 - ``probe_scene_dict(env, sun, *, camera, board, spp, seed, ...) -> dict``: the Mitsuba scene.
 - :data:`BOARD_ALBEDO`, :data:`PROBE_DISTANCE_M`, :data:`SPHERE_GAP_M`, :data:`PITCH_DEG`.
 
-Render cost (2 shared cores, llvm_ad_rgb): see docs/lighting.md.
+Render cost (llvm_ad_rgb on this project's shared 2-core machine): 512 × 384 at 4 spp plus
+100 spp on each sphere ≈ 10 s; 1000 × 750 at 4 + 16 ≈ 13 s (wall, under load).
 
 References
 ----------
@@ -248,7 +249,8 @@ def _crop_sensor(camera: Camera, bbox, spp: int, seed: int) -> dict:
 
 
 def probe_scene_dict(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard, spp: int = 64,
-                     seed: int = 0, sphere_spp: int | None = None, max_depth: int = 8) -> tuple[dict, ProbeLayout, list]:
+                     seed: int = 0, sphere_spp: int | None = None,
+                     max_depth: int = 8) -> tuple[dict, ProbeLayout, list]:
     """The Mitsuba scene of the probe view: sensor 0 the full frame (Gaussian pixel filter,
     like a lens PSF), then one crop sensor per sphere (the sun's sub-pixel images in the
     mirror and the black sphere, and the diffuse shading, need many samples).

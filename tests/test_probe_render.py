@@ -55,10 +55,6 @@ def test_uniform_sky_physics(rig, mitsuba_variant):
     top = img[int(m.centre_px[1] - 0.6 * m.radius_px), int(round(m.centre_px[0]))]
     assert np.allclose(top, 520.0, rtol=0.01)
     # diffuse: the pixel whose normal points up sees the sky only
-    from calibrate.spheres import pixel_rays
-
-    c_cam = cam.camera_from_world[:3, :3] @ d.centre_world + cam.camera_from_world[:3, 3]
-    up_cam = cam.camera_from_world[:3, :3] @ np.array([0.0, 1.0, 0.0])
     px_top = cam.project((d.centre_world + d.radius_m * np.array([0, 1.0, 0]))[None])[0][0]
     val = img[int(round(px_top[1])) + 1, int(round(px_top[0]))]
     assert np.allclose(val / 1000.0, [0.30, 0.31, 0.32], rtol=0.04)
