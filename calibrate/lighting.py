@@ -192,6 +192,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         "irradiance_fit": irr.to_dict(),
         "sky_irradiance_horizontal": [float(v) for v in e_sky],
         "sun_sky_ratio": ratio,
+        "mirror_speckles_replaced": int(mir.speckles),
         "env": {"width": env_width, "height": env_width // 2,
                 "filled_fraction": float(filled.mean()),
                 "masks": {k: float(mir.masks[k].mean()) for k in MASK_NAMES}},

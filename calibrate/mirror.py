@@ -24,7 +24,8 @@ Public objects
 --------------
 - :class:`MirrorEnv` (env, masks, valid, sample_px), :func:`unwrap_mirror`
 - :func:`mirror_points` (the fixed-point solve), :func:`fresnel_conductor`
-- :func:`fill_masked` (push–pull fill of an equirectangular map, wrapping in φ)
+- :func:`fill_masked` (push–pull fill of an equirectangular map), :func:`fill_split`
+- :func:`despeckle_sphere` (isolated outliers on the mirror replaced by their 5×5 median)
 
 References
 ----------
@@ -45,6 +46,7 @@ from rigs.camera import Camera
 from rigs.lighting import env_directions
 
 GROUND_SOURCE_DEG = 4.0
+SPECKLE_RATIO = 20.0
 MASK_NAMES = ("unseen", "camera", "spheres", "board", "sun")
 
 
@@ -64,6 +66,7 @@ class MirrorEnv:
     masks: dict = field(default_factory=dict)
     sample_px: np.ndarray | None = None
     incidence_cos: np.ndarray | None = None
+    speckles: int = 0  # isolated outlier pixels replaced before sampling
 
     @property
     def valid(self) -> np.ndarray:
@@ -129,6 +132,36 @@ def fresnel_conductor(cos_i: np.ndarray, n: np.ndarray, k: np.ndarray) -> np.nda
     rs = (a2b2 + c2 - 2 * a_ * ci) / (a2b2 + c2 + 2 * a_ * ci)
     rp = rs * (a2b2 * c2 + s2 * s2 - 2 * a_ * ci * s2) / (a2b2 * c2 + s2 * s2 + 2 * a_ * ci * s2)
     return 0.5 * (rs + rp)
+
+
+def despeckle_sphere(image: np.ndarray, fit: SphereFit, camera: Camera, *, keep=None,
+                     ratio: float = SPECKLE_RATIO) -> tuple[np.ndarray, int]:
+    """Replace isolated outliers on the mirror (a hot pixel, a glint, a path-tracing
+    firefly: luminance above ``ratio`` × its 5×5 median) by that median, outside ``keep``
+    (the sun's pixels). A single such pixel, unwrapped, would light the whole env map.
+
+    Returns the image (a copy only when something changed) and the number replaced."""
+    import cv2
+
+    from calibrate.spheres import luminance
+
+    cx, cy = fit.centre_px
+    r = fit.radius_px + 4
+    x0, x1 = max(0, int(cx - r)), min(camera.width, int(cx + r) + 1)
+    y0, y1 = max(0, int(cy - r)), min(camera.height, int(cy + r) + 1)
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1], dtype=np.float32)
+    med = cv2.medianBlur(crop, 5)
+    lum, lmed = luminance(crop), luminance(med)
+    bad = lum > ratio * np.maximum(lmed, 1e-30)
+    if keep is not None:
+        bad &= ~np.asarray(keep, bool)[y0:y1, x0:x1]
+    n = int(bad.sum())
+    if n == 0:
+        return image, 0
+    out = np.array(image, dtype=np.float32, copy=True)
+    sub = out[y0:y1, x0:x1]
+    sub[bad] = med[bad]
+    return out, n
 
 
 def _ray_hits_sphere(o, d, c, r):
@@ -278,6 +311,7 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
     unseen |= ~inb
     mapx = px[:, 0].reshape(H, W).astype(np.float32)
     mapy = px[:, 1].reshape(H, W).astype(np.float32)
+    img, n_speckles = despeckle_sphere(img, fit, camera, keep=sun_mask_px)
     env = cv2.remap(img, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     cos_i = np.clip(np.einsum("ij,ij->i", -v, n), 0, 1)
     refl = np.asarray(reflectance, dtype=np.float64)
@@ -313,7 +347,7 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
     else:
         masks["sun"] = np.zeros((H, W), bool)
     out = MirrorEnv(env.astype(np.float32), masks, np.stack([mapx, mapy], axis=-1),
-                    cos_i.reshape(H, W).astype(np.float32))
+                    cos_i.reshape(H, W).astype(np.float32), n_speckles)
     if fill:
         valid = out.valid
         if valid.sum() < 0.05 * valid.size:

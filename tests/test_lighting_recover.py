@@ -227,9 +227,6 @@ def test_through_sensor_and_merge(tmp_path, rig, probe_camera, mitsuba_variant):
                            clipped_mask=None if clipped is None else clipped > 0.5)
     assert angle_deg(res.sun.to_sun, L.sun.to_sun) < 0.25
     rel = np.asarray(res.sun.irradiance) / np.asarray(L.sun.irradiance) - 1
-    # measured 2026-12-13: −1.9/−2.6/−3.7 % (radiance input at this size: −2.6/−2.7/−3.1 %,
-    # against ≈ −1 % at 512×384): a size-dependent bias of the diffuse fit not yet found,
-    # so 5 % here rather than issue 7's 3 % (see docs/lighting.md, "Limits")
-    assert np.all(np.abs(rel) < 0.05), rel
+    assert np.all(np.abs(rel) < 0.03), rel  # measured: −1.7 / −1.8 / −2.4 %
     med, _ = sky_error(res, L)
     assert np.all(med < 0.03), med
