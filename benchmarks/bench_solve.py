@@ -34,12 +34,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CONFIGS = {
+    # the demo's default sizes; under 2 shared cores a full llvm solve is estimated from the
+    # measured steady-state iteration (the quick config runs it to convergence)
     "default": {"size": (600, 400), "texture": 512, "detail": "default", "spp": 32, "iterations": 6,
-                "photo_spp": 64, "env": (256, 128),
+                "photo_spp": 64, "env": (256, 128), "run_iterations": {"llvm_ad_rgb": 2, "scalar_rgb": 1},
+                "sweep_base": (300, 200),
                 "sweep_size": [(150, 100), (300, 200), (600, 400)],
                 "sweep_texture": [128, 256, 512], "sweep_detail": [1, 2, 4]},
     "quick": {"size": (192, 128), "texture": 256, "detail": "low", "spp": 16, "iterations": 4,
-              "photo_spp": 36, "env": (128, 64),
+              "photo_spp": 36, "env": (128, 64), "run_iterations": {"llvm_ad_rgb": 4, "scalar_rgb": 1},
+              "sweep_base": (192, 128),
               "sweep_size": [(96, 64), (192, 128), (384, 256)],
               "sweep_texture": [64, 128, 256], "sweep_detail": [1, 2, 3]},
 }
@@ -157,16 +161,23 @@ def main(argv=None) -> int:
     variants = ["llvm_ad_rgb"] + ([] if args.skip_scalar else ["scalar_rgb"])
     for v in variants:
         # scalar is only timed for 1 iteration (the per-piece times are what we compare)
-        its = cfg["iterations"] if v == "llvm_ad_rgb" else 1
+        its = cfg["run_iterations"][v]
         print(f"[bench_solve] {v}: {its} iteration(s) on the demo scene ...", flush=True)
-        results["variants"].append(run_worker(demo, v, cfg["spp"], its))
+        row = run_worker(demo, v, cfg["spp"], its)
+        if "error" not in row:
+            # a solve of cfg["iterations"] iterations + the final render, from measured pieces
+            row["estimated_solve_s"] = (row["geometry_pass_s"] + row["first_iteration_s"]
+                                        + (cfg["iterations"] - 1) * row["iteration_s"]
+                                        + row["photos"] * row["render_s"])
+            row["estimated_iterations"] = cfg["iterations"]
+        results["variants"].append(row)
     if not args.skip_sweeps:
         w0, h0 = cfg["size"]
         for kind, values in (("photo_size", cfg["sweep_size"]), ("texture", cfg["sweep_texture"]),
                              ("detail", cfg["sweep_detail"])):
             rows = []
             for val in values:
-                size = val if kind == "photo_size" else cfg["size"]
+                size = val if kind == "photo_size" else cfg["sweep_base"]
                 tex = val if kind == "texture" else cfg["texture"]
                 det = val if kind == "detail" else cfg["detail"]
                 d = work / f"{kind}-{val if not isinstance(val, (list, tuple)) else 'x'.join(map(str, val))}"
@@ -190,7 +201,8 @@ def main(argv=None) -> int:
 def flat_rows(r: dict) -> list[dict]:
     """One flat dict per measurement (benchmarks/run gathers these into its summary table)."""
     rows = []
-    keys = ("photos", "triangles", "render_s", "raycast_s", "splat_s", "iteration_s", "iterations", "solve_s")
+    keys = ("photos", "triangles", "render_s", "raycast_s", "splat_s", "iteration_s", "iterations", "solve_s",
+            "estimated_solve_s")
     for v in r["variants"]:
         rows.append({"what": f"demo scene, {v['variant']}", **{k: v.get(k) for k in keys},
                      **({"error": v["error"]} if "error" in v else {})})
@@ -208,7 +220,7 @@ def print_table(r: dict) -> None:
           f"texture {r['settings']['texture']}², detail {r['settings']['detail']}, spp {r['settings']['spp']}, "
           f"load avg {r['machine']['load_avg_start'][0]:.1f}")
     hdr = f"{'variant':<12} {'photos':>6} {'tris':>7} {'render s':>9} {'raycast s':>9} {'splat s':>8} " \
-          f"{'iter s':>8} {'iters':>5} {'solve s':>8}"
+          f"{'iter s':>8} {'iters':>5} {'solve s':>8} {'est. solve s':>12}"
     print(hdr)
     print("-" * len(hdr))
     for v in r["variants"]:
@@ -216,9 +228,12 @@ def print_table(r: dict) -> None:
             print(f"{v['variant']:<12} error: {v['error']}")
             continue
         print(f"{v['variant']:<12} {v['photos']:>6} {v['triangles']:>7} {v['render_s']:>9.2f} {v['raycast_s']:>9.2f} "
-              f"{v['splat_s']:>8.3f} {v['iteration_s']:>8.1f} {v['iterations']:>5} {v['solve_s']:>8.1f}")
+              f"{v['splat_s']:>8.3f} {v['iteration_s']:>8.1f} {v['iterations']:>5} {v['solve_s']:>8.1f} "
+              f"{v.get('estimated_solve_s', float('nan')):>12.1f}")
     for kind, rows in r.get("sweeps", {}).items():
-        print(f"\niteration time vs {kind} (llvm_ad_rgb, 3 photos, 2nd iteration: JIT warm)")
+        print(f"\niteration time vs {kind} (llvm_ad_rgb, 3 photos, 2nd iteration: JIT warm; "
+              f"base {'x'.join(map(str, r['settings']['sweep_base']))}, texture {r['settings']['texture']}, "
+              f"detail {r['settings']['detail']})")
         print(f"{kind:>12} {'tris':>7} {'render s':>9} {'raycast s':>9} {'splat s':>8} {'iter s':>8}")
         for row in rows:
             if "error" in row:
