@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrate.mirror import MASK_NAMES, unwrap_mirror
+from calibrate.mirror import MASK_NAMES, MirrorEnv, fill_split, unwrap_mirror
 from calibrate.spheres import ProbeError, find_spheres
 from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob,
                            solve_irradiance, sun_mask_image)
@@ -143,8 +143,15 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     refl = mspec.reflectance if mspec.reflectance is not None else (0.52, 0.52, 0.52)
     kw = dict(reflectance=refl, fresnel=mspec.fresnel, width=env_width, height=env_width // 2,
               other_spheres=others, sun_mask_px=spoilt)
-    mir = unwrap_mirror(img, mfit, camera, **kw)
-    local = unwrap_mirror(img, mfit, camera, keep_board=True, **kw)
+    # one unwrap, two fills: the exported sky (board masked) and the local sky (board kept)
+    mir = unwrap_mirror(img, mfit, camera, fill=False, **kw)
+    raw = mir.env
+    valid = mir.valid
+    if valid.sum() < 0.05 * valid.size:
+        raise ProbeError(f"mirror sphere: only {valid.mean():.1%} of the env is visible")
+    mir.env = fill_split(raw, valid)
+    valid_local = ~np.logical_or.reduce([m for k, m in mir.masks.items() if k != "board"])
+    local = MirrorEnv(fill_split(raw, valid_local), {}, None, None)
     timings["unwrap_s"] = _time.perf_counter() - t1
     t2 = _time.perf_counter()
     obs = {"mirror": mirror_blob(img, mfit, camera, core, clipped_mask=clipped_mask)}

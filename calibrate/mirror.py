@@ -36,6 +36,7 @@ Born, M., Wolf, E. (1999). Principles of Optics, 7th ed., §14.2 (reflection by 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -75,6 +76,14 @@ class MirrorEnv:
         for v in self.masks.values():
             m |= v
         return ~m
+
+
+@functools.lru_cache(maxsize=4)
+def _env_directions32(width: int, height: int) -> np.ndarray:
+    """(H·W, 3) float32 env directions, cached (read-only) across unwraps."""
+    d = env_directions(width, height).reshape(-1, 3).astype(np.float32)
+    d.setflags(write=False)
+    return d
 
 
 def mirror_points(omega_cam: np.ndarray, centre: np.ndarray, radius: float, iterations: int = 6):
@@ -297,16 +306,16 @@ def unwrap_mirror(image: np.ndarray, fit: SphereFit, camera: Camera, *, reflecta
     if not fit:
         raise ProbeError(f"mirror sphere fit failed: {fit.reason}")
     R = camera.world_from_camera[:3, :3]
-    dirs_w = env_directions(W, H).reshape(-1, 3)
+    dirs_w = _env_directions32(W, H)
     omega = (dirs_w @ R).astype(np.float32)  # world → camera: R^T ω (row vectors)
     c = fit.centre_cam
     rho = fit.radius_m
     p, n, v, ok = mirror_points(omega, c, rho)
     px = project_cam(camera, p)
     # how far inside the silhouette (pixels ≈ f · angular margin)
-    ang = np.arccos(np.clip(v @ fit.axis, -1, 1))
-    margin_px = (fit.alpha_rad - ang) * camera.fx
-    unseen = ~ok | (margin_px < rim_px)
+    # inside the silhouette by ≥ rim_px (pixels ≈ f · angular margin): cos(angle to the
+    # axis) > cos(α − rim_px / f), no arccos needed
+    unseen = ~ok | (v @ fit.axis.astype(np.float32) < math.cos(fit.alpha_rad - rim_px / camera.fx))
     inb = (px[:, 0] >= 0) & (px[:, 0] <= camera.width - 1) & (px[:, 1] >= 0) & (px[:, 1] <= camera.height - 1)
     unseen |= ~inb
     mapx = px[:, 0].reshape(H, W).astype(np.float32)
