@@ -113,12 +113,12 @@ def _lighting_error(ldir: Path, truth) -> dict[str, Any]:
     env_p = ldir / "env.exr"
     if env_p.exists():
         env, meta = read_exr(env_p)
-        mask = meta.get("channels", {}).get("mask")
+        filled = meta.get("channels", {}).get("mask")  # 1 where filled, not measured
         d = env_directions(env.shape[1], env.shape[0])
         t = sample_env(truth.env.astype(np.float32), d)
         ok = d[..., 1] > 0.05
-        if mask is not None:
-            ok &= mask > 0.5
+        if filled is not None:
+            ok &= filled < 0.5
         if truth.sun is not None:
             ok &= (d @ truth.sun.direction) < math.cos(math.radians(10))
         if ok.any():
