@@ -126,9 +126,11 @@ def run_worker(scene: Path, variant: str, spp: int, iterations: int, timeout: fl
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
     for line in p.stdout.splitlines():
-        if line.startswith("RESULT "):
-            return json.loads(line[7:])
-    return {"variant": variant, "error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
+        # Mitsuba's coloured log lines can leave an ANSI reset code in front of ours
+        if "RESULT " in line:
+            return json.loads(line.split("RESULT ", 1)[1])
+    tail = [ln for ln in (p.stderr + p.stdout).strip().splitlines() if "WARN" not in ln]
+    return {"variant": variant, "error": f"exit {p.returncode}: {(tail or ['no output'])[-1]}"}
 
 
 def main(argv=None) -> int:

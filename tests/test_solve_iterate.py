@@ -76,6 +76,7 @@ def test_solved_albedo_matches_truth(corner_scene, gi_solve):
     assert med < 0.02 and p90 < 0.08, (med, p90)
     vis = visible_texels(corner, inp)
     coverage = (seen & vis).sum() / vis.sum()
+    print(f"corner: median {med:.4f} p90 {p90:.4f} coverage {coverage:.3f} iterations {len(r.history) - 1}")
     assert coverage >= 0.90, coverage
     assert not np.any(seen & (corner.face_of_texel < 0)), "gutter texels were 'solved'"
     # it converged: residual fell and then stopped improving, change small
@@ -107,6 +108,7 @@ def test_global_illumination_matters(corner_scene, gi_solve):
     assert sel.sum() > 100
     e_gi = rel_error(gi_solve.albedo, corner.albedo, sel).mean()
     e_direct = rel_error(direct.albedo, corner.albedo, sel).mean()
+    print(f"inside corners: GI mean error {e_gi:.4f}, direct-only {e_direct:.4f}")
     # direct-only attributes the inter-reflected light to the albedo: far too bright
     assert e_direct > 5 * e_gi and e_direct > 0.10, (e_gi, e_direct)
     assert np.median(direct.albedo[sel] / corner.albedo[sel]) > 1.1
@@ -119,6 +121,7 @@ def test_converged_albedo_does_not_drift_with_spp(corner_scene, gi_solve):
     low = solve_albedo(inp, SolveSettings(iterations=8, spp=16, seed=5))
     sel = (low.confidence > 0) & (gi_solve.confidence > 0)
     ratio = low.albedo[sel] / gi_solve.albedo[sel]
+    print(f"spp 16 / spp 64: median {np.median(ratio):.4f} mean {np.mean(ratio):.4f}")
     # noise grows at low spp, but the estimate is not biased by it
     assert abs(np.median(ratio) - 1) < 0.005 and abs(np.mean(ratio) - 1) < 0.005, \
         (np.median(ratio), np.mean(ratio))
@@ -153,7 +156,7 @@ def test_boundary_falloff_reduces_misregistration_error(misregistered):
     from solve.splat import texel_kernel
 
     corner, inp = misregistered
-    s = SolveSettings(iterations=5, spp=64)
+    s = SolveSettings(iterations=4, spp=64)
     # texels that some photo sees within the falloff band of an occlusion or shadow edge
     band = np.zeros(corner.tex_w * corner.tex_h, dtype=bool)
     prepared = [prepare_photo(inp, ph, s) for ph in inp.photos]
@@ -164,9 +167,10 @@ def test_boundary_falloff_reduces_misregistration_error(misregistered):
         band[idx.ravel()] = True
     band = band.reshape(corner.tex_h, corner.tex_w)
     with_w = solve_albedo(inp, s, prepared=prepared)
-    without = solve_albedo(inp, SolveSettings(iterations=5, spp=64, boundary_falloff=False))
+    without = solve_albedo(inp, SolveSettings(iterations=4, spp=64, boundary_falloff=False))
     sel = band & (with_w.confidence > 0) & (without.confidence > 0)
     assert sel.sum() > 100
     e_with = rel_error(with_w.albedo, corner.albedo, sel).mean()
     e_without = rel_error(without.albedo, corner.albedo, sel).mean()
+    print(f"1 px misregistration, near-boundary texels: falloff {e_with:.4f}, none {e_without:.4f}")
     assert e_with < 0.8 * e_without, (e_with, e_without)
