@@ -85,6 +85,9 @@ class SolveSettings:
         last ``average_last`` iterates (all on the plateau): near the fixed point each
         iterate is ρ*·(1 + ε_k) with nearly independent render noise ε_k, so averaging
         them cuts the noise by ≈ √average_last without bias (1: no averaging)
+    warmup_iterations : the first iterations render with spp / 4 (≥ 4): far from the fixed
+        point the update is dominated by the albedo error, not by render noise, and the
+        (unbiased) noise of those iterations is corrected by the later ones
     """
 
     iterations: int = 8
@@ -103,6 +106,7 @@ class SolveSettings:
     weights: WeightSettings = field(default_factory=WeightSettings)
     final_render: bool = True
     average_last: int = 3
+    warmup_iterations: int = 2
 
     def __post_init__(self) -> None:
         def bad(k, v, why):
@@ -296,12 +300,13 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     def render_all(it: int, final: bool) -> tuple[list[float], list[float]]:
         """Render every photo with the current ρ; return residuals and render times."""
         render_s, res = [], []
+        spp = s.spp if final or it >= s.warmup_iterations else max(4, s.spp // 4)
         for k, pp in enumerate(prepared):
             note("render", {"iteration": it, "photo": k, "n": n, "final": final})
             t0 = time.perf_counter()
             # an independent sampler seed per iteration and photo (decorrelated noise)
             seed = (s.seed * 977 + it * n + k) % MAX_SEED
-            R = renderer.render(k, s.spp, seed, s.passes).reshape(-1, 3).astype(np.float64)
+            R = renderer.render(k, spp, seed, s.passes).reshape(-1, 3).astype(np.float64)
             render_s.append(time.perf_counter() - t0)
             r_ok = render_valid(R, pp.pixel_seen, s.weights.noise_floor)
             renders[k], r_oks[k] = R, r_ok
@@ -344,11 +349,12 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         iterates.append(rho)
         residual = mean_res(res)
         rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change,
+               "spp": s.spp if it >= s.warmup_iterations else max(4, s.spp // 4),
                "updated_texels": int(upd.sum()), "render_s": render_s,
                "update_s": time.perf_counter() - t1, "seconds": time.perf_counter() - t_it}
         history.append(rec)
         note("iteration", rec)
-        if it + 1 >= s.min_iterations:
+        if it + 1 >= max(s.min_iterations, s.warmup_iterations + 1):
             if change < s.tol_change:
                 stop_reason, converged = f"relative change {change:.2e} < {s.tol_change:g}", True
             elif len(history) >= 2 and np.isfinite(residual) and \
