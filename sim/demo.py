@@ -45,8 +45,8 @@ class DemoError(UnlightError):
 
 # quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores)
 PROFILES: dict[str, dict[str, Any]] = {
-    "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 1.0},
-    "default": {"quality": "default", "iterations": 6, "spp": 32, "relight_spp": 256, "texture_scale": 0.5},
+    "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25},
+    "default": {"quality": "default", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.5},
 }
 RELIGHT = "sunset"
 

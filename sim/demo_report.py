@@ -155,8 +155,12 @@ def _albedo_error(world, solve_dir: Path, scene_info: dict, out: Path) -> dict[s
     seen = conf > 0
     err = _rel(albedo, truth, 0.02).mean(axis=2)
     visible = _visible_texels(out / "scene" / "scene.json", w, h)
+    firm = conf >= 1.0  # at least one pixel's worth of evidence (confidence is in pixels)
     res: dict[str, Any] = {
         "texture": [w, h],
+        "median_firm": float(np.median(err[firm])) if firm.any() else None,
+        "p90_firm": float(np.percentile(err[firm], 90)) if firm.any() else None,
+        "firm_texels": int(firm.sum()),
         "median": float(np.median(err[seen])) if seen.any() else None,
         "p90": float(np.percentile(err[seen], 90)) if seen.any() else None,
         "seen_texels": int(seen.sum()),
@@ -236,6 +240,8 @@ def _verdicts(m: dict) -> list[tuple[str, str, float | None, float, bool | None]
     add("albedo: median relative error", "", a.get("median"), TARGETS["albedo_median"])
     add("albedo: p90 relative error", "", a.get("p90"), TARGETS["albedo_p90"])
     add("albedo: coverage of visible texels", "", a.get("coverage"), TARGETS["coverage"], lower_is_better=False)
+    add("albedo (confidence ≥ 1 px): median error", "", a.get("median_firm"), TARGETS["albedo_median"])
+    add("albedo (confidence ≥ 1 px): p90 error", "", a.get("p90_firm"), TARGETS["albedo_p90"])
     rows.append(("overcast: no sun reported", "", None, float("nan"), m["overcast_no_sun"]))
     return rows
 
@@ -330,9 +336,11 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
                    (albedo_png("albedo_truth.png", arr["truth"]), "ground-truth albedo"),
                    (write_png(assets / "albedo_error.png", false_colour(arr["err"], vmin=0, vmax=0.10)),
                     "relative error, 0 (black) … 10 % (yellow); grey: not seen")], width=360)
-        r.table(["texels", "seen", "coverage of visible", "median error", "p90 error"],
+        r.table(["texels", "seen (confidence > 0)", "coverage of visible", "median error", "p90 error",
+                 "confidence ≥ 1 px", "median error", "p90 error"],
                 [[f"{a['texture'][0]}×{a['texture'][1]}", a["seen_texels"], _fmt(a["coverage"]),
-                  _fmt(a["median"]), _fmt(a["p90"])]])
+                  _fmt(a["median"]), _fmt(a["p90"]), a["firm_texels"], _fmt(a["median_firm"]),
+                  _fmt(a["p90_firm"])]])
         if a.get("parts"):
             r.table(["part", "texels", "median error", "p90 error"],
                     [[k, v["texels"], _fmt(v["median"]), _fmt(v["p90"])] for k, v in a["parts"].items()])
