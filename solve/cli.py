@@ -64,6 +64,13 @@ def register(sub) -> None:
     r.set_defaults(func=_relight)
 
 
+def _quiet_mitsuba() -> None:
+    """Mitsuba logs warnings on stdout; with --json stdout must hold the JSON only."""
+    import mitsuba as mi
+
+    mi.set_log_level(mi.LogLevel.Error)
+
+
 def _solve(args) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -74,6 +81,8 @@ def _solve(args) -> int:
     from solve.variant import use_variant
 
     variant = use_variant(args.variant)
+    if args.json:
+        _quiet_mitsuba()
     inp = load_scene_json(args.scene)
     settings = SolveSettings(iterations=args.iterations, spp=args.spp, max_depth=args.max_depth,
                              rays_per_axis=args.rays_per_pixel, filter_type=args.filter,
@@ -140,6 +149,11 @@ def _relight(args) -> int:
         raise SceneError("relight: give --env, --sun, or both")
     if not str(args.out).lower().endswith(".exr"):
         raise SceneError(f"relight: -o must name an .exr file, got {args.out!r}")
+    if args.json:
+        from solve.variant import use_variant
+
+        use_variant(args.variant)
+        _quiet_mitsuba()
     t0 = time.perf_counter()
     img = relight(args.scene, albedo=args.albedo, env=args.env, sun=args.sun, camera=args.camera,
                   spp=args.spp, max_depth=args.max_depth, filter_type=args.filter, out=args.out,

@@ -27,12 +27,14 @@ def solved(tmp_path_factory, mitsuba_variant):
     return tmp, corner, scene, out, lights, cams, unlight_cli.main
 
 
-def test_solve_cli_writes_outputs_and_json(solved, capsys):
+def test_solve_cli_writes_outputs_and_json(solved, capfd):
     tmp, corner, scene, out, lights, cams, main = solved
-    rc = main(["solve", str(scene), "-o", str(out), "--iterations", "4", "--spp", "16", "--json"])
+    # 32 spp: Mitsuba's multijitter warns about it on (file-descriptor) stdout, which --json
+    # must keep clean — capfd sees what the C++ side writes
+    rc = main(["solve", str(scene), "-o", str(out), "--iterations", "4", "--spp", "32", "--json"])
     assert rc == 0
-    doc = json.loads(capsys.readouterr().out)
-    assert doc["variant"]["variant"] and doc["settings"]["spp"] == 16
+    doc = json.loads(capfd.readouterr().out)
+    assert doc["variant"]["variant"] and doc["settings"]["spp"] == 32
     its = [h for h in doc["iterations"] if not h.get("final")]
     assert 2 <= len(its) <= 4 and all("residual" in h and "change" in h and "seconds" in h for h in its)
     assert its[-1]["residual"] < its[0]["residual"]
