@@ -51,7 +51,7 @@ from rigs.model import BracketPlan, CameraSpec, Rig
 from rigs.session import (
     JOURNAL,
     SCHEMA_VERSION,
-    FrameState,
+    apply_frame_record,
     Journal,
     SessionState,
     raw_path,
@@ -385,30 +385,9 @@ class SessionRunner:
             self._apply(typ, fs_key, fields)
 
     def _apply(self, typ: str, key, fields: dict[str, Any]) -> None:
-        """Keep the in-memory state in step with the journal (same rules as rebuild)."""
+        """Keep the in-memory state in step with the journal (the same code as rebuild)."""
         assert self.state is not None
-        fs = self.state.frames.get(key)
-        if typ == "planned":
-            if fs is None:
-                fs = self.state.frames[key] = FrameState(*key)
-            else:
-                fs.attempts += 1
-                fs.reshoot = True
-                fs.reported = fs.trigger = fs.handle = fs.object = None
-            fs.requested = fields.get("requested", {})
-        elif typ == "exposure_set":
-            fs.reported = fields.get("reported")
-        elif typ == "fired":
-            fs.trigger = fields.get("trigger")
-        elif typ == "matched":
-            fs.handle, fs.object = fields.get("handle"), fields.get("object")
-        elif typ == "saved":
-            fs.file, fs.sha256, fs.size = fields["file"], fields["sha256"], fields.get("size")
-        elif typ == "deleted":
-            fs.deleted_from_camera = True
-        elif typ == "failed":
-            fs.errors.append(str(fields.get("error", "")))
-        fs.state = typ
+        apply_frame_record(self.state.frames, typ, key, fields, where=f"{self.dir}: runner")
 
     def _note(self, message: str, level: str = "info", **fields: Any) -> None:
         self._log({"type": "note", "level": level, "message": message, **fields})

@@ -20,7 +20,8 @@ Each frame (one camera, one shot, one bracket position) walks one state machine,
 Public objects
 --------------
 - :class:`Journal` — append records (fsync), read them back
-- :func:`read_journal`, :func:`rebuild`, :class:`SessionState`, :class:`FrameState`
+- :func:`read_journal`, :func:`rebuild`, :func:`apply_frame_record`, :class:`SessionState`,
+  :class:`FrameState`
 - :func:`raw_path`, :func:`write_session_json`, :func:`load_session`
 """
 
@@ -245,6 +246,46 @@ class SessionState:
         }
 
 
+def apply_frame_record(frames: dict[tuple[int, int, str], FrameState], typ: str,
+                       key: tuple[int, int, str], fields: dict[str, Any], *,
+                       where: str = "journal") -> FrameState:
+    """Apply one frame record to ``frames`` (the one implementation of the frame state
+    machine: :func:`rebuild` and the capture runner's in-memory state both use it).
+
+    Raises
+    ------
+    SessionError
+        A transition :data:`FRAME_TRANSITIONS` does not allow.
+    """
+    fs = frames.get(key)
+    prev = fs.state if fs else None
+    if prev not in FRAME_TRANSITIONS[typ]:
+        raise SessionError(f"{where}: frame {key} cannot go from {prev} to {typ}")
+    if typ == "planned":
+        if fs is None:
+            fs = frames[key] = FrameState(*key)
+        else:  # a reshoot after a failure
+            fs.attempts += 1
+            fs.reshoot = True
+            fs.reported = fs.trigger = fs.handle = fs.object = None
+        fs.requested = fields.get("requested", {})
+    elif typ == "exposure_set":
+        fs.reported = fields.get("reported")
+    elif typ == "fired":
+        fs.trigger = fields.get("trigger")
+    elif typ == "matched":
+        fs.handle = fields.get("handle")
+        fs.object = fields.get("object")
+    elif typ == "saved":
+        fs.file, fs.sha256, fs.size = fields["file"], fields["sha256"], fields.get("size")
+    elif typ == "deleted":
+        fs.deleted_from_camera = True
+    elif typ == "failed":
+        fs.errors.append(str(fields.get("error", "")))
+    fs.state = typ
+    return fs
+
+
 def rebuild(records: list[dict[str, Any]], *, source: str = "journal") -> SessionState:
     """Rebuild the session state from journal records, checking every frame transition.
 
@@ -283,32 +324,7 @@ def rebuild(records: list[dict[str, Any]], *, source: str = "journal") -> Sessio
                 key = (int(rec["shot"]), int(rec["frame"]), str(rec["camera"]))
             except (KeyError, TypeError, ValueError):
                 raise SessionError(f"{where}: needs shot, frame and camera") from None
-            fs = frames.get(key)
-            prev = fs.state if fs else None
-            if prev not in FRAME_TRANSITIONS[typ]:
-                raise SessionError(f"{where}: frame {key} cannot go from {prev} to {typ}")
-            if typ == "planned":
-                if fs is None:
-                    fs = frames[key] = FrameState(*key)
-                else:  # a reshoot after a failure
-                    fs.attempts += 1
-                    fs.reshoot = True
-                    fs.reported = fs.trigger = fs.handle = fs.object = None
-                fs.requested = rec.get("requested", {})
-            elif typ == "exposure_set":
-                fs.reported = rec.get("reported")
-            elif typ == "fired":
-                fs.trigger = rec.get("trigger")
-            elif typ == "matched":
-                fs.handle = rec.get("handle")
-                fs.object = rec.get("object")
-            elif typ == "saved":
-                fs.file, fs.sha256, fs.size = rec["file"], rec["sha256"], rec.get("size")
-            elif typ == "deleted":
-                fs.deleted_from_camera = True
-            elif typ == "failed":
-                fs.errors.append(str(rec.get("error", "")))
-            fs.state = typ
+            apply_frame_record(frames, typ, key, rec, where=where)
         else:
             raise SessionError(f"{where}: unknown record type")
     if header is None:
