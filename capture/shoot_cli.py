@@ -123,10 +123,15 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
     from rigs.atomic import atomic_open
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    shot = _next_shot(out)
     say = log or (lambda s: None)
+    # open the camera before touching the output folder: a failed connection leaves nothing
     cam = PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        cam.close()
+        raise ShootError(f"{out}: cannot create the output folder: {exc.strerror}") from None
+    shot = _next_shot(out)
     frames = []
     summary = {"camera": url, "identity": cam.identity, "shot": shot, "frames": frames}
     try:

@@ -17,8 +17,8 @@ import rawpy
 UNLIGHT = [sys.executable, "-m", "unlight_cli"]
 
 
-def run(*args, timeout=60):
-    return subprocess.run([*UNLIGHT, *args], capture_output=True, text=True, timeout=timeout)
+def run(*args, timeout=60, cwd=None):
+    return subprocess.run([*UNLIGHT, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
 def test_devices_json():
@@ -80,7 +80,8 @@ def _free_port():
 ])
 def test_errors_are_one_line(tmp_path, args, match):
     args = [a.format(port=_free_port()) for a in args]
-    r = run(*args)
+    r = run(*args, cwd=tmp_path)
     assert r.returncode == 1
+    assert list(tmp_path.iterdir()) == []  # a failed command leaves nothing behind
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("unlight: error: ") and match in lines[0], r.stderr
