@@ -87,7 +87,18 @@ def _hdr_error(hdr: np.ndarray, truth: np.ndarray, clipped) -> dict[str, float]:
     if clipped is not None:
         ok &= clipped < 0.5
     e = _rel(hdr, truth, 1e-6).mean(axis=2)[ok]
+    # the same on 2×2-binned images: what is left once demosaicing (which must interpolate
+    # two of three channels at every photosite) is averaged over whole CFA tiles
+    h2, w2 = (truth.shape[0] // 2) * 2, (truth.shape[1] // 2) * 2
+
+    def bin2(x):
+        x = x[:h2, :w2]
+        return x.reshape(h2 // 2, 2, w2 // 2, 2, *x.shape[2:]).mean(axis=(1, 3))
+
+    ok2 = bin2(ok.astype(np.float32)) == 1.0
+    e2 = _rel(bin2(hdr), bin2(truth), 1e-6).mean(axis=2)[ok2]
     return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+            "median_2x2": float(np.median(e2)), "p95_2x2": float(np.percentile(e2, 95)),
             "pixels": int(ok.sum()), "clipped_fraction": float(0 if clipped is None else (clipped >= 0.5).mean())}
 
 
@@ -96,7 +107,8 @@ def _pool(rows: list[dict]) -> dict[str, float] | None:
     if not rows:
         return None
     return {"median": float(np.median([r["median"] for r in rows])), "p95": float(max(r["p95"] for r in rows)),
-            "images": len(rows)}
+            "median_2x2": float(np.median([r["median_2x2"] for r in rows])),
+            "p95_2x2": float(max(r["p95_2x2"] for r in rows)), "images": len(rows)}
 
 
 def _lighting_error(ldir: Path, truth) -> dict[str, Any]:
@@ -233,6 +245,9 @@ def _verdicts(m: dict) -> list[tuple[str, str, float | None, float, bool | None]
 
     add("HDR structure: median relative error", "", (m["hdr"] or {}).get("median"), TARGETS["hdr_median"])
     add("HDR structure: p95 relative error", "", (m["hdr"] or {}).get("p95"), TARGETS["hdr_p95"])
+    add("HDR structure, 2×2 binned: median error", "", (m["hdr"] or {}).get("median_2x2"), TARGETS["hdr_median"])
+    add("HDR structure, 2×2 binned: p95 error", "", (m["hdr"] or {}).get("p95_2x2"), TARGETS["hdr_p95"])
+    add("HDR probe: median relative error", "", (m["hdr_probe"] or {}).get("median"), TARGETS["hdr_median"])
     add("sun direction: worst angle error", "°", m["sun_angle_deg_max"], TARGETS["sun_angle_deg"])
     add("sun irradiance: worst channel error", "", m["sun_irradiance_err_max"], TARGETS["sun_irradiance"])
     add("sky: worst median relative error", "", m["sky_median_max"], TARGETS["sky_median"])
@@ -300,8 +315,14 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
     for row in m["shots"]:
         hs, hp = row.get("structure_hdr") or {}, row.get("probe_hdr") or {}
         rows.append([row["shot"], row["lighting"], _fmt(hs.get("median")), _fmt(hs.get("p95")),
+                     _fmt(hs.get("median_2x2")), _fmt(hs.get("p95_2x2")),
                      _fmt(hp.get("median")), _fmt(hs.get("clipped_fraction"))])
-    r.table(["shot", "lighting", "structure HDR median err", "p95", "probe HDR median err", "clipped"], rows)
+    r.table(["shot", "lighting", "structure HDR median err", "p95", "2×2 binned median", "p95",
+             "probe HDR median err", "clipped"], rows)
+    r.text("HDR errors are per pixel against the rendered radiance, over pixels not clipped in every "
+           "frame. The structure views are full of texture near the sensor's Nyquist rate, and a Bayer "
+           "sensor measures one channel per photosite: the 2×2-binned columns show how much of the "
+           "per-pixel error is demosaicing.")
 
     # 2. lighting
     r.section("2 · Lighting: the sky from the mirror sphere, the sun from the black and grey spheres")

@@ -64,6 +64,7 @@ th{background:#efece4} td.num{text-align:right;font-variant-numeric:tabular-nums
 figure img{max-width:100%;border:1px solid #ccc;background:#222;image-rendering:auto}
 figcaption{font-size:0.85em;color:#444;max-width:560px} .note{font-size:0.9em;color:#444}
 code{background:#eee;padding:1px 4px;border-radius:3px}
+pre{white-space:pre-wrap;word-break:break-all;font-size:0.85em;background:#f1efe9;padding:8px}
 """
 
 
