@@ -70,7 +70,7 @@ QUALITY: dict[str, RenderSettings] = {
     # unit tests: tiny and fast
     "test": RenderSettings((64, 48), 16, (96, 72), 4, 16, 6, 256, (256, 128), "low"),
     # `unlight demo --quick`: small images, still ground truth (the solver uses fewer spp)
-    "quick": RenderSettings((192, 128), 64, (256, 192), 16, 64, 6, 512, (512, 256), "default"),
+    "quick": RenderSettings((192, 128), 64, (384, 288), 16, 64, 6, 512, (512, 256), "default"),
     # the full demo
     "default": RenderSettings((600, 400), 100, (512, 384), 64, 256, 6, 1024, (1024, 512), "default"),
     # offline references
