@@ -41,7 +41,8 @@ from calibrate.mirror import MASK_NAMES, MirrorEnv, fill_split, unwrap_mirror
 from calibrate.spheres import ProbeError, find_spheres
 from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob,
                            solve_irradiance, sun_mask_image)
-from rigs.atomic import atomic_write_bytes, atomic_write_json
+from calibrate.preview import tonemap, write_png
+from rigs.atomic import atomic_write_json
 from rigs.camera import Camera
 from rigs.lighting import Sun, direction_to_pixel, save_sun
 from rigs.model import ProbeBoard, Site
@@ -228,26 +229,14 @@ def write_outputs(res: LightingResult, out_dir, *, probe_rgb: np.ndarray | None 
         os.unlink(sun_path)  # a stale sun from an earlier run would lie about this shot
     atomic_write_json(out / "lighting.json", res.report)
     paths["lighting"] = out / "lighting.json"
-    paths["sky_preview"] = _write_png(out / "sky_preview.png", _sky_preview(res))
+    paths["sky_preview"] = write_png(out / "sky_preview.png", _sky_preview(res))
     if probe_rgb is not None:
-        paths["diffuse_check"] = _write_png(out / "diffuse_check.png", _diffuse_preview(res, probe_rgb))
+        paths["diffuse_check"] = write_png(out / "diffuse_check.png", _diffuse_preview(res, probe_rgb))
     return paths
 
 
 def _tonemap(a: np.ndarray, white: float) -> np.ndarray:
-    v = np.clip(np.asarray(a, np.float64) / max(white, 1e-30), 0, 1)
-    srgb = np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)
-    return (srgb * 255 + 0.5).astype(np.uint8)
-
-
-def _write_png(path: Path, rgb8: np.ndarray) -> Path:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb8[..., ::-1]))
-    if not ok:
-        raise ProbeError(f"{path}: PNG encoding failed")
-    atomic_write_bytes(path, buf.tobytes())
-    return path
+    return tonemap(a, exposure=1.0 / max(white, 1e-30))
 
 
 def _sky_preview(res: LightingResult) -> np.ndarray:

@@ -80,15 +80,7 @@ def pixel_rays(camera: Camera, px: np.ndarray) -> np.ndarray:
 
 def project_cam(camera: Camera, p_cam: np.ndarray) -> np.ndarray:
     """OpenCV pixels (N, 2) of camera-frame points (distortion applied)."""
-    p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
-    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
-    if np.any(camera.dist):
-        k1, k2, p1, p2, k3 = camera.dist
-        r2 = x * x + y * y
-        radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
-        x, y = (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
-    return np.stack([camera.fx * x + camera.K[0, 1] * y + camera.cx, camera.fy * y + camera.cy], axis=1)
+    return camera.project_camera_frame(p_cam)
 
 
 @dataclass(frozen=True)

@@ -90,6 +90,11 @@ class Camera:
         p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
         cfw = self.camera_from_world
         pc = p @ cfw[:3, :3].T + cfw[:3, 3]
+        return self.project_camera_frame(pc), pc[:, 2]
+
+    def project_camera_frame(self, points_camera: np.ndarray) -> np.ndarray:
+        """OpenCV pixels (N, 2) of camera-frame points (N, 3), distortion applied."""
+        pc = np.asarray(points_camera, dtype=np.float64).reshape(-1, 3)
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             x, y = pc[:, 0] / z, pc[:, 1] / z
@@ -101,7 +106,7 @@ class Camera:
                     y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
         u = self.fx * x + self.K[0, 1] * y + self.cx
         v = self.fy * y + self.cy
-        return np.stack([u, v], axis=1), z
+        return np.stack([u, v], axis=1)
 
     def rays(self, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays through pixel coordinates (default: every pixel centre).
