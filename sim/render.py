@@ -5,8 +5,10 @@ the temple PLY with its albedo texture (``filter_type="nearest"``: a texel *cove
 square, DESIGN.md), the sky env map (sun removed) and the sun as a real 0.53° disk
 (:func:`solve.scene.sun_disk_dict`; the solver uses a ``directional`` sun, so the ground
 truth's penumbrae and the disk's finite size keep the tests clear of the inverse crime).
-The ``path`` integrator with ``max_depth`` 6 (five bounces: inter-reflection between the
-columns, the cella and the ground) and the ``multijitter`` sampler render in passes of at
+The ``path`` integrator with ``max_depth`` 16 (fifteen bounces: inter-reflection between the
+columns, the cella and the ground; the cella behind the colonnade is lit largely by deep
+inter-reflection, and depth 6 left it 5% too dark against 16, while 12 → 16 changes an image
+by < 0.02% and costs nothing measurable) and the ``multijitter`` sampler render in passes of at
 most :data:`PASS_SAMPLES` samples (``mi.render`` holds W·H·spp lanes at once).
 
 Radiance is in scene units (≈ cd/m², see :mod:`sim.sky`) and cached on disk as EXR under a
@@ -50,7 +52,7 @@ class RenderSettings:
     structure_size / probe_size : (width, height) pixels (even: whole CFA tiles)
     spp : structure samples per pixel (a square: multijitter factors it exactly)
     probe_spp, probe_sphere_spp : the probe frame and its sphere crops (sim/probe.py)
-    max_depth : path length of the ``path`` integrator (6 = five bounces)
+    max_depth : path length of the ``path`` integrator (16 = fifteen bounces)
     texture_px : albedo atlas size; env_size : (width, height) of the env maps
     detail : building detail (sim.building.build_temple)
     """
@@ -60,7 +62,7 @@ class RenderSettings:
     probe_size: tuple[int, int]
     probe_spp: int
     probe_sphere_spp: int
-    max_depth: int = 6
+    max_depth: int = 16
     texture_px: int = 1024
     env_size: tuple[int, int] = (1024, 512)
     detail: int | str = "default"
@@ -68,13 +70,13 @@ class RenderSettings:
 
 QUALITY: dict[str, RenderSettings] = {
     # unit tests: tiny and fast
-    "test": RenderSettings((64, 48), 16, (96, 72), 4, 16, 6, 256, (256, 128), "low"),
+    "test": RenderSettings((64, 48), 16, (96, 72), 4, 16, 16, 256, (256, 128), "low"),
     # `unlight demo --quick`: small images, still ground truth (the solver uses fewer spp)
-    "quick": RenderSettings((192, 128), 64, (384, 288), 16, 64, 6, 512, (512, 256), "default"),
+    "quick": RenderSettings((192, 128), 64, (384, 288), 16, 64, 16, 512, (512, 256), "default"),
     # the full demo
-    "default": RenderSettings((600, 400), 100, (512, 384), 64, 256, 6, 1024, (1024, 512), "default"),
+    "default": RenderSettings((600, 400), 100, (512, 384), 64, 256, 16, 1024, (1024, 512), "default"),
     # offline references
-    "reference": RenderSettings((1200, 800), 1024, (1024, 768), 256, 1024, 8, 2048, (2048, 1024), "high"),
+    "reference": RenderSettings((1200, 800), 1024, (1024, 768), 256, 1024, 16, 2048, (2048, 1024), "high"),
 }
 
 
@@ -173,7 +175,7 @@ def _pass_plan(width: int, height: int, spp: int) -> tuple[int, int]:
 
 
 def render_structure(mesh_path: str | os.PathLike, albedo: np.ndarray, camera: Camera,
-                     env: np.ndarray, sun: Sun | None, *, spp: int = 64, max_depth: int = 6,
+                     env: np.ndarray, sun: Sun | None, *, spp: int = 64, max_depth: int = 16,
                      seed: int = 0, sun_as_disk: bool = True,
                      cache: RadianceCache | None = None) -> np.ndarray:
     """Render one structure-camera view of the temple (cached when ``cache`` is given).

@@ -130,7 +130,7 @@ def _camera_of(camera) -> Camera:
 
 
 def build_scene(scene, albedo, *, env=None, sun=None, cameras=(), spp: int = 64,
-                max_depth: int = 8, filter_type: str = "nearest", sun_as_disk: bool = False):
+                max_depth: int = 16, filter_type: str = "nearest", sun_as_disk: bool = False):
     """A loaded Mitsuba scene: the mesh of ``scene`` with ``albedo`` under ``env`` + ``sun``.
 
     Parameters
@@ -154,7 +154,7 @@ def build_scene(scene, albedo, *, env=None, sun=None, cameras=(), spp: int = 64,
     return msc.load_scene(d)
 
 
-def relight(scene, *, albedo, env=None, sun=None, camera, spp: int = 256, max_depth: int = 8,
+def relight(scene, *, albedo, env=None, sun=None, camera, spp: int = 256, max_depth: int = 16,
             filter_type: str = "nearest", out: str | os.PathLike | None = None,
             variant: str | None = None, seed: int = 0) -> np.ndarray:
     """Render the recovered building under new light.

@@ -35,13 +35,18 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="output folder")
     p.add_argument("--iterations", type=_positive, default=8, help="maximum iterations (default 8)")
     p.add_argument("--spp", type=_positive, default=64, help="samples per pixel per render (default 64)")
-    p.add_argument("--max-depth", type=int, default=6, help="path length (default 6; 2 = direct only)")
+    p.add_argument("--max-depth", type=int, default=16,
+                   help="path length (default 16: converged inter-reflection; 2 = direct only)")
     p.add_argument("--rays-per-pixel", type=_positive, default=2, metavar="S",
                    help="S×S sub-pixel rays per pixel in the geometry pass (default 2)")
     p.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest",
                    help="albedo texture lookup (default nearest: a texel covers its uv square)")
-    p.add_argument("--estimator", choices=("pooled", "pixel"), default="pooled",
-                   help="ratio estimator (default pooled: robust to path-tracing noise)")
+    p.add_argument("--estimator", choices=("ls", "pooled", "pixel"), default="ls",
+                   help="update (default ls: footprint least squares; pooled: the ratio "
+                   "Σw·P/Σw·R; pixel: the paper's per-pixel ratio)")
+    p.add_argument("--smoothing", type=float, default=3e-3,
+                   help="ls: weight of the surface smoothness prior for texels with little "
+                   "evidence (default 0.003; 0: none)")
     p.add_argument("--no-falloff", action="store_true", help="disable the boundary falloff weights")
     p.add_argument("--seed", type=int, default=0, help="base sampler seed")
     p.add_argument("--variant", default=None,
@@ -57,7 +62,7 @@ def register(sub) -> None:
     r.add_argument("--camera", required=True, help="camera JSON (OpenCV convention)")
     r.add_argument("-o", "--out", required=True, help="output IMG.exr (IMG.png written beside it)")
     r.add_argument("--spp", type=_positive, default=256, help="samples per pixel (default 256)")
-    r.add_argument("--max-depth", type=int, default=8, help="path length (default 8)")
+    r.add_argument("--max-depth", type=int, default=16, help="path length (default 16)")
     r.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest")
     r.add_argument("--variant", default=None, help="Mitsuba variant (default: auto)")
     r.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
@@ -86,7 +91,8 @@ def _solve(args) -> int:
     inp = load_scene_json(args.scene)
     settings = SolveSettings(iterations=args.iterations, spp=args.spp, max_depth=args.max_depth,
                              rays_per_axis=args.rays_per_pixel, filter_type=args.filter,
-                             estimator=args.estimator, boundary_falloff=not args.no_falloff,
+                             estimator=args.estimator, ls_smoothing=args.smoothing,
+                             boundary_falloff=not args.no_falloff,
                              seed=args.seed)
     console = Console(stderr=True)
     n = len(inp.photos)

@@ -10,8 +10,9 @@ the albedo texture ρ such that rendering with global illumination reproduces th
 2. **Render** each photo's view R_k with Mitsuba's path tracer (max depth ≥ 4: the
    inter-reflections are the point) under that photo's env map and ``directional`` sun,
    with the current ρ; an independent sampler seed per iteration and photo.
-3. **Update**: ρ ← clip(ρ × ratio, 0, 1) on every texel some photo sees, where the ratio is
-   the weighted photo/render ratio over all photos and all pixels that see the texel.
+3. **Update** every texel some photo sees from the weighted photo/render comparison over all
+   photos and all pixels that see it (the estimators below; the paper's is
+   ρ ← clip(ρ × ratio, 0, 1)), clamped to [0, 1].
    Unseen texels keep confidence 0; they are filled (push-pull) only so that they still
    light the scene by inter-reflection.
 4. Repeat until the relative change of ρ falls below ``tol_change`` or the photo-vs-render
@@ -19,7 +20,18 @@ the albedo texture ρ such that rendering with global illumination reproduces th
 
 Estimators (``SolveSettings.estimator``)
 ---------------------------------------
-- ``"pooled"`` (default): ratio_t = Σ_k Σ_s w·P / Σ_k Σ_s w·R, with each photo's sums scaled
+- ``"ls"`` (default): footprint least squares (:func:`_ls_update`). Each rendered pixel is
+  modelled as its irradiance (taken from the render) times the share-weighted albedo of the
+  texels its sub-rays hit, and the new ρ solves the weighted normal equations of
+  photo ≈ model over all photos at once (sparse, conjugate gradients), with a weak
+  pull toward the previous ρ and a weak membrane prior between texels that are neighbours on
+  the surface (:mod:`solve.smooth`). On a pixel that sees one texel it *is* the pooled ratio
+  below; where a pixel straddles texels (chart borders, texels smaller than a pixel) the
+  residual goes to each texel in proportion to its share, so those texels converge in one
+  step instead of creeping (the ratio update moves a texel that owns 10% of its pixels by
+  ≈10% of its error per iteration). On the temple (tests/test_solve_temple.py) it takes the
+  p90 error from 7.5–9.7% (pooled, seeds 0 and 1) to 6.4–6.6%, the median from 1.2–1.5% to 0.8%.
+- ``"pooled"``: ratio_t = Σ_k Σ_s w·P / Σ_k Σ_s w·R, with each photo's sums scaled
   by 1/mean(R_k) so that every photo counts alike. This is Σw'·(P/R)/Σw' with
   w' = w·R/mean(R_k): the path-tracing noise of R is averaged over every pixel and photo of
   a texel *before* dividing, so the bias of E[1/R] > 1/E[R] (Jensen) shrinks with the texel's
@@ -58,7 +70,9 @@ from solve.weights import LUMA, WeightSettings, photo_valid, ray_weights, render
 
 SHAPE_ID = "building"
 TEXTURE_KEY = f"{SHAPE_ID}.bsdf.reflectance.data"
-MAX_SEED = 4000  # solve.scene.render multiplies the seed by 1000003 (uint32 sampler seed)
+ESTIMATORS = ("ls", "pooled", "pixel")
+MAX_SEED = 4000
+LS_FLOOR = 1e-3  # the "ls" update's lower clamp (see _ls_update)  # solve.scene.render multiplies the seed by 1000003 (uint32 sampler seed)
 
 
 @dataclass(frozen=True)
@@ -76,7 +90,7 @@ class SolveSettings:
     init_albedo : the uniform initial albedo
     tol_change : stop when the relative change of ρ (L1 over seen texels) is below this
     residual_tol : stop when the residual improved by less than this fraction
-    estimator : "pooled" or "pixel" (module docstring)
+    estimator : "ls", "pooled" or "pixel" (module docstring)
     seed : base sampler seed
     boundary_falloff : apply the occlusion/shadow falloffs (False: cos × valid only)
     weights : WeightSettings
@@ -85,6 +99,10 @@ class SolveSettings:
         last ``average_last`` iterates (all on the plateau): near the fixed point each
         iterate is ρ*·(1 + ε_k) with nearly independent render noise ε_k, so averaging
         them cuts the noise by ≈ √average_last without bias (1: no averaging)
+    ls_damping : "ls": Tikhonov pull toward the previous ρ, × the median data weight of a
+        texel (keeps texels with almost no evidence from amplifying noise)
+    ls_smoothing : "ls": weight of the surface membrane prior (:mod:`solve.smooth`), × the
+        median data weight: negligible for a well-seen texel, it decides a silent one
     warmup_iterations : the first iterations render with spp / 4 (≥ 4): far from the fixed
         point the update is dominated by the albedo error, not by render noise, and the
         (unbiased) noise of those iterations is corrected by the later ones
@@ -94,19 +112,21 @@ class SolveSettings:
     min_iterations: int = 2
     spp: int = 64
     passes: int = 1
-    max_depth: int = 6
+    max_depth: int = 16
     rays_per_axis: int = 2
     filter_type: str = "nearest"
     init_albedo: float = 0.5
     tol_change: float = 2e-3
     residual_tol: float = 2e-3
-    estimator: str = "pooled"
+    estimator: str = "ls"
     seed: int = 0
     boundary_falloff: bool = True
     weights: WeightSettings = field(default_factory=WeightSettings)
     final_render: bool = True
     average_last: int = 3
     warmup_iterations: int = 2
+    ls_damping: float = 1e-4
+    ls_smoothing: float = 3e-3
 
     def __post_init__(self) -> None:
         def bad(k, v, why):
@@ -120,8 +140,10 @@ class SolveSettings:
             raise bad("max_depth", self.max_depth, "expected an integer >= 2 (or -1)")
         if self.filter_type not in ("nearest", "bilinear"):
             raise bad("filter_type", self.filter_type, "expected 'nearest' or 'bilinear'")
-        if self.estimator not in ("pooled", "pixel"):
-            raise bad("estimator", self.estimator, "expected 'pooled' or 'pixel'")
+        if self.estimator not in ESTIMATORS:
+            raise bad("estimator", self.estimator, f"expected one of {', '.join(ESTIMATORS)}")
+        if not (isinstance(self.ls_damping, (int, float)) and self.ls_damping >= 0):
+            raise bad("ls_damping", self.ls_damping, "expected a number >= 0")
         if not 0 < self.init_albedo <= 1:
             raise bad("init_albedo", self.init_albedo, "expected a value in (0, 1]")
 
@@ -136,6 +158,7 @@ class PreparedPhoto:
     photo: PhotoInput
     hits: RayHits
     footprint: Footprint
+    coverage: Footprint  # unweighted: the share of each pixel's sub-rays on each texel
     values: np.ndarray  # (P, 3) float64 photo values (0 where invalid)
     pixel_ok: np.ndarray  # (P,) bool photo validity (finite, unclipped, in mask)
     pixel_seen: np.ndarray  # (P,) bool some weighted sub-ray of the pixel hits the mesh
@@ -185,6 +208,8 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings) -
     tw, th = inp.texture_size
     fp = build_footprint(hits.pixel_index.ravel(), hits.uv.reshape(-1, 2), w.ravel(), tw, th,
                          settings.filter_type, S * S)
+    cov = build_footprint(hits.pixel_index.ravel(), hits.uv.reshape(-1, 2),
+                          hits.front.ravel().astype(np.float64), tw, th, settings.filter_type, S * S)
     P = photo.image.reshape(-1, 3).astype(np.float64)
     okf = ok.ravel()
     P = np.where(okf[:, None] & np.all(np.isfinite(P), axis=1, keepdims=True), P, 0.0)
@@ -193,7 +218,7 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings) -
     full = front.all(axis=(1, 3)).ravel() & okf
     seen = np.zeros(H * W, dtype=bool)
     seen[fp.pixel] = True
-    return PreparedPhoto(photo, hits, fp, P, okf, seen, full, maps, hits.seconds,
+    return PreparedPhoto(photo, hits, fp, cov, P, okf, seen, full, maps, hits.seconds,
                          time.perf_counter() - t0)
 
 
@@ -246,6 +271,86 @@ def _residual(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
     return float(np.sum(np.abs(P - Rm)) / max(np.sum(np.abs(P)), 1e-30))
 
 
+def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],
+               r_oks: list[np.ndarray], damping: float, smoothing: float = 0.0,
+               pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The footprint least-squares update (estimator "ls"; see the module docstring).
+
+    Each rendered pixel is modelled as R_p = e_p · Σ_t c_pt ρ_t: c_pt the share of the pixel's
+    sub-rays on texel t (:attr:`PreparedPhoto.coverage`), e_p = R_p / Σ_t c_pt ρ_t its
+    irradiance/π under the current ρ (direct + inter-reflected, held fixed for the step). The
+    new ρ solves, per channel, the weighted normal equations
+
+        Σ_p (w_p/n_k) c_pt (P_p − e_p Σ_s c_ps ρ_s) = 0  for every seen texel t,
+
+    i.e. (Cᵀ diag(w·e/n) C + λ D) ρ = Cᵀ (w/n · P) + λ D ρ_old, a sparse symmetric positive
+    definite system (scipy's conjugate gradients, Jacobi preconditioner). w_p is the pixel's
+    mean ray weight (cos × falloffs × validity), n_k the photo's mean rendered luminance.
+    On a pixel that sees one texel this is exactly the pooled ratio Σw·P / Σw·R; on a pixel
+    that straddles texels the residual goes to the texels in proportion to their shares, so a
+    texel that owns 10% of its pixels converges in one step, where the ratio update moves it
+    by ≈10% of its error per iteration. λ D (D = λ × the median diagonal, ``damping``) keeps
+    texels with almost no evidence near their previous value instead of amplifying noise.
+
+    Returns the new ρ (clipped to [LS_FLOOR, 1]) and the mask of updated texels.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import cg
+
+    n_tex = rho.shape[0]
+    Ms = [None, None, None]
+    bs = [np.zeros(n_tex) for _ in range(3)]
+    for pp, R, r_ok in zip(prepared, renders, r_oks):
+        cov, fp = pp.coverage, pp.footprint
+        n_pix = len(pp.values)
+        wsum = np.bincount(fp.pixel, weights=fp.weight * r_ok[fp.pixel], minlength=n_pix)
+        csum = np.bincount(cov.pixel, weights=cov.weight, minlength=n_pix)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w_p = np.where(csum > 0, wsum / csum, 0.0)
+        m = r_ok & pp.pixel_seen
+        norm = float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
+        C = sp.csr_matrix((cov.weight, (cov.pixel, cov.texel)), shape=(n_pix, n_tex))
+        for c in range(3):
+            mix = C @ rho[:, c]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                e = np.where((mix > 0) & (w_p > 0), R[:, c] / mix, 0.0)
+            Mc = (C.T.multiply(w_p * e / norm)) @ C
+            Ms[c] = Mc if Ms[c] is None else Ms[c] + Mc
+            bs[c] += C.T @ (w_p * pp.values[:, c] / norm)
+    diag = np.stack([M.diagonal() for M in Ms], axis=1)
+    upd = np.all(diag > 0, axis=1)
+    new = rho.copy()
+    if not upd.any():
+        return new, upd
+    idx = np.flatnonzero(upd)
+    L = None
+    if smoothing > 0 and pairs is not None and len(pairs[0]):
+        pos = np.full(n_tex, -1)
+        pos[idx] = np.arange(len(idx))
+        pa, pb = pos[pairs[0]], pos[pairs[1]]
+        k = (pa >= 0) & (pb >= 0)
+        pa, pb = pa[k], pb[k]
+        n = len(idx)
+        adj = sp.csr_matrix((np.ones(len(pa)), (pa, pb)), shape=(n, n))
+        adj = adj + adj.T
+        L = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+    for c in range(3):
+        A = Ms[c].tocsr()[idx][:, idx]
+        d = diag[idx, c]
+        lam = damping * float(np.median(d))
+        A = A + sp.diags(np.full(len(idx), lam))
+        if L is not None:
+            A = A + smoothing * float(np.median(d)) * L
+            d = d + smoothing * float(np.median(d)) * L.diagonal()
+        rhs = bs[c][idx] + lam * rho[idx, c]
+        pre = sp.diags(1.0 / (d + lam))
+        x, _ = cg(A, rhs, x0=rho[idx, c], M=pre, rtol=1e-7, maxiter=1000)
+        # a small floor, not 0: a texel rendered black says nothing about its irradiance, so
+        # it could never come back
+        new[idx, c] = np.clip(x, LS_FLOOR, 1.0)
+    return new, upd
+
+
 def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                  progress: Callable[[str, dict], None] | None = None,
                  prepared: list[PreparedPhoto] | None = None) -> SolveResult:
@@ -283,6 +388,10 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     for pp in prepared:
         conf += pp.footprint.texel_weight()
     seen = conf > 0
+    pairs = None
+    if s.estimator == "ls" and s.ls_smoothing > 0:
+        from solve.smooth import surface_neighbours
+        pairs = surface_neighbours([pp.hits for pp in prepared], tw, th)
     if not seen.any():
         raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
 
@@ -329,7 +438,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
             scale = r_ok[fp.pixel].astype(np.float64)
             W = fp.texel_weight(scale)
             wsum += W
-            if s.estimator == "pooled":
+            if s.estimator in ("pooled", "ls"):
                 m = r_ok & pp.pixel_seen
                 norm = float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
                 num += fp.texel_sum(pp.values, scale) / norm
@@ -341,7 +450,11 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                 den += W[:, None]
         upd = (wsum > 0) & np.all(den > 0, axis=1)
         new = rho.copy()
-        new[upd] = np.clip(rho[upd] * num[upd] / den[upd], 0.0, 1.0)
+        if s.estimator == "ls":
+            new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing,
+                                  pairs)
+        else:
+            new[upd] = np.clip(rho[upd] * num[upd] / den[upd], 0.0, 1.0)
         # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
         new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))

@@ -236,7 +236,7 @@ def _reflectance(albedo, filter_type: str) -> dict:
 
 def scene_dict(*, shapes: dict[str, dict], cameras: list[Camera] | tuple[Camera, ...] = (),
                env: np.ndarray | str | os.PathLike | None = None, sun: Sun | None = None,
-               sun_as_disk: bool = False, max_depth: int = 8, spp: int = 64, seed: int = 0,
+               sun_as_disk: bool = False, max_depth: int = 16, spp: int = 64, seed: int = 0,
                integrator: dict | None = None, hide_emitters: bool = False) -> dict:
     """A whole Mitsuba scene dict: shapes, one sensor per camera, env and sun, integrator.
 

@@ -1,8 +1,8 @@
 """The reflectance iteration against ground truth (the corner scene of test_solve_support).
 
 Photos: 3 viewpoints × (2 sunny lightings + 1 overcast), rendered at ground-truth quality
-(disk sun, 128 spp, 12 bounces, nearest-filtered true albedo); the solver renders with a
-``directional`` sun, 64 spp, 6 bounces (no inverse crime).
+(disk sun, 128 spp, max depth 16, nearest-filtered true albedo); the solver renders with a
+``directional`` sun, 64 spp (no inverse crime).
 
 - accuracy: median / p90 relative error on texels with confidence > 0, coverage of the
   texels the cameras see;
@@ -174,3 +174,26 @@ def test_boundary_falloff_reduces_misregistration_error(misregistered):
     e_without = rel_error(without.albedo, corner.albedo, sel).mean()
     print(f"1 px misregistration, near-boundary texels: falloff {e_with:.4f}, none {e_without:.4f}")
     assert e_with < 0.8 * e_without, (e_with, e_without)
+
+
+def test_surface_neighbours_stay_on_one_face(corner_scene):
+    """The ls prior's texel pairs (solve.smooth): atlas neighbours on the same face only."""
+    from solve.raycast import cast_photo_rays
+    from solve.smooth import surface_neighbours
+
+    corner, inp = corner_scene
+    hits = [cast_photo_rays(inp.mesh_path, ph.camera, None, rays_per_axis=2, seed=3)
+            for ph in inp.photos[:3]]
+    a, b = surface_neighbours(hits, corner.tex_w, corner.tex_h)
+    face = corner.face_of_texel.ravel()
+    assert len(a) > 200
+    assert np.all(face[a] >= 0) and np.all(face[b] >= 0)
+    assert np.all(face[a] == face[b]), "a pair crosses a chart border"
+    # and it finds most same-face neighbour pairs the photos see
+    grid = np.arange(corner.tex_w * corner.tex_h).reshape(corner.tex_h, corner.tex_w)
+    ga = np.concatenate([grid[:, :-1].ravel(), grid[:-1, :].ravel()])
+    gb = np.concatenate([grid[:, 1:].ravel(), grid[1:, :].ravel()])
+    hit = np.zeros(corner.tex_w * corner.tex_h, dtype=bool)
+    hit[a] = hit[b] = True
+    same = (face[ga] == face[gb]) & (face[ga] >= 0) & hit[ga] & hit[gb]
+    assert len(a) >= 0.9 * same.sum(), (len(a), same.sum())

@@ -177,7 +177,7 @@ def corner_lightings(env_w: int = 64) -> list[tuple[str, np.ndarray, Sun | None]
     return out
 
 
-def render_truth(corner: Corner, camera: Camera, env, sun, *, spp: int = 256, max_depth: int = 12,
+def render_truth(corner: Corner, camera: Camera, env, sun, *, spp: int = 256, max_depth: int = 16,
                  seed: int = 7, albedo: np.ndarray | None = None) -> np.ndarray:
     """A ground-truth photo: disk sun, more samples and bounces than the solver."""
     from solve import scene as msc
@@ -191,7 +191,7 @@ def render_truth(corner: Corner, camera: Camera, env, sun, *, spp: int = 256, ma
 
 
 def write_scene(tmp: Path, corner: Corner, cameras_true: list[Camera], lightings, *, spp: int = 256,
-                cameras_given: list[Camera] | None = None, max_depth: int = 12) -> Path:
+                cameras_given: list[Camera] | None = None, max_depth: int = 16) -> Path:
     """Render every (camera, lighting) photo at ground-truth quality and write scene.json."""
     photos = []
     (tmp / "photos").mkdir(exist_ok=True)

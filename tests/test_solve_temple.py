@@ -1,6 +1,6 @@
 """The solve on the virtual world's temple (sim.world): 3 viewpoints × (2 sunny lightings +
-1 overcast), ground truth rendered by sim (0.53° disk sun, 144 spp, 8 bounces,
-nearest-filtered true albedo); the solver uses a directional sun and 32 spp.
+1 overcast), ground truth rendered by sim (0.53° disk sun, 144 spp, 15 bounces,
+nearest-filtered true albedo, max depth 16); the solver uses a directional sun and 32 spp.
 
 Slow (several minutes on 2 cores: the ground-truth photos dominate): run with ``-m slow``.
 """
@@ -22,7 +22,7 @@ def write_temple_scene(tmp: Path, size=PHOTO, texture=TEXTURE, spp=144) -> Path:
     from sim.render import RenderSettings
     from sim.world import VirtualWorld
 
-    st = RenderSettings(tuple(size), spp, (96, 72), 4, 16, 8, texture, (128, 64), "low")
+    st = RenderSettings(tuple(size), spp, (96, 72), 4, 16, 16, texture, (128, 64), "low")
     world = VirtualWorld(st, cache_dir=tmp / "cache")
     gt = world.write_ground_truth(tmp)
     (tmp / "photos").mkdir(exist_ok=True)
@@ -67,5 +67,5 @@ def test_temple_albedo_matches_truth(tmp_path, mitsuba_variant):
     print(f"temple: median {med:.4f} p90 {p90:.4f} (confidence >= 1: median "
           f"{np.median(err_firm):.4f} p90 {np.percentile(err_firm, 90):.4f}), coverage {coverage:.3f}")
     assert coverage >= 0.90
-    assert med < 0.02
-    assert np.median(err_firm) < 0.02 and np.percentile(err_firm, 90) < 0.08
+    assert med < 0.02 and p90 < 0.08, (med, p90)
+    assert np.median(err_firm) < 0.02 and np.percentile(err_firm, 90) < 0.05
