@@ -142,8 +142,10 @@ class SolveSettings:
             raise bad("filter_type", self.filter_type, "expected 'nearest' or 'bilinear'")
         if self.estimator not in ESTIMATORS:
             raise bad("estimator", self.estimator, f"expected one of {', '.join(ESTIMATORS)}")
-        if not (isinstance(self.ls_damping, (int, float)) and self.ls_damping >= 0):
-            raise bad("ls_damping", self.ls_damping, "expected a number >= 0")
+        for k in ("ls_damping", "ls_smoothing"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
+                raise bad(k, v, "expected a finite number >= 0")
         if not 0 < self.init_albedo <= 1:
             raise bad("init_albedo", self.init_albedo, "expected a value in (0, 1]")
 

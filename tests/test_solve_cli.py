@@ -85,6 +85,8 @@ def test_relight_cli_under_new_light(solved, capsys):
      "give --env, --sun, or both"),
     (["solve", "{tmp}/missing.json", "-o", "{tmp}/o2"], "missing.json: no such scene file"),
     (["solve", "{scene}", "-o", "{tmp}/o3", "--variant", "nonsense_rgb"], "Mitsuba variant"),
+    (["solve", "{scene}", "-o", "{tmp}/o4", "--smoothing", "-1"], "ls_smoothing: expected a finite number >= 0"),
+    (["solve", "{scene}", "-o", "{tmp}/o5", "--smoothing", "nan"], "ls_smoothing: expected a finite number >= 0"),
 ])
 def test_cli_errors_are_one_line(solved, capsys, argv, message):
     tmp, corner, scene, out, lights, cams, main = solved
