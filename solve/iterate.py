@@ -273,6 +273,40 @@ def _residual(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
     return float(np.sum(np.abs(P - Rm)) / max(np.sum(np.abs(P)), 1e-30))
 
 
+def _photo_norm(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
+    """n_k: the photo's mean rendered luminance over the pixels that see the mesh."""
+    m = r_ok & pp.pixel_seen
+    return float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
+
+
+def _ratio_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],
+                  r_oks: list[np.ndarray], estimator: str) -> tuple[np.ndarray, np.ndarray]:
+    """ρ ← clip(ρ × ratio, 0, 1) with the "pooled" or "pixel" ratio (module docstring);
+    returns the new ρ and the mask of updated texels."""
+    n_tex = rho.shape[0]
+    num = np.zeros((n_tex, 3))
+    den = np.zeros((n_tex, 3))
+    wsum = np.zeros(n_tex)
+    for pp, R, r_ok in zip(prepared, renders, r_oks):
+        fp = pp.footprint
+        scale = r_ok[fp.pixel].astype(np.float64)
+        W = fp.texel_weight(scale)
+        wsum += W
+        if estimator == "pooled":
+            norm = _photo_norm(pp, R, r_ok)
+            num += fp.texel_sum(pp.values, scale) / norm
+            den += fp.texel_sum(R, scale) / norm
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(r_ok[:, None], pp.values / R, 0.0)
+            num += fp.texel_sum(ratio, scale)
+            den += W[:, None]
+    upd = (wsum > 0) & np.all(den > 0, axis=1)
+    new = rho.copy()
+    new[upd] = np.clip(rho[upd] * num[upd] / den[upd], 0.0, 1.0)
+    return new, upd
+
+
 def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],
                r_oks: list[np.ndarray], damping: float, smoothing: float = 0.0,
                pairs: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -309,8 +343,7 @@ def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.
         csum = np.bincount(cov.pixel, weights=cov.weight, minlength=n_pix)
         with np.errstate(divide="ignore", invalid="ignore"):
             w_p = np.where(csum > 0, wsum / csum, 0.0)
-        m = r_ok & pp.pixel_seen
-        norm = float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
+        norm = _photo_norm(pp, R, r_ok)
         C = sp.csr_matrix((cov.weight, (cov.pixel, cov.texel)), shape=(n_pix, n_tex))
         for c in range(3):
             mix = C @ rho[:, c]
@@ -432,31 +465,11 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         t_it = time.perf_counter()
         res, render_s = render_all(it, False)
         t1 = time.perf_counter()
-        num = np.zeros((n_tex, 3))
-        den = np.zeros((n_tex, 3))
-        wsum = np.zeros(n_tex)
-        for pp, R, r_ok in zip(prepared, renders, r_oks):
-            fp = pp.footprint
-            scale = r_ok[fp.pixel].astype(np.float64)
-            W = fp.texel_weight(scale)
-            wsum += W
-            if s.estimator in ("pooled", "ls"):
-                m = r_ok & pp.pixel_seen
-                norm = float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
-                num += fp.texel_sum(pp.values, scale) / norm
-                den += fp.texel_sum(R, scale) / norm
-            else:
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ratio = np.where(r_ok[:, None], pp.values / R, 0.0)
-                num += fp.texel_sum(ratio, scale)
-                den += W[:, None]
-        upd = (wsum > 0) & np.all(den > 0, axis=1)
-        new = rho.copy()
         if s.estimator == "ls":
             new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs)
         else:
-            new[upd] = np.clip(rho[upd] * num[upd] / den[upd], 0.0, 1.0)
+            new, upd = _ratio_update(rho, prepared, renders, r_oks, s.estimator)
         # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
         new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))

@@ -197,3 +197,16 @@ def test_surface_neighbours_stay_on_one_face(corner_scene):
     hit[a] = hit[b] = True
     same = (face[ga] == face[gb]) & (face[ga] >= 0) & hit[ga] & hit[gb]
     assert len(a) >= 0.9 * same.sum(), (len(a), same.sum())
+
+
+@pytest.mark.parametrize("estimator", ["pooled", "pixel"])
+def test_ratio_estimators_still_solve(corner_scene, estimator):
+    """The ratio updates (--estimator pooled / pixel) beside the default ls."""
+    from solve.iterate import SolveSettings, solve_albedo
+
+    corner, inp = corner_scene
+    r = solve_albedo(inp, SolveSettings(iterations=8, spp=64, estimator=estimator))
+    seen = r.confidence > 0
+    err = rel_error(r.albedo, corner.albedo, seen)
+    print(f"corner, {estimator}: median {np.median(err):.4f} p90 {np.percentile(err, 90):.4f}")
+    assert np.median(err) < 0.02 and np.percentile(err, 90) < 0.10
