@@ -17,7 +17,7 @@ the position, not from ``si.t``; back-facing hits (n·d ≥ 0) are dropped (DESI
 
 Public objects
 --------------
-- :class:`RayHits`, :func:`cast_photo_rays`
+- :class:`RayHits`, :func:`cast_photo_rays`, :func:`grid_neighbours`
 """
 
 from __future__ import annotations
@@ -69,6 +69,13 @@ class RayHits:
         hs, ws = self.front.shape
         ii, jj = np.meshgrid(np.arange(hs) // S, np.arange(ws) // S, indexing="ij")
         return (ii * self.camera.width + jj).astype(np.int64)
+
+
+def grid_neighbours() -> tuple[tuple[tuple[slice, slice], tuple[slice, slice]], ...]:
+    """Index pairs (a, b) of the sub-ray grid: ``x[a]`` and ``x[b]`` are each ray and its
+    neighbour below (axis 0), then to the right (axis 1)."""
+    return (((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+            ((slice(None), slice(None, -1)), (slice(None), slice(1, None))))
 
 
 def cast_photo_rays(mesh_path: str | Path, camera: Camera, sun: Sun | None, *,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from solve.raycast import grid_neighbours
 from solve.splat import texel_kernel
 
 
@@ -32,12 +33,7 @@ def _texel_size(hits_list, width: int, height: int) -> float:
         f = hits.front
         p = hits.position.astype(np.float64)
         uv = hits.uv.astype(np.float64) * (width, height)
-        for axis in (0, 1):
-            a = [slice(None), slice(None)]
-            b = [slice(None), slice(None)]
-            a[axis] = slice(None, -1)
-            b[axis] = slice(1, None)
-            a, b = tuple(a), tuple(b)
+        for a, b in grid_neighbours():
             ok = f[a] & f[b]
             dp = np.linalg.norm(p[b] - p[a], axis=-1)[ok]
             du = np.linalg.norm(uv[b] - uv[a], axis=-1)[ok]

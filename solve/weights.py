@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solve.raycast import RayHits
+from solve.raycast import RayHits, grid_neighbours
 
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
@@ -73,21 +73,17 @@ def occlusion_boundaries(hits: RayHits, crease_sin: float = 0.5) -> np.ndarray:
     p = hits.position.astype(np.float64)
     n = hits.normal.astype(np.float64)
     edge = np.zeros_like(front)
-    for axis in (0, 1):
-        sl_a = [slice(None), slice(None)]
-        sl_b = [slice(None), slice(None)]
-        sl_a[axis] = slice(None, -1)
-        sl_b[axis] = slice(1, None)
-        fa, fb = front[tuple(sl_a)], front[tuple(sl_b)]
-        dp = p[tuple(sl_b)] - p[tuple(sl_a)]
+    for a, b in grid_neighbours():
+        fa, fb = front[a], front[b]
+        dp = p[b] - p[a]
         dl = np.linalg.norm(dp, axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            off = np.maximum(np.abs(np.sum(n[tuple(sl_a)] * dp, axis=-1)),
-                             np.abs(np.sum(n[tuple(sl_b)] * dp, axis=-1))) / dl
+            off = np.maximum(np.abs(np.sum(n[a] * dp, axis=-1)),
+                             np.abs(np.sum(n[b] * dp, axis=-1))) / dl
         off = np.where(dl > 0, off, 0.0)
         e = (fa != fb) | (fa & fb & (off > crease_sin))
-        edge[tuple(sl_a)] |= e
-        edge[tuple(sl_b)] |= e
+        edge[a] |= e
+        edge[b] |= e
     return edge
 
 
@@ -97,12 +93,7 @@ def shadow_boundaries(hits: RayHits) -> np.ndarray | None:
         return None
     lit, front = hits.sun_lit, hits.front
     edge = np.zeros_like(front)
-    for axis in (0, 1):
-        sl_a = [slice(None), slice(None)]
-        sl_b = [slice(None), slice(None)]
-        sl_a[axis] = slice(None, -1)
-        sl_b[axis] = slice(1, None)
-        a, b = tuple(sl_a), tuple(sl_b)
+    for a, b in grid_neighbours():
         e = front[a] & front[b] & (lit[a] != lit[b])
         edge[a] |= e
         edge[b] |= e
