@@ -45,7 +45,18 @@ def test_dngs_decode_with_metadata(role):
 
 
 @pytest.mark.parametrize("role", ["structure", "probe"])
-def test_reexposing_the_ground_truth_gives_the_same_bytes(role, tmp_path):
+def test_reexposing_the_ground_truth_gives_the_same_frames(role, tmp_path):
+    """Re-exposing the committed radiance reproduces the committed DNGs.
+
+    Not byte for byte: the sensor model's float arithmetic (vignetting, gain, noise scaling)
+    rounds differently on another CPU or numpy build, which moves a photosite by 1 DN now and
+    then (seen: one byte of one frame on another machine). A real change to the sensor model
+    or the noise seed moves most photosites by many DN, so the test allows at most 1 DN on at
+    most 0.1 % of the photosites, and requires identical metadata (every TIFF/EXIF tag).
+    """
+    import exifread
+    import rawpy
+
     from calibrate.exr import read_exr
     from sim.make_fixtures import FIXTURE_SETTINGS
     from sim.world import VirtualWorld
@@ -57,7 +68,24 @@ def test_reexposing_the_ground_truth_gives_the_same_bytes(role, tmp_path):
     b = json.loads((FIX / role / "bracket.json").read_text())
     assert len(frames) == len(b["frames"])
     for (st, blob), f in zip(frames, b["frames"]):
-        assert blob == (FIX / role / f["file"]).read_bytes(), f["file"]
+        ref_path = FIX / role / f["file"]
+        new_path = tmp_path / f["file"]
+        new_path.write_bytes(blob)
+        assert len(blob) == ref_path.stat().st_size, f["file"]
+        with rawpy.imread(str(ref_path)) as r:
+            ref = r.raw_image_visible.astype(np.int32)
+        with rawpy.imread(str(new_path)) as r:
+            got = r.raw_image_visible.astype(np.int32)
+        assert got.shape == ref.shape, f["file"]
+        diff = np.abs(got - ref)
+        assert diff.max() <= 1, (f["file"], int(diff.max()))
+        assert np.count_nonzero(diff) <= 1e-3 * diff.size, (f["file"], int(np.count_nonzero(diff)))
+        tags = []
+        for path in (ref_path, new_path):
+            with open(path, "rb") as fh:
+                t = exifread.process_file(fh, details=False)
+            tags.append({k: str(v) for k, v in t.items() if k != "JPEGThumbnail"})
+        assert tags[0] == tags[1], f["file"]
 
 
 def test_structure_bracket_merges_back_to_its_radiance(tmp_path):
