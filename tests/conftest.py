@@ -2,7 +2,8 @@
 
 - ``rng``: a seeded numpy Generator (STYLE.md: no hidden globals, seeds explicit).
 - ``mitsuba_variant``: sets Mitsuba's variant once per session through solve.variant.
-- ``slow`` tests (marker) run only with ``-m slow`` or ``UNLIGHT_SLOW=1``.
+- ``slow`` tests (marker) are deselected by configuration (pyproject's ``-m 'not slow'``);
+  ``-m slow`` runs only them, ``UNLIGHT_SLOW=1`` runs everything.
 - ``shared_fixtures``: ../shared/fixtures/real (skips when absent).
 """
 
@@ -18,14 +19,10 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED_REAL = ROOT.parent / "shared" / "fixtures" / "real"
 
 
-def pytest_collection_modifyitems(config, items):
-    markexpr = config.getoption("-m") or ""
-    if "slow" in markexpr or os.environ.get("UNLIGHT_SLOW") == "1":
-        return
-    skip = pytest.mark.skip(reason="slow end-to-end test: run with -m slow or UNLIGHT_SLOW=1")
-    for item in items:
-        if "slow" in item.keywords:
-            item.add_marker(skip)
+def pytest_configure(config):
+    # UNLIGHT_SLOW=1 lifts the configured "-m 'not slow'" (an explicit -m still wins)
+    if os.environ.get("UNLIGHT_SLOW") == "1" and config.option.markexpr == "not slow":
+        config.option.markexpr = ""
 
 
 @pytest.fixture
