@@ -3,7 +3,13 @@
 Each stage has a ``cli`` module with ``register(subparsers)``, which adds its sub-commands
 and sets ``func`` (a callable taking the parsed ``argparse.Namespace`` and returning an exit
 code) on each. Errors derived from :class:`rigs.errors.UnlightError` (and plain ``OSError``
-on files the user named) are printed as one line, ``unlight: error: ...``, exit code 1.
+on files the user named) are printed as one line, ``unlight: error: ...``, exit code 1;
+a :class:`rigs.errors.UsageError` (a bad option value on the command line) is printed the
+same way with exit code 2, the status argparse gives its own errors.
+
+One grammar for every command: ``-o/--out`` names what a command writes, a repeated value is
+given by repeating its option (``--exposure 1/125 --exposure 1/30``), and every option has
+help text (tests/test_cli_grammar.py checks all three).
 """
 
 from __future__ import annotations
@@ -48,12 +54,15 @@ def _version() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rigs.errors import UnlightError
+    from rigs.errors import UnlightError, UsageError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         code = args.func(args)
+    except UsageError as exc:
+        print(f"unlight: error: {exc}", file=sys.stderr)
+        return 2
     except UnlightError as exc:
         print(f"unlight: error: {exc}", file=sys.stderr)
         return 1

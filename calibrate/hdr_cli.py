@@ -1,21 +1,37 @@
 """``unlight calibrate hdr`` (one bracket → one EXR) and ``unlight calibrate session``.
 
-Both print one clear line and exit 1 on a user error (corrupt/truncated RAW, mixed cameras,
-missing exposure time, no usable photosite); progress bars are drawn with rich on stderr.
-See docs/hdr.md.
+Both print one clear line and exit 1 on a bad input (corrupt/truncated RAW, mixed cameras,
+missing exposure time, no usable photosite) and exit 2 on a bad option value
+(:class:`HdrCliError`, a :class:`rigs.errors.UsageError`); progress bars are drawn with rich
+on stderr. Repeated values (``--exposure``, ``--nd``, ``--flat``) may be given either as one
+list (``--exposure 1/125 1/30``) or by repeating the option (``--exposure 1/125 --exposure
+1/30``), as ``capture shoot`` takes them. See docs/hdr.md.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
-from rigs.errors import UnlightError
+from rigs.errors import UsageError
 
 
-class HdrCliError(UnlightError):
-    """A bad command-line value for the HDR commands."""
+class HdrCliError(UsageError):
+    """A bad command-line value for the HDR commands (exit status 2)."""
+
+
+def _check_number(option: str, value: float | None, *, low: float, strict: bool) -> None:
+    """Raise :class:`HdrCliError` unless ``value`` is None or a finite number above ``low``.
+
+    ``strict`` excludes ``low`` itself (``> low``); otherwise ``>= low``.
+    """
+    if value is None:
+        return
+    if not math.isfinite(value) or value < low or (strict and value == low):
+        rel = ">" if strict else ">="
+        raise HdrCliError(f"{option}: expected a finite number {rel} {low:g}, got {value!r}")
 
 
 def register(s):
@@ -26,19 +42,22 @@ def register(s):
     p.add_argument("-o", "--out", required=True, metavar="OUT.exr", help="output EXR")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--half", action="store_true", help="write half floats (previews only)")
-    p.add_argument("--exposure", nargs="+", metavar="T",
-                   help="exposure times overriding EXIF, one per RAW (e.g. 1/125)")
-    p.add_argument("--f-number", type=float, help="f-number overriding EXIF")
-    p.add_argument("--iso", type=float, help="ISO overriding EXIF")
-    p.add_argument("--nd", nargs="+", type=float, metavar="D",
-                   help="ND optical density per RAW (one value for all), default 0")
-    p.add_argument("--gain", type=float, default=1.0, help="the rig's camera gain (default 1)")
-    p.add_argument("--ratio-tolerance", type=float, default=0.02,
+    p.add_argument("--exposure", nargs="+", action="extend", metavar="T",
+                   help="exposure times overriding EXIF, one per RAW in order (e.g. 1/125), or one "
+                   "for all; repeat the option or list the values")
+    p.add_argument("--f-number", type=float, metavar="N", help="f-number overriding EXIF (> 0)")
+    p.add_argument("--iso", type=float, metavar="N", help="ISO overriding EXIF (> 0)")
+    p.add_argument("--nd", nargs="+", action="extend", type=float, metavar="D",
+                   help="ND optical density per RAW (one value for all; repeat the option or list "
+                   "the values), default 0")
+    p.add_argument("--gain", type=float, default=1.0, help="the rig's camera gain (> 0, default 1)")
+    p.add_argument("--ratio-tolerance", type=float, default=0.02, metavar="R",
                    help="replace a frame's exposure by the measured one when they differ by more "
-                   "(default 0.02)")
+                   "than this relative amount (>= 0, default 0.02)")
     p.add_argument("--no-ratio-check", action="store_true", help="trust the metadata exposures")
-    p.add_argument("--flat", nargs="+", metavar="FLAT", help="RAW frames of a flat field "
-                   "(vignetting correction)")
+    p.add_argument("--flat", nargs="+", action="extend", metavar="FLAT",
+                   help="RAW frames of a flat field (vignetting correction; repeat the option or "
+                   "list the files)")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON with 'dist': remove lens distortion")
     p.set_defaults(func=cmd_hdr)
 
@@ -51,7 +70,9 @@ def register(s):
     q.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     q.add_argument("--half", action="store_true", help="write half floats (previews only)")
     q.add_argument("--no-lighting", action="store_true", help="HDR only, skip the lighting step")
-    q.add_argument("--ratio-tolerance", type=float, default=0.02)
+    q.add_argument("--ratio-tolerance", type=float, default=0.02, metavar="R",
+                   help="replace a frame's exposure by the measured one when they differ by more "
+                   "than this relative amount (>= 0, default 0.02)")
     q.set_defaults(func=cmd_session)
 
 
@@ -80,6 +101,10 @@ def cmd_hdr(args) -> int:
     from calibrate.hdr import flat_field_from_files, hdr_from_files
     from rigs.exposure import parse_exposure
 
+    _check_number("--f-number", args.f_number, low=0, strict=True)
+    _check_number("--iso", args.iso, low=0, strict=True)
+    _check_number("--gain", args.gain, low=0, strict=True)
+    _check_number("--ratio-tolerance", args.ratio_tolerance, low=0, strict=False)
     n = len(args.raw)
     exps = _per_frame(args.exposure, n, "exposure")
     nds = _per_frame(args.nd, n, "nd")
@@ -96,8 +121,8 @@ def cmd_hdr(args) -> int:
         if args.iso is not None:
             ov["iso"] = args.iso
         if d is not None:
-            if d < 0:
-                raise HdrCliError(f"--nd {d}: optical density must be ≥ 0")
+            if not math.isfinite(d) or d < 0:
+                raise HdrCliError(f"--nd {d}: optical density must be a finite number ≥ 0")
             ov["nd_transmittance"] = 10.0 ** (-d)
         overrides.append(ov)
     kw = {"ratio_tolerance": args.ratio_tolerance, "check_ratios": not args.no_ratio_check}
@@ -128,6 +153,7 @@ def cmd_hdr(args) -> int:
 def cmd_session(args) -> int:
     from calibrate.session import calibrate_session
 
+    _check_number("--ratio-tolerance", args.ratio_tolerance, low=0, strict=False)
     with _progress() as prog:
         task = prog.add_task("brackets", total=None)
 

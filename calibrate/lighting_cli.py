@@ -2,7 +2,9 @@
 
 Recovers the sky env (sun removed) and the sun from one probe HDR image with
 :func:`calibrate.lighting.recover_lighting` and writes ``DIR/env.exr``, ``DIR/sun.json``
-(sunny only), ``DIR/lighting.json`` and preview PNGs. See docs/lighting.md.
+(sunny only), ``DIR/lighting.json`` and preview PNGs. A bad option value is a
+:class:`LightingCliError` (a :class:`rigs.errors.UsageError`: one line, exit 2). See
+docs/lighting.md.
 """
 
 from __future__ import annotations
@@ -11,11 +13,11 @@ import json
 import sys
 from datetime import datetime
 
-from rigs.errors import UnlightError
+from rigs.errors import RigError, UnlightError, UsageError
 
 
-class LightingCliError(UnlightError):
-    """A bad command-line value for ``calibrate lighting``."""
+class LightingCliError(UsageError):
+    """A bad command-line value for ``calibrate lighting`` (exit status 2)."""
 
 
 def register(s):
@@ -43,10 +45,6 @@ def cmd_lighting(args) -> int:
     from rigs.camera import load_camera
     from rigs.model import load_rig
 
-    rig = load_rig(args.rig)
-    if rig.probe is None:
-        raise LightingCliError(f"{args.rig}: probe: the rig has no [probe] board")
-    camera = load_camera(args.camera)
     when = None
     if args.time:
         try:
@@ -57,6 +55,10 @@ def cmd_lighting(args) -> int:
             raise LightingCliError(f"--time: {args.time!r} needs a UTC offset (e.g. +03:00)")
     if args.width < 16 or args.width % 2:
         raise LightingCliError(f"--width: expected an even number >= 16, got {args.width}")
+    rig = load_rig(args.rig)
+    if rig.probe is None:
+        raise RigError(f"{args.rig}: probe: the rig has no [probe] board")
+    camera = load_camera(args.camera)
     rgb, meta = read_exr(args.probe)
     clipped = meta.get("channels", {}).get("clipped")
     try:

@@ -6,6 +6,9 @@ maps) with a progress bar per iteration and photo.
 
 ``unlight relight scene.json --albedo A.exr --env E.exr [--sun S.json] --camera C.json
 -o IMG.exr [--spp N]`` renders the recovered building under new light, plus IMG.png.
+
+A bad option value of ``relight`` (no light given, an output that is not ``.exr``, a path
+length out of range) is a :class:`rigs.errors.UsageError`: one line, exit status 2.
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ import argparse
 import json
 import sys
 import time
+
+from rigs.errors import UsageError
 
 
 def _positive(v: str) -> int:
@@ -62,8 +67,10 @@ def register(sub) -> None:
     r.add_argument("--camera", required=True, help="camera JSON (OpenCV convention)")
     r.add_argument("-o", "--out", required=True, help="output IMG.exr (IMG.png written beside it)")
     r.add_argument("--spp", type=_positive, default=256, help="samples per pixel (default 256)")
-    r.add_argument("--max-depth", type=int, default=16, help="path length (default 16)")
-    r.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest")
+    r.add_argument("--max-depth", type=int, default=16,
+                   help="path length (default 16; 2 = direct light only; -1 = unbounded)")
+    r.add_argument("--filter", choices=("nearest", "bilinear"), default="nearest",
+                   help="albedo texture lookup (default nearest: a texel covers its uv square)")
     r.add_argument("--variant", default=None, help="Mitsuba variant (default: auto)")
     r.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     r.set_defaults(func=_relight)
@@ -149,12 +156,13 @@ def _solve(args) -> int:
 
 def _relight(args) -> int:
     from solve.api import relight
-    from solve.scene import SceneError
 
     if args.env is None and args.sun is None:
-        raise SceneError("relight: give --env, --sun, or both")
+        raise UsageError("relight: give --env, --sun, or both")
     if not str(args.out).lower().endswith(".exr"):
-        raise SceneError(f"relight: -o must name an .exr file, got {args.out!r}")
+        raise UsageError(f"relight: -o must name an .exr file, got {args.out!r}")
+    if not (args.max_depth >= 2 or args.max_depth == -1):
+        raise UsageError(f"relight: --max-depth: expected an integer >= 2 (or -1), got {args.max_depth}")
     if args.json:
         from solve.variant import use_variant
 

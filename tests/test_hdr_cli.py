@@ -61,6 +61,19 @@ def test_cli_hdr_half_and_overrides(tmp_path, capsys):
     assert abs(np.median(img[4:-4, 4:-4] / rad[4:-4, 4:-4]) - 1) < 0.01
 
 
+@pytest.mark.parametrize("form", [
+    ["--exposure", "1/1000", "--exposure", "1/200", "--exposure", "1/60"],   # repeated, as capture shoot
+    ["--exposure", "1/1000", "1/200", "1/60"],                               # the list form still works
+    ["--exposure", "1/1000", "1/200", "--exposure", "1/60"],                 # and the two mix
+], ids=["repeated", "list", "mixed"])
+def test_cli_hdr_exposure_forms(tmp_path, capsys, form):
+    paths, _ = _bracket(tmp_path)
+    out = tmp_path / "r.exr"
+    assert main(["calibrate", "hdr", *paths, "-o", str(out), "--json", "--no-ratio-check", *form]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert [f["exposure_s"] for f in res["frames"]] == ["1/1000", "1/200", "1/60"]
+
+
 @pytest.mark.parametrize("case,pattern", [
     ("corrupt", "bad.dng: not a RAW file LibRaw can decode"),
     ("truncated", "b0.dng: truncated RAW"),
@@ -96,7 +109,7 @@ def test_cli_hdr_errors_one_line(tmp_path, capsys, case, pattern, shared_fixture
         args = paths + ["--exposure", "1/10", "1/20"]
     code = main(["calibrate", "hdr", *args, "-o", str(tmp_path / "x.exr")])
     err = capsys.readouterr().err.strip()
-    assert code == 1
+    assert code == (2 if case == "nargs" else 1)   # a bad option value is a usage error
     assert len(err.splitlines()) == 1 and err.startswith("unlight: error:")
     assert pattern in err
     assert not (tmp_path / "x.exr").exists()

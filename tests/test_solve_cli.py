@@ -93,5 +93,5 @@ def test_cli_errors_are_one_line(solved, capsys, argv, message):
     args = [a.format(scene=scene, tmp=tmp, out=out) for a in argv]
     rc = main(args)
     err = capsys.readouterr().err.strip()
-    assert rc == 1
+    assert rc == (2 if message.startswith("give --") else 1)   # a missing option is a usage error
     assert err.startswith("unlight: error:") and message in err and "\n" not in err, err
