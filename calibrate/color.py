@@ -1,6 +1,6 @@
-"""Camera colour → linear Rec.709, the DESIGN.md colour convention.
+"""Camera colour → linear Rec.709, the colour convention of docs/conventions.md.
 
-DESIGN.md ("HDR images"): colour is *colorimetric, not white-balanced*: camera RGB → CIE XYZ
+docs/conventions.md ("HDR images"): colour is *colorimetric, not white-balanced*: camera RGB → CIE XYZ
 through the inverse of the DNG ``ColorMatrix1`` (XYZ → camera, calibration illuminant D65),
 then XYZ → linear Rec.709 (D65), the whole product scaled by one scalar so that the camera's
 D65 white with G = 1 maps to R = G = B = 1 (the *green-preserving* convention). AsShotNeutral

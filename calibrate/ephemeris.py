@@ -7,7 +7,7 @@ refraction (ch. 16, Eq. 16.4). Good to ~0.02° in 1950–2050 — ample for flag
 direction that disagrees with the clock by more than a few tenths of a degree (it ignores
 ΔT ≈ 69 s, worth ~0.3′ of hour angle, and topocentric parallax, 0.0024°).
 
-World frame (DESIGN.md): +Y up; north = −Z, east = +X (as sim/sun_position.py): azimuth A
+World frame (docs/conventions.md): +Y up; north = −Z, east = +X (as sim/sun_position.py): azimuth A
 from north toward east gives ``to_sun = (sin A cos e, sin e, −cos A cos e)``.
 
 Public objects

@@ -1,6 +1,6 @@
 """OpenEXR I/O through the ``openexr`` package (``OpenEXR.File``).
 
-opencv-contrib 5.x wheels cannot read or write EXR (DESIGN.md, "Machine notes"), so every
+opencv-contrib 5.x wheels cannot read or write EXR (docs/conventions.md, "Machine notes"), so every
 stage reads and writes EXR here. Images are ``(H, W, 3)`` float32, linear Rec.709 (D65),
 scene-referred; extra single channels (e.g. a clipped mask) are written by name. Header
 attributes are written as given (str, float, int, list of float/str); the Rec.709

@@ -134,7 +134,7 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
 
 def hdr_attributes(frames: Sequence[RawFrame], merge: MergeResult,
                    color_matrix: np.ndarray, color_source: str) -> dict[str, Any]:
-    """The EXR header attributes DESIGN.md asks for (exact exposure strings)."""
+    """The EXR header attributes of docs/conventions.md, "HDR images" (exact exposure strings)."""
     f0 = frames[0]
     r = merge.ratios
     attrs: dict[str, Any] = {

@@ -3,7 +3,7 @@
 Every frame ``i`` of a bracket measures, per photosite, ``y_i = (raw_i − black)/(white − black)``
 (a fraction of full scale) of the same scene value ``X`` (HDR units, camera colour):
 ``E[y_i] = s_i · X`` with the exposure scale ``s_i = t_i × ISO_i/100 / N_i² × T_nd,i / gain``
-(DESIGN.md). Each frame is an estimate ``X̂_i = y_i / s_i`` with variance
+(docs/conventions.md, "HDR images"). Each frame is an estimate ``X̂_i = y_i / s_i`` with variance
 
     Var(X̂_i) = (a_i · μ_i + b_i) / (span_i · s_i)²              (Granados et al. 2010, Eq. 4)
 

@@ -1,6 +1,6 @@
 """RAW decoding: LibRaw (rawpy) for the mosaic and levels, exifread for exact EXIF rationals.
 
-What is read, and from where (DESIGN.md, "HDR merge"):
+What is read, and from where (docs/hdr.md, "The pipeline"):
 
 - the **visible mosaic** ``raw_image_visible`` (copied out of LibRaw, uint16), never a
   LibRaw-processed image (no automatic brightness, no automatic maximum);
@@ -233,7 +233,7 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
     nd_transmittance : float in (0, 1]
         The ND filter in front of the lens for this frame (rig); 1 = none.
     gain : float
-        The rig's camera gain (DESIGN.md).
+        The rig's camera gain (docs/conventions.md, "HDR images").
     color_matrix : (3, 3), optional
         XYZ (D65) → camera, overriding the file's.
     into : (H, W) uint16 array, optional

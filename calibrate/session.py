@@ -17,7 +17,7 @@ every shot, the probe camera's HDR goes through the probe code's lighting recove
 ``DIR/lighting/<shot:04d>/``. ``DIR/calibration.json`` summarises everything: per-shot files,
 exposure ratios, clipped fractions, failures.
 
-The probe camera (camera JSON, DESIGN.md "Cameras"): the shot journal record's
+The probe camera (camera JSON, docs/conventions.md "Cameras"): the shot journal record's
 ``"cameras": {camera_id: camera JSON}`` when present (the virtual rig records known poses
 there), else the rig camera's ``intrinsics`` file (relative to the rig file).
 

@@ -1,7 +1,7 @@
 """``unlight capture run`` and ``unlight capture resume``: bracketed, synchronized sessions.
 
 ``run --simulate`` wires the rig to virtual cameras and a virtual shutter box (sim/rig.py);
-that import happens only inside the ``--simulate`` branch (DESIGN.md: nothing but tests, the
+that import happens only inside the ``--simulate`` branch (docs/conventions.md: nothing but tests, the
 demo and the --simulate wiring imports sim).
 """
 

@@ -1,4 +1,4 @@
-"""The camera JSON of DESIGN.md ("Cameras"): OpenCV pinhole, world_from_camera pose.
+"""The camera JSON of docs/conventions.md ("Cameras"): OpenCV pinhole, world_from_camera pose.
 
 ``{"width": W, "height": H, "K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "dist": [k1,k2,p1,p2,k3]
 (optional), "world_from_camera": 4x4 row-major}``. Camera axes: x right, y down, z forward;

@@ -1,7 +1,7 @@
 """Exposure times as exact fractions.
 
-Exposure times are kept as :class:`fractions.Fraction` end to end (DESIGN.md: "Exposure
-times are the file's exact EXIF rationals, never rounded to powers of two"). The rig writes
+Exposure times are kept as :class:`fractions.Fraction` end to end: they are the file's exact
+EXIF rationals, never rounded to powers of two (docs/conventions.md, "HDR images"). The rig writes
 them as strings: ``"1/8000"``, ``"1/3"``, ``"2"``, ``"0.5"``, ``"2.5"``.
 """
 

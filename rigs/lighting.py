@@ -1,5 +1,5 @@
-"""The lighting conventions shared by sim, calibrate and solve (DESIGN.md, "Environment map"
-and "Sun").
+"""The lighting conventions shared by sim, calibrate and solve (docs/conventions.md, "Environment
+map" and "Sun").
 
 ``env.exr`` is equirectangular 2:1 in Mitsuba 3's ``envmap`` convention (world frame, +Y up):
 for a unit direction d = (x, y, z) toward the sky and a W×H map,

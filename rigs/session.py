@@ -1,6 +1,6 @@
 """The session directory: what capture writes and calibrate reads.
 
-Layout (DESIGN.md, "Session directory")::
+Layout (docs/conventions.md, "Session directory")::
 
     S/session.json                 snapshot rebuilt from the journal (schema: docs/session.schema.json)
     S/journal.jsonl                append-only, fsynced after every record: the source of truth

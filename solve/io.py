@@ -1,4 +1,4 @@
-"""Load and validate the solver's input, ``scene.json`` (DESIGN.md, "Solve input").
+"""Load and validate the solver's input, ``scene.json`` (docs/conventions.md, "Solve input").
 
 ``{"mesh": "mesh.ply", "texture": {"width": W, "height": H}, "bsdf": {"type": "diffuse"},
 "photos": [{"image": "photos/000.exr", "mask": null | path, "camera": {camera JSON} | path,

@@ -86,7 +86,7 @@ class SolveSettings:
     max_depth : path length of the path tracer (≥ 4 for GI; 2 = direct light only)
     rays_per_axis : S — S×S sub-pixel rays per photo pixel in the geometry pass
     filter_type : the albedo texture's lookup ("nearest": a texel covers its uv square, as
-        DESIGN.md's convention; "bilinear"); the splat is its adjoint
+        docs/conventions.md says; "bilinear"); the splat is its adjoint
     init_albedo : the uniform initial albedo
     tol_change : stop when the relative change of ρ (L1 over seen texels) is below this
     residual_tol : stop when the residual improved by less than this fraction

@@ -1,4 +1,4 @@
-"""Writing a solve's results (DESIGN.md, "Solve input" → output folder).
+"""Writing a solve's results (docs/conventions.md, "Solve input" → output folder).
 
 ``OUT/``
 - ``albedo.exr`` — the solved albedo texture (linear, [0, 1]); texels no photo sees are

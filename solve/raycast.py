@@ -12,8 +12,8 @@ Rendering instead of calling ``scene.ray_intersect`` keeps one code path for ``s
 (where a Python loop over rays would be needed) and the JIT variants.
 
 Mitsuba's camera rays start on the near-clip plane, so the hit *distance* is computed from
-the position, not from ``si.t``; back-facing hits (n·d ≥ 0) are dropped (DESIGN.md, "Mitsuba
-3.9 conventions").
+the position, not from ``si.t``; back-facing hits (n·d ≥ 0) are dropped (docs/conventions.md,
+"Mitsuba 3.9").
 
 Public objects
 --------------

@@ -1,7 +1,7 @@
 """Mitsuba 3 scene building: OpenCV cameras, env + sun emitters, the textured diffuse mesh.
 
 The solver, the virtual world (sim) and the probe renderer all build their scenes here, so
-the conventions of DESIGN.md ("Mitsuba 3.9 conventions") live in one place:
+the conventions of docs/conventions.md ("Mitsuba 3.9") live in one place:
 
 - Perspective sensor: Mitsuba's camera frame is x left, y up, z forward; OpenCV's is x right,
   y down: ``to_world = world_from_camera @ diag(-1, -1, 1, 1)``. ``fov_axis="x"``,
@@ -137,7 +137,7 @@ def bitmap_dict(image: np.ndarray | str | os.PathLike, *, filter_type: str = "bi
 
 
 def envmap_dict(env: np.ndarray | str | os.PathLike, *, scale: float = 1.0) -> dict:
-    """A Mitsuba ``envmap`` (identity transform: DESIGN.md's env.exr convention) from an
+    """A Mitsuba ``envmap`` (identity transform: the env.exr convention of docs/conventions.md) from an
     equirectangular (H, W=2H, 3) float array or an EXR path."""
     mi = _mi()
     if isinstance(env, (str, os.PathLike)):
@@ -199,7 +199,7 @@ def mesh_dict(path: str | os.PathLike, *, albedo: np.ndarray | str | os.PathLike
     path : path-like
         ``.ply`` (loaded with ``flip_tex_coords=True``) or ``.obj`` (Mitsuba's default flip).
     albedo : (H, W, 3) array, EXR path, scalar or RGB, optional
-        The diffuse reflectance; an array/texture follows DESIGN.md's texture convention.
+        The diffuse reflectance; an array/texture follows the texture convention of docs/conventions.md.
     bsdf : dict, optional
         A full BSDF dict instead of the diffuse albedo.
     """

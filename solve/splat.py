@@ -4,13 +4,13 @@ Each photo pixel is sampled by S×S sub-pixel camera rays (:mod:`solve.raycast`)
 that hits a front face lands at a texture coordinate, and its share of the pixel is spread
 over the texels the renderer's texture lookup would read there — the adjoint of the lookup:
 
-- ``"nearest"`` — the texel that *covers* the uv (DESIGN.md, "Textures"), weight 1;
+- ``"nearest"`` — the texel that *covers* the uv (docs/conventions.md, "Textures"), weight 1;
 - ``"bilinear"`` — the 4 texels around it with bilinear weights, clamped at the border
   exactly as Mitsuba's ``bitmap`` with ``wrap_mode="clamp"`` (so gutter texels that a
   bilinear lookup blends in are updated too).
 
 Assigning texels by pixel centres alone would leave grazing and sub-pixel texels rendered but
-never updated (DESIGN.md, "Solver insights"); the sub-pixel rays give each texel its share.
+never updated (docs/conventions.md, "Mitsuba 3.9"); the sub-pixel rays give each texel its share.
 
 The result is a :class:`Footprint`: coalesced (pixel, texel, weight) triplets, computed once
 per photo and reused every iteration (the geometry does not depend on the albedo). Sums over
@@ -36,8 +36,8 @@ def texel_kernel(uv: np.ndarray, width: int, height: int, filter_type: str = "ne
     Parameters
     ----------
     uv : (N, 2) float
-        Internal uv: (0, 0) is the corner of texture row 0 (DESIGN.md, "Mitsuba 3.9
-        conventions"); texel (i, j) has its centre at ((j+.5)/W, (i+.5)/H).
+        Internal uv: (0, 0) is the corner of texture row 0 (docs/conventions.md,
+        "Mitsuba 3.9"); texel (i, j) has its centre at ((j+.5)/W, (i+.5)/H).
     width, height : int
         Texture size.
     filter_type : {"nearest", "bilinear"}

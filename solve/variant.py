@@ -1,7 +1,7 @@
 """The one place that chooses Mitsuba's variant.
 
 ``llvm_ad_rgb`` needs a working LLVM (Debian's ``libllvm19``; LLVM 15/16 crash the process,
-14 is refused — DESIGN.md, "Machine notes"). Without it we fall back to ``scalar_rgb`` with a
+14 is refused — docs/conventions.md, "Machine notes"). Without it we fall back to ``scalar_rgb`` with a
 warning, once, and record the choice (:func:`variant_info`). ``cuda_ad_rgb`` only when asked.
 
 Mitsuba's variant is process-global, so it is set once per run: every caller goes through

@@ -149,7 +149,7 @@ def test_probe_bracket_with_nd_and_sun(tmp_path):
 
 
 def test_gain_and_iso_units(tmp_path):
-    """Two cameras with different gains and ISOs agree in HDR units (DESIGN.md)."""
+    """Two cameras with different gains and ISOs agree in HDR units (docs/conventions.md)."""
     rad = synthetic_radiance(h=64, w=96, dynamic_range=100) * 50
     s = structure_sensor(96, 64)
     a = write_bracket(tmp_path / "a", s, rad, [Fraction(1, 500), Fraction(1, 125)], iso=100, gain=1.0) \

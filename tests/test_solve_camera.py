@@ -1,4 +1,4 @@
-"""The OpenCV → Mitsuba camera conversion (DESIGN.md "Cameras", "Mitsuba 3.9 conventions").
+"""The OpenCV → Mitsuba camera conversion (docs/conventions.md "Cameras", "Mitsuba 3.9").
 
 A known 3D point must land on the pixel the OpenCV projection (rigs.camera.Camera.project)
 predicts, to a small fraction of a pixel, with the principal point off-centre and a

@@ -4,7 +4,7 @@ atlas, lightings, and photos rendered at ground-truth quality.
 The corner is a 2 m × 2 m floor (y = 0) with two 1.5 m walls (z = 0 facing +Z, x = 0 facing
 +X) and a 0.5 m block on the floor: inside corners inter-reflect strongly (the GI test), the
 block makes occlusion and shadow boundaries (the weights test). Every planar face is a
-texel-aligned chart of a 3 × 3 atlas (DESIGN.md texture convention: v up, a texel covers its
+texel-aligned chart of a 3 × 3 atlas (docs/conventions.md texture convention: v up, a texel covers its
 uv square). The photos are rendered the way sim renders ground truth, *not* with the
 solver's settings (no inverse crime): the sun is a real 0.53° disk (``sun_disk_dict``), more
 samples, longer paths, the true albedo looked up with ``filter_type="nearest"``.
