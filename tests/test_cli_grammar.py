@@ -107,7 +107,7 @@ def test_multi_value_options_accumulate_when_repeated(path):
 def _readme_commands(repo_root: Path) -> dict[tuple[str, ...], list[str]]:
     """The README's "The command line" block: command path → the options its line shows."""
     text = (repo_root / "README.md").read_text(encoding="utf-8")
-    block = re.search(r"## The command line\s+```\n(.*?)```", text, re.S)
+    block = re.search(r"## The command line\s+```\n(.*?)```", text, re.DOTALL)
     assert block, "README.md: no '## The command line' code block"
     commands: dict[tuple[str, ...], list[str]] = {}
     for line in block.group(1).splitlines():
@@ -149,7 +149,7 @@ def test_top_level_help_matches_readme(repo_root, capsys):
     out = capsys.readouterr().out
     # the COMMAND section lists one command per line: "  name   help"
     section = out.split("COMMAND\n", 1)[1].split("\n\n", 1)[0]
-    listed = {m.group(1) for m in re.finditer(r"^ {4}([a-z][a-z-]*)\s", section, re.M)}
+    listed = {m.group(1) for m in re.finditer(r"^ {4}([a-z][a-z-]*)\s", section, re.MULTILINE)}
     assert listed == {p[0] for p in _readme_commands(repo_root)}, (listed, out)
 
 
