@@ -15,6 +15,8 @@ Public objects
 --------------
 - :data:`XYZ_TO_REC709`, :data:`REC709_TO_XYZ`, :data:`D65_XYZ` (computed from the Rec.709
   chromaticities written in every EXR header, so the two can never disagree)
+- :data:`REC709_LUMINANCE` (the BT.709 luma weights, every stage's luminance) and
+  :func:`luminance`
 - :func:`camera_to_rec709` (3×3 from a ColorMatrix), :func:`rec709_to_camera` (its inverse,
   used by the sensor model in ``sim``), :func:`camera_neutral` (the D65 camera white)
 - :func:`apply_matrix` (float32 (H, W, 3) × 3×3, in row chunks)
@@ -31,10 +33,10 @@ from __future__ import annotations
 import numpy as np
 
 from calibrate.exr import REC709_CHROMATICITIES
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 
 
-class ColorError(UnlightError):
+class ColorError(CalibrateError):
     """A colour matrix that cannot be used (wrong shape, singular, not finite)."""
 
 
@@ -53,6 +55,16 @@ XYZ_TO_REC709: np.ndarray = np.linalg.inv(REC709_TO_XYZ)
 _wx, _wy = REC709_CHROMATICITIES[6], REC709_CHROMATICITIES[7]
 #: CIE XYZ of the D65 white point, Y = 1 (x = 0.3127, y = 0.3290 as in BT.709).
 D65_XYZ: np.ndarray = np.array([_wx / _wy, 1.0, (1 - _wx - _wy) / _wy])
+#: Relative luminance Y of linear Rec.709 RGB: ITU-R BT.709-6 Item 3.2, Y = 0.2126 R +
+#: 0.7152 G + 0.0722 B (the Y row of :data:`REC709_TO_XYZ`, rounded to 4 places as the
+#: standard prints it). The one copy every stage uses.
+REC709_LUMINANCE: np.ndarray = np.array([0.2126, 0.7152, 0.0722])
+REC709_LUMINANCE.flags.writeable = False
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Rec.709 luminance ``(...)`` float32 of a linear ``(..., 3)`` image (float32 math)."""
+    return np.asarray(rgb, dtype=np.float32) @ REC709_LUMINANCE.astype(np.float32)
 
 
 def _as_color_matrix(color_matrix) -> np.ndarray:

@@ -36,10 +36,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 
 
-class DemosaicError(UnlightError):
+class DemosaicError(CalibrateError):
     """The mosaic or CFA description cannot be demosaiced."""
 
 

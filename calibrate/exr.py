@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rigs.atomic import fsync_dir
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 
 # (red x, y, green x, y, blue x, y, white x, y): ITU-R BT.709 primaries, D65 white
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
@@ -29,7 +29,7 @@ _RESERVED = {"channels", "compression", "dataWindow", "displayWindow", "lineOrde
              "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"}
 
 
-class ExrError(UnlightError):
+class ExrError(CalibrateError):
     """An EXR file cannot be read or written (file and reason)."""
 
 

@@ -59,10 +59,10 @@ from typing import Callable
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 
 
-class MergeError(UnlightError):
+class MergeError(CalibrateError):
     """A bracket cannot be merged (no usable photosite, inconsistent frames, bad inputs)."""
 
 

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calibrate.color import luminance
 from calibrate.spheres import ProbeError, SphereFit, project_cam
 from rigs.camera import Camera
 from rigs.lighting import env_directions
@@ -152,7 +153,6 @@ def despeckle_sphere(image: np.ndarray, fit: SphereFit, camera: Camera, *, keep=
     Returns the image (a copy only when something changed) and the number replaced."""
     import cv2
 
-    from calibrate.spheres import luminance
 
     cx, cy = fit.centre_px
     r = fit.radius_px + 4

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrate.color import luminance
 from rigs.atomic import atomic_write_bytes
 
 
@@ -36,7 +37,7 @@ def tonemap(rgb: np.ndarray, *, exposure: float | None = None, percentile: float
     """
     a = np.nan_to_num(np.asarray(rgb, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     if exposure is None:
-        lum = 0.2126 * a[..., 0] + 0.7152 * a[..., 1] + 0.0722 * a[..., 2]
+        lum = luminance(a)
         vals = lum[mask.astype(bool)] if mask is not None else lum.ravel()
         vals = vals[vals > 0]
         ref = float(np.percentile(vals, percentile)) if vals.size else 1.0

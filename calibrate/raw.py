@@ -36,10 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 
 
-class RawError(UnlightError):
+class RawError(CalibrateError):
     """A RAW file cannot be used: corrupt, truncated, unsupported, or metadata missing."""
 
 

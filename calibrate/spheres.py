@@ -28,7 +28,7 @@ Public objects
   :class:`FailedSphereFit`
 - :func:`find_spheres` (image, board, camera) → list of SphereFit in the board's order
 - :func:`sphere_normals` (fit, camera, pixels) → unit normals (camera frame) of the pixels
-- :func:`fresnel_rim_bias_px`, :func:`pixel_rays`, :func:`project_cam`, :func:`luminance`
+- :func:`fresnel_rim_bias_px`, :func:`pixel_rays`, :func:`project_cam`
 """
 
 from __future__ import annotations
@@ -39,24 +39,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calibrate.color import luminance
 from rigs.camera import Camera
-from rigs.errors import UnlightError
+from rigs.errors import CalibrateError
 from rigs.model import ProbeBoard
 
-REC709_Y = np.array([0.2126, 0.7152, 0.0722])
 MAX_RMS_FRACTION = 0.008  # edge-fit residual allowed: max(1 px, this × radius)
 HOUGH_MAX_SIZE = 1024  # candidates are searched on an image at most this big
 MIN_EDGE_CONTRAST = 0.2  # |Δ log L| across a silhouette edge point
 PSF_SIGMA_PX = 0.5  # the probe camera's blur (Gaussian σ, pixels) assumed at the black rim
 
 
-class ProbeError(UnlightError):
+class ProbeError(CalibrateError):
     """A probe image cannot be calibrated (a sphere not found, a fit failed, bad input)."""
-
-
-def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Rec.709 luminance (H, W) of an (H, W, 3) linear image."""
-    return np.asarray(rgb, dtype=np.float32) @ REC709_Y.astype(np.float32)
 
 
 def _unit(v):

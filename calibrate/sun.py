@@ -46,7 +46,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibrate.sh import irradiance, project_env
-from calibrate.spheres import ProbeError, SphereFit, luminance, pixel_rays
+from calibrate.color import luminance
+from calibrate.spheres import ProbeError, SphereFit, pixel_rays
 from rigs.camera import Camera
 
 HIGHLIGHT_MIN_RATIO = 50.0  # peak / median of the black sphere for a sun highlight

@@ -61,12 +61,13 @@ from typing import Callable
 
 import numpy as np
 
+from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.fill import push_pull_fill
 from solve.io import PhotoInput, SolveInput
 from solve.raycast import RayHits, cast_photo_rays
 from solve.splat import Footprint, build_footprint
-from solve.weights import LUMA, WeightSettings, photo_valid, ray_weights, render_valid
+from solve.weights import WeightSettings, photo_valid, ray_weights, render_valid
 
 SHAPE_ID = "building"
 TEXTURE_KEY = f"{SHAPE_ID}.bsdf.reflectance.data"
@@ -276,7 +277,7 @@ def _residual(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
 def _photo_norm(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
     """n_k: the photo's mean rendered luminance over the pixels that see the mesh."""
     m = r_ok & pp.pixel_seen
-    return float(np.mean(R[m] @ LUMA)) if m.any() else 1.0
+    return float(np.mean(R[m] @ REC709_LUMINANCE)) if m.any() else 1.0
 
 
 def _ratio_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrate.color import REC709_LUMINANCE
 from calibrate.exr import write_exr
 from calibrate.preview import false_colour, srgb_encode, write_png
 from rigs.atomic import atomic_write_json
@@ -101,8 +102,8 @@ def write_outputs(result: SolveResult, inp: SolveInput, out: str | os.PathLike) 
                   attributes={"unlight_quantity": "photo minus render"},
                   channels={"valid": valid.astype(np.float32)})
         P = np.nan_to_num(p.image.astype(np.float64))
-        lumP = P @ [0.2126, 0.7152, 0.0722]
-        lumD = np.nan_to_num(diff.astype(np.float64)) @ [0.2126, 0.7152, 0.0722]
+        lumP = P @ REC709_LUMINANCE
+        lumD = np.nan_to_num(diff.astype(np.float64)) @ REC709_LUMINANCE
         with np.errstate(divide="ignore", invalid="ignore"):
             relres = np.where(valid & (lumP > 0), -lumD / lumP, np.nan)  # (R − P) / P
         write_png(o / "residuals" / f"{stem}.png",

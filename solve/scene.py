@@ -34,14 +34,14 @@ from typing import Any
 import numpy as np
 
 from rigs.camera import Camera
-from rigs.errors import UnlightError
+from rigs.errors import SolveError
 from rigs.lighting import Sun
 from solve.variant import use_variant
 
 SUN_DISK_DISTANCE_M = 1.0e4
 
 
-class SceneError(UnlightError):
+class SceneError(SolveError):
     """A scene (scene.json, a mesh, a texture, a camera) cannot be built."""
 
 

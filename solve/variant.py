@@ -15,7 +15,7 @@ import os
 import threading
 import warnings
 
-from rigs.errors import UnlightError
+from rigs.errors import SolveError
 
 PREFERRED = ("llvm_ad_rgb", "scalar_rgb")
 KNOWN = ("llvm_ad_rgb", "scalar_rgb", "cuda_ad_rgb")
@@ -25,7 +25,7 @@ _active: str | None = None
 _fallback_reason: str | None = None
 
 
-class VariantError(UnlightError):
+class VariantError(SolveError):
     """The requested Mitsuba variant cannot be used."""
 
 

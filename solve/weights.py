@@ -41,9 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibrate.color import REC709_LUMINANCE
 from solve.raycast import RayHits, grid_neighbours
-
-LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass(frozen=True)
@@ -130,7 +129,7 @@ def render_valid(render_flat: np.ndarray, pixels_seen: np.ndarray, noise_floor: 
     is above ``noise_floor`` × the 99th percentile over the pixels that see the mesh."""
     r = np.asarray(render_flat, dtype=np.float64)
     ok = np.all(np.isfinite(r), axis=1) & np.all(r > 0, axis=1)
-    lum = r @ LUMA
+    lum = r @ REC709_LUMINANCE
     seen = pixels_seen & ok
     if not seen.any():
         return ok & False
