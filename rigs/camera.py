@@ -13,16 +13,15 @@ Public objects
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from rigs.errors import UnlightError
+from rigs.jsonio import read_json
 
 
 class CameraError(UnlightError):
@@ -205,17 +204,7 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
 def load_camera(path: str | os.PathLike) -> Camera:
     """Load and validate a camera JSON file; :class:`CameraError` names the file and key."""
     src = os.fspath(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CameraError(f"{src}: no such camera file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CameraError(f"{src}: cannot read: {exc}") from None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CameraError(f"{src}: invalid JSON: {exc.msg} (line {exc.lineno})") from None
-    return camera_from_dict(d, src)
+    return camera_from_dict(read_json(path, error=CameraError, what="camera file"), src)
 
 
 def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:

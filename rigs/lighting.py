@@ -19,16 +19,15 @@ Public objects
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from rigs.atomic import atomic_write_json
 from rigs.errors import UnlightError
+from rigs.jsonio import read_json
 
 SUN_ANGULAR_DIAMETER_DEG = 0.53
 
@@ -139,14 +138,7 @@ class Sun:
 def load_sun(path: str | os.PathLike) -> Sun:
     """Read sun.json; :class:`LightingError` names the file and the key."""
     src = os.fspath(path)
-    try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LightingError(f"{src}: no such sun file") from None
-    except (OSError, ValueError) as exc:
-        raise LightingError(f"{src}: cannot read sun JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise LightingError(f"{src}: expected a JSON object")
+    doc = read_json(path, error=LightingError, what="sun file")
     for k in ("to_sun", "irradiance"):
         if k not in doc:
             raise LightingError(f"{src}: {k}: missing required key")

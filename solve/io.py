@@ -18,7 +18,6 @@ Public objects
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +27,7 @@ import numpy as np
 
 from calibrate.exr import ExrError, read_exr
 from rigs.camera import Camera, CameraError, camera_from_dict, load_camera
+from rigs.jsonio import read_json
 from rigs.lighting import LightingError, Sun, load_sun
 from solve.scene import SceneError
 
@@ -263,18 +263,7 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
     """
     p = Path(path)
     src = os.fspath(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"{src}: no such scene file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{src}: cannot read: {exc}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{src}: invalid JSON: {exc.msg} (line {exc.lineno})") from None
-    if not isinstance(doc, dict):
-        raise SceneError(f"{src}: expected a JSON object, got {type(doc).__name__}")
+    doc = read_json(p, error=SceneError, what="scene file")
     base = p.resolve().parent
     for k in ("mesh", "texture", "photos"):
         if k not in doc:

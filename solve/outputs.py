@@ -12,12 +12,11 @@
 
 Public objects
 --------------
-- :func:`write_outputs`, :func:`solve_summary`, :func:`jsonable`
+- :func:`write_outputs`, :func:`solve_summary`
 """
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -27,37 +26,18 @@ from calibrate.color import REC709_LUMINANCE
 from calibrate.exr import write_exr
 from calibrate.preview import false_colour, srgb_encode, write_png
 from rigs.atomic import atomic_write_json
+from rigs.jsonio import to_jsonable
 from solve.io import SolveInput
 from solve.iterate import SolveResult
 
 RESIDUAL_RANGE = 0.25
 
 
-def jsonable(v):
-    """Recursively make ``v`` JSON-safe (NaN/inf → None, numpy scalars → Python)."""
-    if isinstance(v, dict):
-        return {str(k): jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return jsonable(v.tolist())
-    if isinstance(v, (np.floating, float)):
-        f = float(v)
-        return f if math.isfinite(f) else None
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
 def solve_summary(result: SolveResult, inp: SolveInput) -> dict:
     """The solve.json document (without the output paths)."""
     iters = [h for h in result.history if not h.get("final")]
     seen = result.confidence > 0
-    return jsonable({
+    return to_jsonable({
         "scene": str(inp.path),
         "mesh": str(inp.mesh_path),
         "texture": {"width": inp.texture_width, "height": inp.texture_height},

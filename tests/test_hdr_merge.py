@@ -8,7 +8,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from calibrate.color import camera_to_rec709, rec709_to_camera
+from calibrate.color import (REC709_LUMINANCE, REC709_TO_XYZ, camera_to_rec709, luminance,
+                             rec709_to_camera)
 from calibrate.demosaic import (DemosaicError, demosaic_bilinear, demosaic_hue_Cok1987,
                                 demosaic_Malvar2004)
 from calibrate.exr import read_exr
@@ -269,6 +270,16 @@ def test_color_of_grey_is_grey(tmp_path):
     img, _ = read_exr(tmp_path / "g.exr")
     np.testing.assert_allclose(np.median(img[4:-4, 4:-4].reshape(-1, 3), 0), [300, 300, 300], rtol=5e-3)
     np.testing.assert_allclose(camera_to_rec709(s.color_matrix) @ s.as_shot_neutral, 1, atol=1e-12)
+
+
+def test_rec709_luminance_is_the_y_row_of_the_primaries():
+    # BT.709 prints the weights to 4 places; the matrix built from the chromaticities agrees
+    np.testing.assert_allclose(REC709_LUMINANCE, REC709_TO_XYZ[1], atol=1e-4)
+    assert REC709_LUMINANCE.sum() == pytest.approx(1.0, abs=1e-12)
+    img = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [2.0, 2.0, 2.0]]], np.float32)
+    y = luminance(img)
+    assert y.dtype == np.float32 and y.shape == (1, 3)
+    np.testing.assert_allclose(y, [[0.2126, 0.7152, 2.0]], rtol=1e-6)
 
 
 def test_flat_field_removes_vignetting(tmp_path):

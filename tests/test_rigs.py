@@ -150,3 +150,42 @@ def test_rig_snapshot_is_json(tmp_path):
     snap = json.loads(json.dumps(rig.to_dict()))
     assert snap["brackets"][1]["exposures_s"][0] == "1/8000"
     assert snap["cameras"][1]["virtual"]["transport"] == "ptpip"
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_rig_from_dict_inverts_to_dict(name):
+    import json
+
+    from rigs.model import Rig
+
+    rig = load_rig(preset_path(name))
+    snap = json.loads(json.dumps(rig.to_dict()))  # as session.json holds it
+    back = Rig.from_dict(snap)
+    assert back == rig
+    assert back.source == rig.source
+    assert back.plan("sunny")["probe"].exposures_s == rig.plan("sunny")["probe"].exposures_s
+    assert Rig.from_dict(back.to_dict()) == rig
+
+
+def test_rig_from_dict_keeps_fresnel_and_hints():
+    from rigs.model import Fresnel, Rig
+
+    doc = _base()
+    doc["probe"]["spheres"][0]["fresnel"] = {"n": [1.5, 1.5, 1.5], "k": [3.0, 3.1, 3.2]}
+    doc["probe"]["spheres"][2]["center_px"] = [100.0, 80.5]
+    doc["probe"]["spheres"][2]["radius_px"] = 12.0
+    rig = parse_rig(doc, source="r.toml")
+    back = Rig.from_dict(rig.to_dict())
+    assert back == rig
+    assert back.probe.spheres[0].fresnel == Fresnel((1.5, 1.5, 1.5), (3.0, 3.1, 3.2))
+
+
+def test_rig_from_dict_rejects_a_bad_snapshot_in_one_line():
+    from rigs.model import Rig
+
+    snap = load_rig(preset_path("virtual")).to_dict()
+    snap["cameras"][0]["trigger"] = "usb"
+    with pytest.raises(RigError, match=r"^S/session.json: rig: camera\[0\]\.trigger: expected 'ptp'"):
+        Rig.from_dict(snap, where="S/session.json: rig")
+    with pytest.raises(RigError, match="expected a rig object, got list"):
+        Rig.from_dict([], where="S/session.json: rig")

@@ -148,7 +148,7 @@ def test_bad_scene_is_one_line_scene_error(tmp_path, mutate, message):
 def test_unreadable_scene_files(tmp_path):
     with pytest.raises(SceneError, match=r"no such scene file"):
         load_scene_json(tmp_path / "none.json")
-    with pytest.raises(SceneError, match=r"scene\.json: invalid JSON"):
+    with pytest.raises(SceneError, match=r"scene\.json: scene file is not valid JSON"):
         load_scene_json(_write(tmp_path, "{"))
-    with pytest.raises(SceneError, match=r"scene\.json: expected a JSON object"):
+    with pytest.raises(SceneError, match=r"scene\.json: scene file: expected a JSON object"):
         load_scene_json(_write(tmp_path, "[1, 2]"))
