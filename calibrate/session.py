@@ -12,14 +12,16 @@ truth) and, for every shot and camera, merges the frames that reached ``saved`` 
 
 A RAW that cannot be decoded (corrupt, truncated, unsupported) is reported and left out of
 its bracket; the rest of the bracket and every other bracket are still processed. Then, for
-every shot, the probe camera's HDR goes through the probe code's lighting recovery
-(:func:`calibrate.lighting.recover_lighting`, when that module exists) into
-``DIR/lighting/<shot:04d>/``. ``DIR/calibration.json`` summarises everything: per-shot files,
+every shot, the probe camera's HDR goes through the lighting recovery
+(:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``. ``DIR/calibration.json`` summarises everything: per-shot files,
 exposure ratios, clipped fractions, failures.
 
-The probe camera (camera JSON, DESIGN.md "Cameras"): the shot journal record's
+The probe board and site come from the session's rig snapshot (:meth:`rigs.model.Rig.from_dict`).
+The probe camera (camera JSON, docs/conventions.md "Cameras"): the shot journal record's
 ``"cameras": {camera_id: camera JSON}`` when present (the virtual rig records known poses
-there), else the rig camera's ``intrinsics`` file (relative to the rig file).
+there), else the rig camera's ``intrinsics`` file (relative to the rig file); an intrinsics
+file that cannot be read is reported in the summary (the HDR is then merged without
+undistortion, and that shot's lighting is skipped with the reason).
 
 Public objects
 --------------
@@ -28,17 +30,22 @@ Public objects
 
 from __future__ import annotations
 
-import json
+import datetime as _dt
 import os
 import time
 from pathlib import Path
 from typing import Any, Callable
 
+from calibrate.exr import read_exr
 from calibrate.hdr import hdr_from_files
+from calibrate.lighting import LightingResult, recover_lighting
 from calibrate.raw import RawError, read_exif
 from rigs.atomic import atomic_write_json
+from rigs.camera import camera_from_dict
 from rigs.errors import SessionError, UnlightError
 from rigs.exposure import parse_exposure
+from rigs.jsonio import read_json, to_jsonable
+from rigs.model import Rig
 from rigs.session import load_session
 
 
@@ -74,10 +81,8 @@ def _camera_json(state, rig: dict, shot: int, camera_id: str) -> dict | None:
         p = Path(intr)
         if not p.is_absolute() and src and not src.startswith("<"):
             p = Path(src).parent / p
-        try:
-            return json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
-            return None
+        doc: dict = read_json(p, error=SessionError, what=f"camera JSON of camera {camera_id!r}")
+        return doc
     return None
 
 
@@ -105,14 +110,6 @@ def _frame_overrides(session_dir: Path, fs, rig: dict, plan: str | None) -> tupl
     ov["nd_transmittance"] = 10.0 ** (-float(nd or 0.0))
     ov["gain"] = float(_rig_camera(rig, fs.camera).get("gain", 1.0) or 1.0)
     return path, ov, notes
-
-
-def _lighting_fn():
-    try:
-        from calibrate import lighting  # the probe code's module
-    except ImportError:
-        return None
-    return getattr(lighting, "recover_lighting", None)
 
 
 def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None, *,
@@ -163,11 +160,14 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             ovs.append(ov)
             notes += n
         target = out / "hdr" / cam / f"{shot:04d}.exr"
-        cam_json = _camera_json(state, rig, shot, cam)
+        try:
+            cam_json = _camera_json(state, rig, shot, cam)
+        except UnlightError as exc:
+            cam_json = None
+            notes.append(f"{exc} (merged without undistortion)")
+            summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
         camera_obj = None
         if cam_json and any(cam_json.get("dist") or []):
-            from rigs.camera import camera_from_dict
-
             camera_obj = camera_from_dict(cam_json)
         while paths:
             try:
@@ -204,7 +204,12 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     # lighting per shot from the probe camera
     probe_id = ((rig.get("probe") or {}).get("camera")
                 or next((c.get("id") for c in rig.get("cameras", []) if c.get("role") == "probe"), None))
-    fn = _lighting_fn() if lighting else None
+    board_rig, rig_error = None, None
+    if lighting:
+        try:
+            board_rig = _rig_of_snapshot(s, rig)
+        except UnlightError as exc:  # reported per shot below; the HDRs stand
+            rig_error = str(exc)
     for shot_key, cams in sorted(summary["shots"].items()):
         if not lighting:
             break
@@ -213,11 +218,15 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if e is None or not e.get("ok"):
             summary["lighting"][shot_key] = {"ok": False, "skipped": "no probe HDR for this shot"}
             continue
-        if fn is None:
-            summary["lighting"][shot_key] = {
-                "ok": False, "skipped": "calibrate.lighting.recover_lighting is not available"}
+        if rig_error is not None:
+            summary["lighting"][shot_key] = {"ok": False, "error": rig_error}
+            summary["failures"].append({"shot": shot, "camera": probe_id, "error": rig_error})
             continue
-        cam_json = _camera_json(state, rig, shot, probe_id)
+        try:
+            cam_json = _camera_json(state, rig, shot, probe_id)
+        except UnlightError as exc:
+            summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
+            continue
         if cam_json is None:
             summary["lighting"][shot_key] = {"ok": False,
                                              "skipped": f"no camera JSON for probe camera {probe_id!r}"}
@@ -225,44 +234,28 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if e.get("file") and any(cam_json.get("dist") or []):
             cam_json = {k: v for k, v in cam_json.items() if k != "dist"}  # HDR is undistorted
         try:
-            res = _call_lighting(fn, out / e["file"], rig, cam_json, out / "lighting" / shot_key,
+            res = _call_lighting(out / e["file"], board_rig, cam_json, out / "lighting" / shot_key,
                                  state.shots.get(shot) or {})
             summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
-                                             "sun": _sun_dict(getattr(res, "sun", None)),
-                                             "sun_sky_ratio": _jsonable(getattr(res, "sun_sky_ratio", None))}
+                                             "sun": to_jsonable(res.sun),
+                                             "sun_sky_ratio": to_jsonable(res.sun_sky_ratio)}
         except UnlightError as exc:
             summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
             summary["failures"].append({"shot": shot, "camera": probe_id, "error": str(exc)})
     summary["seconds"] = time.perf_counter() - t_all
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "calibration.json", _jsonable(summary))
+    atomic_write_json(out / "calibration.json", to_jsonable(summary))
     return summary
 
 
-def _board_and_site(rig: dict):
-    """The probe board and site from the session's rig snapshot (Rig.to_dict())."""
-    from rigs.model import Fresnel, ProbeBoard, Site, Sphere
-
-    pb = rig.get("probe") or {}
-    spheres = []
-    for d in pb.get("spheres") or []:
-        fr = d.get("fresnel")
-        spheres.append(Sphere(
-            kind=d["kind"], diameter_mm=float(d["diameter_mm"]),
-            reflectance=tuple(d["reflectance"]) if d.get("reflectance") else None,
-            albedo=tuple(d["albedo"]) if d.get("albedo") else None,
-            fresnel=Fresnel(tuple(fr["n"]), tuple(fr["k"])) if fr else None,
-            center_px=tuple(d["center_px"]) if d.get("center_px") else None,
-            radius_px=d.get("radius_px")))
-    board = ProbeBoard(camera=pb.get("camera", ""), spheres=tuple(spheres))
-    st = rig.get("site")
-    site = Site(**{k: float(v) for k, v in st.items()}) if st else None
-    return board, site
+def _rig_of_snapshot(session_dir: Path, rig: dict) -> Rig | None:
+    """The session's rig snapshot (``Rig.to_dict()`` in session.json) as a :class:`Rig`."""
+    if not rig:
+        return None
+    return Rig.from_dict(rig, where=f"{session_dir / 'session.json'}: rig")
 
 
-def _shot_time(shot_rec: dict):
-    import datetime as _dt
-
+def _shot_time(shot_rec: dict) -> _dt.datetime | None:
     for key in ("time", "time_utc", "datetime"):
         v = shot_rec.get(key)
         if isinstance(v, str):
@@ -275,13 +268,10 @@ def _shot_time(shot_rec: dict):
     return None
 
 
-def _call_lighting(fn, probe_exr: Path, rig: dict, camera: dict, out_dir: Path, shot_rec: dict):
+def _call_lighting(probe_exr: Path, rig: Rig | None, camera: dict, out_dir: Path,
+                   shot_rec: dict) -> LightingResult:
     """recover_lighting(probe_rgb, board=, camera=, out_dir=, clipped_mask=, site=, time=)."""
-    from calibrate.exr import read_exr
-    from rigs.camera import camera_from_dict
-
-    board, site = _board_and_site(rig)
-    if not board.spheres:
+    if rig is None or rig.probe is None:
         raise SessionError("the session's rig has no [probe] spheres: cannot recover lighting")
     rgb, meta = read_exr(probe_exr)
     clipped = meta.get("channels", {}).get("clipped")
@@ -292,40 +282,6 @@ def _call_lighting(fn, probe_exr: Path, rig: dict, camera: dict, out_dir: Path, 
             raise SessionError(f"{probe_exr}: probe camera JSON is {cam.width}×{cam.height}, "
                                f"the HDR {rgb.shape[1]}×{rgb.shape[0]} (different aspect)")
         cam = cam.scaled(f)
-    kw = {"board": board, "camera": cam, "out_dir": out_dir,
-          "clipped_mask": clipped > 0 if clipped is not None else None, "site": site,
-          "time": _shot_time(shot_rec)}
-    return fn(rgb, **kw)
-
-
-def _sun_dict(sun):
-    import dataclasses
-
-    if sun is None:
-        return None
-    if dataclasses.is_dataclass(sun):
-        return _jsonable(dataclasses.asdict(sun))
-    return _jsonable(getattr(sun, "__dict__", str(sun)))
-
-
-def _jsonable(x):
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if np.isfinite(v) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (str, int, bool)) or x is None:
-        return x
-    if hasattr(x, "to_dict"):
-        return _jsonable(x.to_dict())
-    return str(x)
+    return recover_lighting(rgb, board=rig.probe, camera=cam, out_dir=out_dir,
+                            clipped_mask=clipped > 0 if clipped is not None else None,
+                            site=rig.site, time=_shot_time(shot_rec))
