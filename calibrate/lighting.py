@@ -170,7 +170,8 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     if site is not None and time is not None:
         from calibrate.ephemeris import solar_direction
 
-        ephem = solar_direction(time, site.latitude_deg, site.longitude_deg)
+        ephem = solar_direction(time, site.latitude_deg, site.longitude_deg,
+                                elevation_m=site.elevation_m)
         if to_sun is not None:
             cross["estimate_vs_ephemeris"] = angle_deg(to_sun, ephem)
     warnings = [f"sun directions disagree by {v:.2f}° ({k})" for k, v in cross.items()

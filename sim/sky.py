@@ -454,7 +454,7 @@ def clear_lighting(to_sun, *, turbidity: float = 3.0, width: int = 1024, height:
     d = _unit(to_sun)
     env = clear_sky(d, turbidity=turbidity, width=width, height=height, ground_albedo=ground_albedo)
     sun = sun_for(d, turbidity=turbidity)
-    from sim.sun_position import azimuth_elevation
+    from calibrate.ephemeris import azimuth_elevation
 
     az, el = azimuth_elevation(d)
     m = {"model": "Preetham1999 (level: IES clear sky, see sky_calibration)", "turbidity": float(turbidity), "sun_azimuth_deg": az,
@@ -469,7 +469,7 @@ def clear_lighting(to_sun, *, turbidity: float = 3.0, width: int = 1024, height:
 def lighting(name: str, *, width: int = 1024, height: int = 512, site: dict | None = None) -> Lighting:
     """A named lighting preset of the virtual world (see :data:`PRESETS`).
 
-    Sunny presets place the sun with :func:`sim.sun_position.sun_position` for the site
+    Sunny presets place the sun with :func:`calibrate.ephemeris.sun_position` for the site
     (default: the Acropolis, Athens, UTC+3 in June) at the preset's local time.
 
     Raises
@@ -486,7 +486,7 @@ def lighting(name: str, *, width: int = 1024, height: int = 512, site: dict | No
         return Lighting(name, env, None, {"model": "CIE overcast (Moon & Spencer 1942)",
                                           "zenith_cd_m2": p["zenith"],
                                           "sky_illuminance_lux": float(sky_illuminance(env)[1])})
-    from sim.sun_position import sun_position
+    from calibrate.ephemeris import sun_position
 
     local = datetime.fromisoformat(p["local"]).replace(
         tzinfo=timezone(timedelta(hours=site["utc_offset_h"])))

@@ -5,7 +5,7 @@ the CLI's error lines."""
 from __future__ import annotations
 
 import math
-from datetime import datetime, timedelta, timezone
+from datetime import datetime
 
 import numpy as np
 import pytest
@@ -140,17 +140,6 @@ def test_no_spheres_is_a_clear_error():
         find_spheres(img[..., 0], rig.probe, cam)
     with pytest.raises(ProbeError, match="probe camera is 128×96"):
         find_spheres(np.zeros((10, 10, 3), np.float32), rig.probe, cam)
-
-
-@pytest.mark.parametrize("local", ["2004-06-15T09:30:00", "2004-06-15T16:30:00", "2004-12-21T12:00:00"])
-def test_ephemeris_matches_sim_spa(local):
-    from calibrate.ephemeris import solar_direction
-    from calibrate.sun import angle_deg
-    from sim.sun_position import sun_position
-
-    t = datetime.fromisoformat(local).replace(tzinfo=timezone(timedelta(hours=3)))
-    ref = sun_position(t, 37.9715, 23.7267, elevation_m=150).to_sun
-    assert angle_deg(solar_direction(t, 37.9715, 23.7267), ref) < 0.02
 
 
 def test_ephemeris_needs_a_time_zone():

@@ -1,43 +1,16 @@
-"""sim.sun_position and sim.sky: ephemeris, sky illuminance, sun radiance, env conventions."""
+"""sim.sky: sky illuminance, sun radiance, env conventions (the ephemeris: test_ephemeris.py)."""
 
 from __future__ import annotations
 
 import math
-from datetime import datetime, timedelta, timezone
 
 import numpy as np
 import pytest
 
+from calibrate.ephemeris import to_sun_vector
 from rigs.lighting import env_directions, env_solid_angles, load_sun
 from sim.sky import (SkyError, air_mass, clear_sky, lighting, overcast_sky, paint_sun,
                      preset_names, sky_illuminance, sun_for)
-from sim.sun_position import azimuth_elevation, sun_position, to_sun_vector
-
-
-def test_sun_position_matches_spa_published_example():
-    # Reda & Andreas 2004 (NREL SPA), Table A5.1: 2003-10-17 12:30:30 local (UTC-7),
-    # Golden CO, 39.742476 N, 105.1786 W, 1830.14 m, 820 mbar, 11 °C, ΔT = 67 s →
-    # topocentric zenith 50.11162°, azimuth 194.34024° (from north, eastward)
-    p = sun_position(datetime(2003, 10, 17, 12, 30, 30, tzinfo=timezone(timedelta(hours=-7))),
-                     39.742476, -105.1786, elevation_m=1830.14, pressure_hpa=820,
-                     temperature_c=11, delta_t_s=67)
-    assert p.zenith_deg == pytest.approx(50.11162, abs=0.01)
-    assert p.azimuth_deg == pytest.approx(194.34024, abs=0.01)
-    assert p.declination_deg == pytest.approx(-9.316179, abs=0.01)
-
-
-def test_sun_at_athens_solstice_noon_and_frame():
-    # solar noon at the Acropolis (23.7267 E) on 2004-06-21 is ≈ 10:27 UTC: the sun is due
-    # south at 90 − 37.97 + 23.44 ≈ 75.5° (plus ~0.005° of refraction)
-    best = max((sun_position(datetime(2004, 6, 21, 10, m, tzinfo=timezone.utc), 37.9715, 23.7267)
-                for m in range(15, 40)), key=lambda p: p.elevation_deg)
-    assert best.elevation_deg == pytest.approx(90 - 37.9715 + 23.44, abs=0.05)
-    assert best.azimuth_deg == pytest.approx(180.0, abs=1.5)
-    x, y, z = best.to_sun
-    assert z > 0.2 and abs(x) < 0.05 and y > 0.9  # south = +Z in the world frame
-    az, el = azimuth_elevation(to_sun_vector(90.0, 10.0))
-    assert az == pytest.approx(90.0) and el == pytest.approx(10.0)
-    assert to_sun_vector(90.0, 0.0) == pytest.approx((1.0, 0.0, 0.0), abs=1e-12)  # east = +X
 
 
 @pytest.mark.parametrize("elevation", [55.0, 70.0])
@@ -127,17 +100,3 @@ def test_presets_and_save(tmp_path):
     assert lighting("overcast", width=128, height=64).save(tmp_path / "o")["sun"] is None
     with pytest.raises(SkyError, match="unknown lighting preset 'noon'"):
         lighting("noon")
-
-
-def test_sun_position_agrees_with_calibrates_independent_ephemeris():
-    # calibrate/ephemeris.py is a separate implementation (no parallax, no ΔT): the two
-    # must agree to its stated ~0.02° over the day
-    from calibrate.ephemeris import solar_azimuth_elevation
-
-    tz = timezone(timedelta(hours=3))
-    for hour in (7, 9, 12, 15, 18):
-        when = datetime(2004, 6, 15, hour, 10, tzinfo=tz)
-        p = sun_position(when, 37.9715, 23.7267, elevation_m=150.0)
-        az, el = solar_azimuth_elevation(when, 37.9715, 23.7267)
-        assert el == pytest.approx(p.elevation_deg, abs=0.03)
-        assert (az - p.azimuth_deg + 180) % 360 - 180 == pytest.approx(0.0, abs=0.05)
