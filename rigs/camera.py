@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from rigs.errors import UnlightError
 from rigs.jsonio import read_json
@@ -201,13 +202,13 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
     return Camera(int(w), int(h), K, M, dist)
 
 
-def load_camera(path: str | os.PathLike) -> Camera:
+def load_camera(path: str | os.PathLike[str]) -> Camera:
     """Load and validate a camera JSON file; :class:`CameraError` names the file and key."""
     src = os.fspath(path)
     return camera_from_dict(read_json(path, error=CameraError, what="camera file"), src)
 
 
-def look_at(eye, target, up=(0.0, 1.0, 0.0)) -> np.ndarray:
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 1.0, 0.0)) -> np.ndarray:
     """world_from_camera for a camera at ``eye`` looking at ``target`` (OpenCV axes)."""
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye

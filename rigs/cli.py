@@ -12,7 +12,7 @@ from rigs.exposure import format_exposure
 from rigs.model import load_rig
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("rig", help="validate and summarise rig files")
     rs = p.add_subparsers(dest="rig_command", metavar="SUBCOMMAND")
     rs.required = True
@@ -42,12 +42,12 @@ def cmd_check(args: argparse.Namespace) -> int:
         t = Table("#", "kind", "diameter (mm)", "reflectance / albedo", title=f"probe board (camera {rig.probe.camera!r})")
         for i, s in enumerate(rig.probe.spheres):
             val = s.reflectance if s.reflectance is not None else s.albedo
-            t.add_row(str(i), s.kind, f"{s.diameter_mm:g}", ", ".join(f"{v:.2f}" for v in val))
+            t.add_row(str(i), s.kind, f"{s.diameter_mm:g}", ", ".join(f"{v:.2f}" for v in val or ()))
         con.print(t)
     t = Table("plan", "camera", "frames", "exposures (s)", "f/", "ISO", "ND", title="bracket plans")
     for name in rig.plan_names:
-        for cam, b in rig.plan(name).items():
-            t.add_row(name, cam, str(b.frames), " ".join(format_exposure(e) for e in b.exposures_s),
+        for cam_id, b in rig.plan(name).items():
+            t.add_row(name, cam_id, str(b.frames), " ".join(format_exposure(e) for e in b.exposures_s),
                       f"{b.f_number:g}", str(b.iso), " ".join(f"{n:g}" for n in sorted(set(b.nd))))
     con.print(t)
     if rig.site:

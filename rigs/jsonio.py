@@ -65,7 +65,7 @@ def to_jsonable(x: Any) -> Any:
     return x
 
 
-def read_json(path: str | os.PathLike, *, error: type[UnlightError] = UnlightError,
+def read_json(path: str | os.PathLike[str], *, error: type[UnlightError] = UnlightError,
               what: str = "JSON file", expect: type | tuple[type, ...] | None = dict,
               max_bytes: int = MAX_JSON_BYTES) -> Any:
     """Read and parse the JSON file ``path``.
@@ -124,6 +124,6 @@ def read_json(path: str | os.PathLike, *, error: type[UnlightError] = UnlightErr
     return doc
 
 
-def read_json_if_exists(path: str | os.PathLike, **kw: Any) -> Any:
+def read_json_if_exists(path: str | os.PathLike[str], **kw: Any) -> Any:
     """:func:`read_json`, or ``None`` when ``path`` does not exist."""
     return read_json(path, **kw) if Path(path).exists() else None

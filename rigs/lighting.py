@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -71,7 +72,8 @@ def env_solid_angles(width: int, height: int) -> np.ndarray:
     lo = np.clip(theta - dtheta / 2, 0, np.pi)
     hi = np.clip(theta + dtheta / 2, 0, np.pi)
     band = 2 * np.pi * (np.cos(lo) - np.cos(hi))
-    return (band / width)[:, None]
+    out: np.ndarray = (band / width)[:, None]
+    return out
 
 
 def sample_env(env: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -90,7 +92,8 @@ def sample_env(env: np.ndarray, d: np.ndarray) -> np.ndarray:
     r1 = r0 + 1
     top = env[r0, c0] * (1 - fc) + env[r0, c1] * fc
     bot = env[r1, c0] * (1 - fc) + env[r1, c1] * fc
-    return (top * (1 - fr) + bot * fr).astype(env.dtype, copy=False)
+    out: np.ndarray = (top * (1 - fr) + bot * fr).astype(env.dtype, copy=False)
+    return out
 
 
 @dataclass(frozen=True)
@@ -130,12 +133,12 @@ class Sun:
     def elevation_deg(self) -> float:
         return math.degrees(math.asin(max(-1.0, min(1.0, self.to_sun[1]))))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"to_sun": list(self.to_sun), "angular_diameter_deg": self.angular_diameter_deg,
                 "irradiance": list(self.irradiance)}
 
 
-def load_sun(path: str | os.PathLike) -> Sun:
+def load_sun(path: str | os.PathLike[str]) -> Sun:
     """Read sun.json; :class:`LightingError` names the file and the key."""
     src = os.fspath(path)
     doc = read_json(path, error=LightingError, what="sun file")
@@ -153,6 +156,6 @@ def load_sun(path: str | os.PathLike) -> Sun:
         raise LightingError(f"{src}: {str(exc).removeprefix('sun: ')}") from None
 
 
-def save_sun(path: str | os.PathLike, sun: Sun, **extra) -> None:
+def save_sun(path: str | os.PathLike[str], sun: Sun, **extra: Any) -> None:
     """Write sun.json atomically (extra keys, e.g. provenance, are kept alongside)."""
     atomic_write_json(path, {**sun.to_dict(), **extra})

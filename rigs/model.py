@@ -240,7 +240,7 @@ class Rig:
         """
         if not isinstance(d, dict):
             raise RigError(f"{where or '<rig snapshot>'}: expected a rig object, got {type(d).__name__}")
-        source = d.get("source") if isinstance(d.get("source"), str) else "<rig>"
+        source = d["source"] if isinstance(d.get("source"), str) else "<rig>"
         doc = _snapshot_to_toml(d)
         return replace(parse_rig(doc, source=where or f"{source} (snapshot)"), source=source)
 

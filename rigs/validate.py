@@ -219,7 +219,7 @@ def validate_rig(doc: dict[str, Any], *, source: str = "<rig>") -> dict[str, Any
                for i, raw in enumerate(cams_raw)]
     roles = {cam["id"]: cam["role"] for cam in cameras}
 
-    shutterbox = None
+    shutterbox: dict[str, Any] | None = None
     if "shutterbox" in doc:
         t = c.table(doc["shutterbox"], "shutterbox")
         c.keys(t, "shutterbox", {"port", "baud", "channels"}, {"port"})
@@ -228,7 +228,7 @@ def validate_rig(doc: dict[str, Any], *, source: str = "<rig>") -> dict[str, Any
             "baud": c.integer(t.get("baud", 115200), "shutterbox.baud", lo=300, hi=4_000_000),
             "channels": c.integer(t.get("channels", 4), "shutterbox.channels", lo=1, hi=16),
         }
-    chans = []
+    chans: list[int] = []
     for i, cam in enumerate(cameras):
         ch = _channel(cam["trigger"])
         if ch is None:
