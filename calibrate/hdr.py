@@ -173,7 +173,7 @@ def hdr_attributes(frames: Sequence[RawFrame], merge: MergeResult,
 def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise: NoiseModel | None = None,
                   weighting_function=noise_weights_Granados2010, ratio_tolerance: float = 0.02,
                   check_ratios: bool = True, flat: np.ndarray | None = None,
-                  color_matrix=None, camera=None, release_stack: bool = False,
+                  color_matrix=None, camera=None,
                   timings: dict | None = None) -> HdrImage:
     """Merge a decoded bracket to a linear Rec.709 HDR image.
 
@@ -190,7 +190,6 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     color_matrix : (3, 3) XYZ (D65) → camera, overriding the files'
     camera : rigs.camera.Camera, optional — when it has ``dist``, lens distortion is removed
         (cv2.undistort on the float image, same K)
-    release_stack : bool — deprecated spelling of passing ``[stack]``
     """
     timings = {} if timings is None else timings
     check_bracket(frames)

@@ -77,11 +77,6 @@ class LightingResult:
     sun_sky_ratio: float = 0.0
     report: dict = field(default_factory=dict)
     masks: dict = field(default_factory=dict)
-    local_env: np.ndarray | None = None
-
-    @property
-    def residuals(self) -> dict:
-        return self.irradiance_fit.to_dict()
 
 
 def _check_image(rgb) -> np.ndarray:
@@ -208,7 +203,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         "warnings": warnings,
         "timings_s": timings,
     }
-    res = LightingResult(mir.env, filled, sun, fits, obs, irr, cross, ratio, report, mir.masks, local.env)
+    res = LightingResult(mir.env, filled, sun, fits, obs, irr, cross, ratio, report, mir.masks)
     if out_dir is not None:
         write_outputs(res, out_dir, probe_rgb=img)
     return res

@@ -17,7 +17,6 @@ import warnings
 
 from rigs.errors import SolveError
 
-PREFERRED = ("llvm_ad_rgb", "scalar_rgb")
 KNOWN = ("llvm_ad_rgb", "scalar_rgb", "cuda_ad_rgb")
 
 _lock = threading.Lock()
