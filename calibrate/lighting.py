@@ -44,6 +44,7 @@ from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blo
 from calibrate.preview import tonemap, write_png
 from rigs.atomic import atomic_write_json
 from rigs.camera import Camera
+from rigs.jsonio import to_jsonable
 from rigs.lighting import Sun, direction_to_pixel, save_sun
 from rigs.model import ProbeBoard, Site
 
@@ -223,7 +224,7 @@ def write_outputs(res: LightingResult, out_dir, *, probe_rgb: np.ndarray | None 
         paths["sun"] = sun_path
     elif sun_path.exists():
         os.unlink(sun_path)  # a stale sun from an earlier run would lie about this shot
-    atomic_write_json(out / "lighting.json", res.report)
+    atomic_write_json(out / "lighting.json", to_jsonable(res.report))
     paths["lighting"] = out / "lighting.json"
     paths["sky_preview"] = write_png(out / "sky_preview.png", _sky_preview(res))
     if probe_rgb is not None:

@@ -13,10 +13,12 @@ truth) and, for every shot and camera, merges the frames that reached ``saved`` 
 A RAW that cannot be decoded (corrupt, truncated, unsupported) is reported and left out of
 its bracket; the rest of the bracket and every other bracket are still processed. Then, for
 every shot, the probe camera's HDR goes through the lighting recovery
-(:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``. ``DIR/calibration.json`` summarises everything: per-shot files,
-exposure ratios, clipped fractions, failures.
+(:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``.
+``DIR/calibration.json`` summarises everything: per-shot files, exposure ratios, clipped
+fractions, failures.
 
-The probe board and site come from the session's rig snapshot (:meth:`rigs.model.Rig.from_dict`).
+The rig is the session header's snapshot, read back with :meth:`rigs.model.Rig.from_dict`
+(an invalid snapshot stops the run with one line); the probe board and site come from it.
 The probe camera (camera JSON, docs/conventions.md "Cameras"): the shot journal record's
 ``"cameras": {camera_id: camera JSON}`` when present (the virtual rig records known poses
 there), else the rig camera's ``intrinsics`` file (relative to the rig file); an intrinsics
@@ -45,48 +47,38 @@ from rigs.camera import camera_from_dict
 from rigs.errors import SessionError, UnlightError
 from rigs.exposure import parse_exposure
 from rigs.jsonio import read_json, to_jsonable
-from rigs.model import Rig
-from rigs.session import load_session
+from rigs.model import CameraSpec, Rig
+from rigs.session import FrameState, SessionState, load_session
 
 
-def _rig_camera(rig: dict, camera_id: str) -> dict:
-    for c in rig.get("cameras", []) or []:
-        if c.get("id") == camera_id:
-            return c
-    return {}
+def _rig_camera(rig: Rig | None, camera_id: str) -> CameraSpec | None:
+    return next((c for c in rig.cameras if c.id == camera_id), None) if rig else None
 
 
-def _plan_nd(rig: dict, plan: str | None, camera_id: str, frame: int) -> float | None:
-    brackets = rig.get("brackets", []) or []
-    names = [b.get("name") for b in brackets]
-    if not names:
+def _plan_nd(rig: Rig | None, plan: str | None, camera_id: str, frame: int) -> float | None:
+    """The rig plan's ND for ``frame`` of ``camera_id`` (None when the rig has no bracket)."""
+    if rig is None or not rig.plan_names:
         return None
-    plan = plan or names[0]
-    own = [b for b in brackets if b.get("name") == plan and b.get("camera") == camera_id]
-    common = [b for b in brackets if b.get("name") == plan and not b.get("camera")]
-    b = (own or common or [None])[0]
-    if not b:
-        return None
-    nd = b.get("nd") or []
-    return float(nd[frame]) if frame < len(nd) else None
+    b = rig.plan(plan).get(camera_id)
+    return b.nd[frame] if b is not None and frame < b.frames else None
 
 
-def _camera_json(state, rig: dict, shot: int, camera_id: str) -> dict | None:
+def _camera_json(state: SessionState, rig: Rig | None, shot: int, camera_id: str) -> dict | None:
     cams = (state.shots.get(shot) or {}).get("cameras") or {}
     if camera_id in cams:
         return cams[camera_id]
-    intr = _rig_camera(rig, camera_id).get("intrinsics")
-    if intr:
-        src = rig.get("source") or ""
-        p = Path(intr)
-        if not p.is_absolute() and src and not src.startswith("<"):
-            p = Path(src).parent / p
+    spec = _rig_camera(rig, camera_id)
+    if rig is not None and spec is not None and spec.intrinsics:
+        p = Path(spec.intrinsics)
+        if not p.is_absolute() and not rig.source.startswith("<"):
+            p = Path(rig.source).parent / p
         doc: dict = read_json(p, error=SessionError, what=f"camera JSON of camera {camera_id!r}")
         return doc
     return None
 
 
-def _frame_overrides(session_dir: Path, fs, rig: dict, plan: str | None) -> tuple[Path, dict, list[str]]:
+def _frame_overrides(session_dir: Path, fs: FrameState, rig: Rig | None,
+                     plan: str | None) -> tuple[Path, dict, list[str]]:
     path = session_dir / fs.file
     notes: list[str] = []
     ov: dict[str, Any] = {}
@@ -108,7 +100,10 @@ def _frame_overrides(session_dir: Path, fs, rig: dict, plan: str | None) -> tupl
     if nd is None:
         nd = _plan_nd(rig, plan, fs.camera, fs.frame)
     ov["nd_transmittance"] = 10.0 ** (-float(nd or 0.0))
-    ov["gain"] = float(_rig_camera(rig, fs.camera).get("gain", 1.0) or 1.0)
+    spec = _rig_camera(rig, fs.camera)
+    if spec is None:
+        notes.append(f"{fs.file}: camera {fs.camera!r} is not in the session's rig: gain 1")
+    ov["gain"] = spec.gain if spec is not None else 1.0
     return path, ov, notes
 
 
@@ -133,7 +128,7 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     s = Path(session_dir)
     state = load_session(s)
     out = Path(out_dir) if out_dir is not None else s / "calibrated"
-    rig = state.rig or {}
+    rig = _rig_of_snapshot(s, state.rig)
     plan = state.header.get("plan")
     groups: dict[tuple[int, str], list] = {}
     for fs in state.saved():
@@ -202,14 +197,10 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if progress:
             progress(f"shot {shot:04d} {cam}", done, total)
     # lighting per shot from the probe camera
-    probe_id = ((rig.get("probe") or {}).get("camera")
-                or next((c.get("id") for c in rig.get("cameras", []) if c.get("role") == "probe"), None))
-    board_rig, rig_error = None, None
-    if lighting:
-        try:
-            board_rig = _rig_of_snapshot(s, rig)
-        except UnlightError as exc:  # reported per shot below; the HDRs stand
-            rig_error = str(exc)
+    probe_id = None
+    if rig is not None:
+        probe_id = rig.probe.camera if rig.probe else next(
+            (c.id for c in rig.cameras if c.role == "probe"), None)
     for shot_key, cams in sorted(summary["shots"].items()):
         if not lighting:
             break
@@ -217,10 +208,6 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         e = cams.get(probe_id) if probe_id else None
         if e is None or not e.get("ok"):
             summary["lighting"][shot_key] = {"ok": False, "skipped": "no probe HDR for this shot"}
-            continue
-        if rig_error is not None:
-            summary["lighting"][shot_key] = {"ok": False, "error": rig_error}
-            summary["failures"].append({"shot": shot, "camera": probe_id, "error": rig_error})
             continue
         try:
             cam_json = _camera_json(state, rig, shot, probe_id)
@@ -234,7 +221,7 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if e.get("file") and any(cam_json.get("dist") or []):
             cam_json = {k: v for k, v in cam_json.items() if k != "dist"}  # HDR is undistorted
         try:
-            res = _call_lighting(out / e["file"], board_rig, cam_json, out / "lighting" / shot_key,
+            res = _call_lighting(out / e["file"], rig, cam_json, out / "lighting" / shot_key,
                                  state.shots.get(shot) or {})
             summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
                                              "sun": to_jsonable(res.sun),
@@ -248,11 +235,17 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     return summary
 
 
-def _rig_of_snapshot(session_dir: Path, rig: dict) -> Rig | None:
-    """The session's rig snapshot (``Rig.to_dict()`` in session.json) as a :class:`Rig`."""
-    if not rig:
+def _rig_of_snapshot(session_dir: Path, snapshot: dict) -> Rig | None:
+    """The session header's rig snapshot (``Rig.to_dict()``) as a :class:`Rig`, or None.
+
+    Raises
+    ------
+    RigError
+        A snapshot that is not a valid rig, named as ``S: session rig: key: reason``.
+    """
+    if not snapshot:
         return None
-    return Rig.from_dict(rig, where=f"{session_dir / 'session.json'}: rig")
+    return Rig.from_dict(snapshot, where=f"{session_dir}: session rig")
 
 
 def _shot_time(shot_rec: dict) -> _dt.datetime | None:
