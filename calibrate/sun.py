@@ -45,8 +45,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibrate.sh import irradiance, project_env
 from calibrate.color import luminance
+from calibrate.sh import irradiance, project_env
 from calibrate.spheres import ProbeError, SphereFit, pixel_rays
 from rigs.camera import Camera
 

@@ -10,8 +10,8 @@ import pytest
 from calibrate.ephemeris import (EphemerisError, azimuth_elevation, julian_day, solar_direction,
                                  sun_position, to_sun_vector)
 
-GOLDEN = dict(latitude_deg=39.742476, longitude_deg=-105.1786, elevation_m=1830.14,
-              pressure_hpa=820, temperature_c=11, delta_t_s=67)
+GOLDEN = {"latitude_deg": 39.742476, "longitude_deg": -105.1786, "elevation_m": 1830.14,
+          "pressure_hpa": 820, "temperature_c": 11, "delta_t_s": 67}
 
 
 def test_sun_position_matches_spa_published_example():
