@@ -79,6 +79,11 @@ class LightingResult:
     report: dict = field(default_factory=dict)
     masks: dict = field(default_factory=dict)
 
+    @property
+    def residuals(self) -> dict:
+        """The diffuse sphere's fit residuals (``irradiance_fit.to_dict()``; docs/lighting.md)."""
+        return self.irradiance_fit.to_dict()
+
 
 def _check_image(rgb) -> np.ndarray:
     a = np.asarray(rgb)
