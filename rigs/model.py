@@ -161,6 +161,12 @@ class BracketPlan:
 
 @dataclass(frozen=True)
 class Rig:
+    """A validated rig: its cameras, bracket plans, probe board, shutter box and site.
+
+    ``source`` is the rig file it was read from (relative ``intrinsics`` paths are relative
+    to that file's folder).
+    """
+
     name: str
     cameras: tuple[CameraSpec, ...]
     brackets: tuple[BracketPlan, ...]
@@ -255,13 +261,13 @@ def _drop_none(x: Any) -> Any:
 
 
 def _snapshot_to_toml(d: dict[str, Any]) -> dict[str, Any]:
-    doc = _drop_none({k: v for k, v in d.items() if k != "source"})
+    doc: dict[str, Any] = _drop_none({k: v for k, v in d.items() if k != "source"})
     for snap_key, toml_key in (("cameras", "camera"), ("brackets", "bracket")):
         if snap_key in doc:
             doc[toml_key] = doc.pop(snap_key)
     if not doc.get("bracket"):
         doc.pop("bracket", None)
-    return doc  # type: ignore[no-any-return]
+    return doc
 
 
 def parse_rig(doc: dict[str, Any], *, source: str = "<rig>", base_dir: Path | None = None) -> Rig:
