@@ -96,6 +96,8 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class ShutterBoxSpec:
+    """The serial shutter box: its port (or ``"virtual"``), baud rate and channel count."""
+
     port: str
     baud: int = 115200
     channels: int = 4
@@ -123,11 +125,14 @@ class Sphere:
 
     @property
     def radius_m(self) -> float:
+        """Radius in metres."""
         return self.diameter_mm / 2000.0
 
 
 @dataclass(frozen=True)
 class ProbeBoard:
+    """The probe board: the camera that photographs it and its spheres, left to right."""
+
     camera: str
     spheres: tuple[Sphere, ...]
 
@@ -152,6 +157,7 @@ class BracketPlan:
 
     @property
     def frames(self) -> int:
+        """Number of frames in the bracket."""
         return len(self.exposures_s)
 
     def nd_transmittance(self, frame: int) -> float:
