@@ -44,6 +44,7 @@ from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blo
 from calibrate.preview import tonemap, write_png
 from rigs.atomic import atomic_write_json
 from rigs.camera import Camera
+from rigs.jsonio import to_jsonable
 from rigs.lighting import Sun, direction_to_pixel, save_sun
 from rigs.model import ProbeBoard, Site
 
@@ -77,10 +78,10 @@ class LightingResult:
     sun_sky_ratio: float = 0.0
     report: dict = field(default_factory=dict)
     masks: dict = field(default_factory=dict)
-    local_env: np.ndarray | None = None
 
     @property
     def residuals(self) -> dict:
+        """The diffuse sphere's fit residuals (``irradiance_fit.to_dict()``; docs/lighting.md)."""
         return self.irradiance_fit.to_dict()
 
 
@@ -170,7 +171,8 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     if site is not None and time is not None:
         from calibrate.ephemeris import solar_direction
 
-        ephem = solar_direction(time, site.latitude_deg, site.longitude_deg)
+        ephem = solar_direction(time, site.latitude_deg, site.longitude_deg,
+                                elevation_m=site.elevation_m)
         if to_sun is not None:
             cross["estimate_vs_ephemeris"] = angle_deg(to_sun, ephem)
     warnings = [f"sun directions disagree by {v:.2f}° ({k})" for k, v in cross.items()
@@ -207,7 +209,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         "warnings": warnings,
         "timings_s": timings,
     }
-    res = LightingResult(mir.env, filled, sun, fits, obs, irr, cross, ratio, report, mir.masks, local.env)
+    res = LightingResult(mir.env, filled, sun, fits, obs, irr, cross, ratio, report, mir.masks)
     if out_dir is not None:
         write_outputs(res, out_dir, probe_rgb=img)
     return res
@@ -227,7 +229,7 @@ def write_outputs(res: LightingResult, out_dir, *, probe_rgb: np.ndarray | None 
         paths["sun"] = sun_path
     elif sun_path.exists():
         os.unlink(sun_path)  # a stale sun from an earlier run would lie about this shot
-    atomic_write_json(out / "lighting.json", res.report)
+    atomic_write_json(out / "lighting.json", to_jsonable(res.report))
     paths["lighting"] = out / "lighting.json"
     paths["sky_preview"] = write_png(out / "sky_preview.png", _sky_preview(res))
     if probe_rgb is not None:

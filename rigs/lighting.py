@@ -19,16 +19,16 @@ Public objects
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from rigs.atomic import atomic_write_json
 from rigs.errors import UnlightError
+from rigs.jsonio import read_json
 
 SUN_ANGULAR_DIAMETER_DEG = 0.53
 
@@ -72,7 +72,8 @@ def env_solid_angles(width: int, height: int) -> np.ndarray:
     lo = np.clip(theta - dtheta / 2, 0, np.pi)
     hi = np.clip(theta + dtheta / 2, 0, np.pi)
     band = 2 * np.pi * (np.cos(lo) - np.cos(hi))
-    return (band / width)[:, None]
+    out: np.ndarray = (band / width)[:, None]
+    return out
 
 
 def sample_env(env: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -91,7 +92,8 @@ def sample_env(env: np.ndarray, d: np.ndarray) -> np.ndarray:
     r1 = r0 + 1
     top = env[r0, c0] * (1 - fc) + env[r0, c1] * fc
     bot = env[r1, c0] * (1 - fc) + env[r1, c1] * fc
-    return (top * (1 - fr) + bot * fr).astype(env.dtype, copy=False)
+    out: np.ndarray = (top * (1 - fr) + bot * fr).astype(env.dtype, copy=False)
+    return out
 
 
 @dataclass(frozen=True)
@@ -131,22 +133,15 @@ class Sun:
     def elevation_deg(self) -> float:
         return math.degrees(math.asin(max(-1.0, min(1.0, self.to_sun[1]))))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"to_sun": list(self.to_sun), "angular_diameter_deg": self.angular_diameter_deg,
                 "irradiance": list(self.irradiance)}
 
 
-def load_sun(path: str | os.PathLike) -> Sun:
+def load_sun(path: str | os.PathLike[str]) -> Sun:
     """Read sun.json; :class:`LightingError` names the file and the key."""
     src = os.fspath(path)
-    try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise LightingError(f"{src}: no such sun file") from None
-    except (OSError, ValueError) as exc:
-        raise LightingError(f"{src}: cannot read sun JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise LightingError(f"{src}: expected a JSON object")
+    doc = read_json(path, error=LightingError, what="sun file")
     for k in ("to_sun", "irradiance"):
         if k not in doc:
             raise LightingError(f"{src}: {k}: missing required key")
@@ -161,6 +156,6 @@ def load_sun(path: str | os.PathLike) -> Sun:
         raise LightingError(f"{src}: {str(exc).removeprefix('sun: ')}") from None
 
 
-def save_sun(path: str | os.PathLike, sun: Sun, **extra) -> None:
+def save_sun(path: str | os.PathLike[str], sun: Sun, **extra: Any) -> None:
     """Write sun.json atomically (extra keys, e.g. provenance, are kept alongside)."""
     atomic_write_json(path, {**sun.to_dict(), **extra})
