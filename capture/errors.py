@@ -17,16 +17,22 @@ STYLE.md "Errors": h11 separates ``LocalProtocolError`` (our fault) from
   ``expected`` arrived, so a download can resume with GetPartialObject);
   :class:`TransportTimeout` when a read did not complete in time.
 - :class:`CameraUrlError` — a camera URL is malformed.
+- The session runner's: :class:`BracketError` (a frame could not be captured),
+  :class:`CameraLostError` (a camera or the box did not come back in time),
+  :class:`CardFullError` (a camera's card is full).
+- :func:`is_link_error` — whether an error means the link went away (wait for the camera
+  and reopen it) rather than that the camera refused.
 
-All subclass :class:`rigs.errors.UnlightError`, so the command line prints them as one line.
+All subclass :class:`rigs.errors.CaptureError` (an :class:`~rigs.errors.UnlightError`), so
+the command line prints them as one line.
 """
 
 from __future__ import annotations
 
-from rigs.errors import UnlightError
+from rigs.errors import CaptureError
 
 
-class PtpError(UnlightError):
+class PtpError(CaptureError):
     """Base of PTP-layer errors."""
 
 
@@ -68,7 +74,7 @@ class StoreFullError(PtpRemoteError):
     """The camera's storage is full (StoreFull 0x200C response or StoreFull event)."""
 
 
-class TransportError(UnlightError):
+class TransportError(CaptureError):
     """The link to the camera failed (USB, TCP, in-memory)."""
 
 
@@ -85,5 +91,27 @@ class TransportTimeout(TransportError):
     """A read or write did not complete within its timeout."""
 
 
-class CameraUrlError(UnlightError):
+class CameraUrlError(CaptureError):
     """A camera URL is malformed (the message states the expected forms)."""
+
+
+class BracketError(CaptureError):
+    """A frame could not be captured (after its retries)."""
+
+
+class CameraLostError(CaptureError):
+    """A camera (or the shutter box) went away and did not come back in time."""
+
+
+class CardFullError(CaptureError):
+    """A camera's card is full: the run stops; free space or swap the card, then resume."""
+
+
+def is_link_error(exc: BaseException) -> bool:
+    """The camera (or its link) went away: wait for it and reopen, rather than reshoot.
+
+    A :class:`TransportTimeout` is not: the camera is there but slow (the PTP session is
+    reset by the layer below)."""
+    if isinstance(exc, TransportTimeout):
+        return False
+    return isinstance(exc, (TransportError, ConnectionError))

@@ -11,8 +11,9 @@ cut the last line short; :func:`read_journal` drops such a tail (and :class:`Jou
 it before appending), so the journal is valid up to its last whole record. A corrupt line in
 the *middle* is an error (it never happens by crashing; someone edited the file).
 
-Each frame (one camera, one shot, one bracket position) walks one state machine, kept in
-:data:`FRAME_TRANSITIONS` (STYLE.md: "one explicit state machine")::
+Each frame (one camera, one shot, one bracket position) walks one state machine: its states
+are the members of :class:`FrameStatus` (a ``str`` enum whose values are the journal's record types
+and ``session.json``'s ``"state"`` strings), its transitions :data:`FRAME_TRANSITIONS`::
 
     planned → exposure_set → fired → matched → saved [→ deleted]
     any state before saved → failed → (re-planned as a reshoot) planned …
@@ -21,7 +22,7 @@ Public objects
 --------------
 - :class:`Journal` — append records (fsync), read them back
 - :func:`read_journal`, :func:`rebuild`, :func:`apply_frame_record`, :class:`SessionState`,
-  :class:`FrameState`
+  :class:`FrameState`, :class:`FrameStatus` (the frame states)
 - :func:`raw_path`, :func:`write_session_json`, :func:`load_session`
 """
 
@@ -31,6 +32,7 @@ import json
 import os
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -41,17 +43,39 @@ SCHEMA_VERSION = 1
 SESSION_JSON = "session.json"
 JOURNAL = "journal.jsonl"
 
+
+
+class FrameStatus(StrEnum):
+    """The states of a frame, in the order a frame walks them; each value is also the type of
+    the journal record that puts a frame in that state: ``FrameStatus("saved") is
+    FrameStatus.SAVED``, and ``session.json`` holds ``"saved"``."""
+
+    PLANNED = "planned"
+    EXPOSURE_SET = "exposure_set"
+    FIRED = "fired"
+    MATCHED = "matched"
+    SAVED = "saved"
+    DELETED = "deleted"
+    FAILED = "failed"
+
+    @property
+    def on_disk(self) -> bool:
+        """The frame's file is saved (and maybe deleted from the card since)."""
+        return self in (FrameStatus.SAVED, FrameStatus.DELETED)
+
+
 # record type → the frame states it may follow (None: the frame does not exist yet)
-FRAME_TRANSITIONS: dict[str, tuple[str | None, ...]] = {
-    "planned": (None, "failed"),
-    "exposure_set": ("planned", "exposure_set"),
-    "fired": ("planned", "exposure_set"),
-    "matched": ("fired",),
-    "saved": ("matched",),
-    "deleted": ("saved",),
-    "failed": ("planned", "exposure_set", "fired", "matched"),
+FRAME_TRANSITIONS: dict[FrameStatus, tuple[FrameStatus | None, ...]] = {
+    FrameStatus.PLANNED: (None, FrameStatus.FAILED),
+    FrameStatus.EXPOSURE_SET: (FrameStatus.PLANNED, FrameStatus.EXPOSURE_SET),
+    FrameStatus.FIRED: (FrameStatus.PLANNED, FrameStatus.EXPOSURE_SET),
+    FrameStatus.MATCHED: (FrameStatus.FIRED,),
+    FrameStatus.SAVED: (FrameStatus.MATCHED,),
+    FrameStatus.DELETED: (FrameStatus.SAVED,),
+    FrameStatus.FAILED: (FrameStatus.PLANNED, FrameStatus.EXPOSURE_SET, FrameStatus.FIRED,
+                         FrameStatus.MATCHED),
 }
-FRAME_RECORDS = frozenset(FRAME_TRANSITIONS)
+FRAME_RECORDS = frozenset(str(f) for f in FrameStatus)
 SESSION_RECORDS = frozenset({"session", "camera", "shot", "note", "complete", "resume"})
 
 
@@ -79,7 +103,7 @@ class Journal:
         off before the first append so that new records start on a line of their own.
     """
 
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike[str]):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         records, good_bytes, _ = _scan(self.path) if self.path.exists() else ([], 0, False)
@@ -132,10 +156,10 @@ class Journal:
             pass
 
 
-def _scan(path: Path) -> tuple[list[dict], int, bool]:
+def _scan(path: Path) -> tuple[list[dict[str, Any]], int, bool]:
     """Records, the byte length of the whole-record prefix, and whether a tail was torn."""
     data = path.read_bytes()
-    records: list[dict] = []
+    records: list[dict[str, Any]] = []
     pos = 0
     lineno = 0
     while pos < len(data):
@@ -158,7 +182,7 @@ def _scan(path: Path) -> tuple[list[dict], int, bool]:
     return records, pos, False
 
 
-def read_journal(path: str | os.PathLike) -> tuple[list[dict], bool]:
+def read_journal(path: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], bool]:
     """Read a journal: (records up to the last whole one, whether a torn tail was dropped)."""
     p = Path(path)
     if not p.exists():
@@ -174,7 +198,7 @@ class FrameState:
     shot: int
     frame: int
     camera: str
-    state: str = "planned"
+    state: FrameStatus = FrameStatus.PLANNED
     requested: dict[str, Any] = field(default_factory=dict)
     reported: dict[str, Any] | None = None
     trigger: dict[str, Any] | None = None
@@ -194,7 +218,8 @@ class FrameState:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "shot": self.shot, "frame": self.frame, "camera": self.camera, "state": self.state,
+            "shot": self.shot, "frame": self.frame, "camera": self.camera,
+            "state": self.state.value,
             "requested": self.requested, "reported": self.reported, "trigger": self.trigger,
             "handle": self.handle, "object": self.object, "file": self.file,
             "sha256": self.sha256, "size": self.size, "attempts": self.attempts,
@@ -217,17 +242,15 @@ class SessionState:
 
     @property
     def rig(self) -> dict[str, Any]:
-        return self.header.get("rig", {})
+        rig = self.header.get("rig")
+        return rig if isinstance(rig, dict) else {}
 
     def frames_of(self, camera: str, shot: int) -> list[FrameState]:
         return sorted((f for f in self.frames.values() if f.camera == camera and f.shot == shot),
                       key=lambda f: f.frame)
 
     def saved(self) -> list[FrameState]:
-        return [f for f in self.frames.values() if f.state in ("saved", "deleted")]
-
-    def pending(self) -> list[FrameState]:
-        return [f for f in self.frames.values() if f.state not in ("saved", "deleted")]
+        return [f for f in self.frames.values() if f.state.on_disk]
 
     def to_dict(self) -> dict[str, Any]:
         shots = []
@@ -246,7 +269,7 @@ class SessionState:
         }
 
 
-def apply_frame_record(frames: dict[tuple[int, int, str], FrameState], typ: str,
+def apply_frame_record(frames: dict[tuple[int, int, str], FrameState], typ: str | FrameStatus,
                        key: tuple[int, int, str], fields: dict[str, Any], *,
                        where: str = "journal") -> FrameState:
     """Apply one frame record to ``frames`` (the one implementation of the frame state
@@ -257,33 +280,42 @@ def apply_frame_record(frames: dict[tuple[int, int, str], FrameState], typ: str,
     SessionError
         A transition :data:`FRAME_TRANSITIONS` does not allow.
     """
+    to = FrameStatus(typ)
     fs = frames.get(key)
     prev = fs.state if fs else None
-    if prev not in FRAME_TRANSITIONS[typ]:
-        raise SessionError(f"{where}: frame {key} cannot go from {prev} to {typ}")
-    if typ == "planned":
-        if fs is None:
-            fs = frames[key] = FrameState(*key)
-        else:  # a reshoot after a failure
-            fs.attempts += 1
-            fs.reshoot = True
-            fs.reported = fs.trigger = fs.handle = fs.object = None
+    if prev not in FRAME_TRANSITIONS[to]:
+        raise SessionError(f"{where}: frame {key} cannot go from {prev} to {to}")
+    if fs is None:  # only a first "planned" gets here
+        fs = frames[key] = FrameState(*key)
+    elif to is FrameStatus.PLANNED:  # a reshoot after a failure
+        fs.attempts += 1
+        fs.reshoot = True
+        fs.reported = fs.trigger = fs.handle = fs.object = None
+    if to is FrameStatus.PLANNED:
         fs.requested = fields.get("requested", {})
-    elif typ == "exposure_set":
+    elif to is FrameStatus.EXPOSURE_SET:
         fs.reported = fields.get("reported")
-    elif typ == "fired":
+    elif to is FrameStatus.FIRED:
         fs.trigger = fields.get("trigger")
-    elif typ == "matched":
+    elif to is FrameStatus.MATCHED:
         fs.handle = fields.get("handle")
         fs.object = fields.get("object")
-    elif typ == "saved":
+    elif to is FrameStatus.SAVED:
         fs.file, fs.sha256, fs.size = fields["file"], fields["sha256"], fields.get("size")
-    elif typ == "deleted":
+    elif to is FrameStatus.DELETED:
         fs.deleted_from_camera = True
-    elif typ == "failed":
+    elif to is FrameStatus.FAILED:
         fs.errors.append(str(fields.get("error", "")))
-    fs.state = typ
+    fs.state = to
     return fs
+
+
+def _frame_state(value: Any, where: Path) -> FrameStatus:
+    try:
+        return FrameStatus(value)
+    except ValueError:
+        raise SessionError(f"{where}: unknown frame state {value!r} "
+                           f"(expected one of {', '.join(f.value for f in FrameStatus)})") from None
 
 
 def rebuild(records: list[dict[str, Any]], *, source: str = "journal") -> SessionState:
@@ -332,14 +364,14 @@ def rebuild(records: list[dict[str, Any]], *, source: str = "journal") -> Sessio
     return SessionState(header, cameras, frames, shots, notes, complete)
 
 
-def write_session_json(session_dir: str | os.PathLike, state: SessionState) -> Path:
+def write_session_json(session_dir: str | os.PathLike[str], state: SessionState) -> Path:
     """Write ``S/session.json`` atomically from a rebuilt state."""
     p = Path(session_dir) / SESSION_JSON
     atomic_write_json(p, state.to_dict())
     return p
 
 
-def load_session(session_dir: str | os.PathLike) -> SessionState:
+def load_session(session_dir: str | os.PathLike[str]) -> SessionState:
     """Rebuild a session from ``S/journal.jsonl`` (the source of truth; session.json is a
     snapshot and is only read when the journal is missing)."""
     d = Path(session_dir)
@@ -363,7 +395,9 @@ def load_session(session_dir: str | os.PathLike) -> SessionState:
         for f in shot.get("frames", []):
             fs = FrameState(int(f["shot"]), int(f["frame"]), str(f["camera"]))
             for k, v in f.items():
-                if hasattr(fs, k) and k not in ("shot", "frame", "camera"):
+                if k == "state":
+                    fs.state = _frame_state(v, sj)
+                elif hasattr(fs, k) and k not in ("shot", "frame", "camera"):
                     setattr(fs, k, v)
             frames[fs.key] = fs
     return SessionState(doc.get("session", {}), doc.get("cameras", {}), frames,
