@@ -29,7 +29,7 @@ the command line prints them as one line.
 
 from __future__ import annotations
 
-from rigs.errors import CaptureError
+from rigs.errors import CaptureError, UnlightError  # noqa: F401 - UnlightError: sim imports it here
 
 
 class PtpError(CaptureError):

@@ -30,6 +30,8 @@ from rigs.errors import RigError, SessionError
 from rigs.model import Rig, parse_rig
 from rigs.session import JOURNAL, SessionState, load_session, read_journal
 
+from capture.hashing import sha256_file
+
 
 @dataclass
 class ResumeInfo:
@@ -62,7 +64,7 @@ def sweep_partials(session_dir: str | os.PathLike) -> list[str]:
 def _referenced(state: SessionState) -> dict[str, tuple[int, int, str]]:
     out: dict[str, tuple[int, int, str]] = {}
     for fs in state.frames.values():
-        if fs.state in ("saved", "deleted") and fs.file:
+        if fs.state.on_disk and fs.file:
             out[fs.file] = fs.key
     return out
 
@@ -74,14 +76,12 @@ def verify_session(session_dir: str | os.PathLike, state: SessionState | None = 
     Checks: every saved frame's file exists, has its journaled size and sha256; no two frames
     name one file; no file under ``raw/`` that no saved frame names (an orphan).
     """
-    from capture.runner import sha256_file
-
     d = Path(session_dir)
     state = state or load_session(d)
     problems = []
     seen: dict[str, tuple] = {}
     for fs in sorted(state.frames.values(), key=lambda f: f.key):
-        if fs.state not in ("saved", "deleted"):
+        if not fs.state.on_disk:
             continue
         if not fs.file:
             problems.append(f"frame {fs.key}: saved without a file name")

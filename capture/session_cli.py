@@ -58,7 +58,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args):
-    from capture.runner import RunOptions
+    from capture.options import RunOptions
 
     return RunOptions(hold_ms=args.hold_ms, object_timeout_s=args.object_timeout,
                       reconnect_timeout_s=args.reconnect_timeout)
@@ -97,7 +97,8 @@ def _sim_quality(args) -> str:
 
 
 def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir):
-    from capture.runner import FieldHooks, SessionRunner
+    from capture.options import FieldHooks
+    from capture.runner import SessionRunner
 
     sim = None
     display = _display(args)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from capture.display import Display, analyze_raw
-from capture.runner import _Link, _reach_warning
+from capture.links import CameraLink
+from capture.reach import reach_warning
 from rigs.model import BracketPlan, CameraSpec
 
 
@@ -50,7 +51,7 @@ def test_analyze_raw_bad_file(tmp_path):
 def _link(role, exposures, nd=None):
     ex = tuple(Fraction(e) for e in exposures)
     plan = BracketPlan("p", ex, 16.0, 100, tuple(nd or [0.0] * len(ex)))
-    return _Link(CameraSpec(id=role, role=role, connection="virtual"), plan)
+    return CameraLink(CameraSpec(id=role, role=role, connection="virtual"), plan)
 
 
 def test_reach_warnings_only_on_the_deciding_frame():
@@ -58,15 +59,15 @@ def test_reach_warnings_only_on_the_deciding_frame():
     clipped = {"clipped": 0.001, "black": 0.0}
     clean = {"clipped": 0.0, "black": 0.0}
     # the darkest frame is 0 (1/8000 s through ND 3), not 2 (1/8000 s, no ND)
-    assert "does not reach the sun" in _reach_warning(probe, 0, 0, clipped)
-    assert _reach_warning(probe, 0, 2, clipped) is None
-    assert _reach_warning(probe, 0, 0, clean) is None
+    assert "does not reach the sun" in reach_warning(probe, 0, 0, clipped)
+    assert reach_warning(probe, 0, 2, clipped) is None
+    assert reach_warning(probe, 0, 0, clean) is None
     st = _link("structure", ["1/4000", "1/15", "1/250"])
     dark = {"clipped": 0.0, "black": 0.05}
-    assert "does not reach the shadows" in _reach_warning(st, 1, 1, dark)
-    assert _reach_warning(st, 1, 0, dark) is None
-    assert _reach_warning(st, 1, 1, {"clipped": 0.0, "black": 0.005}) is None
-    assert _reach_warning(st, 1, 1, {"error": "x"}) is None
+    assert "does not reach the shadows" in reach_warning(st, 1, 1, dark)
+    assert reach_warning(st, 1, 0, dark) is None
+    assert reach_warning(st, 1, 1, {"clipped": 0.0, "black": 0.005}) is None
+    assert reach_warning(st, 1, 1, {"error": "x"}) is None
 
 
 def test_run_warns_when_the_probe_bracket_misses_the_sun(tmp_path):

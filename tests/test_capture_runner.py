@@ -370,7 +370,7 @@ def test_existing_session_of_another_plan_is_refused(tmp_path):
 def test_field_hooks_ask_for_nd_filter_changes(tmp_path):
     """A real rig: the operator is asked to put on / take off the ND filter when the probe's
     bracket changes density (the sunny plan: ND 3 for frames 0-2, none from frame 3)."""
-    from capture.runner import FieldHooks
+    from capture.options import FieldHooks
 
     asked = []
     text = rig_toml()
