@@ -5,35 +5,43 @@
 
 ``shoot CAMERA -o DIR --exposure 1/125 --exposure 1/30 … [--f-number N] [--iso N]``: opens a
 PTP session, and for each exposure sets it (snapped to what the camera allows), fires,
-waits for ObjectAdded (matched by handle), downloads it in GetPartialObject chunks (a dropped
-link is reopened and the download resumed from the bytes already written), checks the size
-against ObjectInfo, and writes the file atomically as ``DIR/<shot:04d>_<frame:02d>.<ext>`` —
-a name of our own: the camera's file name is never used as a path.
+waits for ObjectAdded (matched by handle), and downloads it the way the session runner does
+(:func:`capture.download.download_object`: GetPartialObject chunks, a dropped link reopened
+and the download resumed from the bytes already written, the size checked against
+ObjectInfo, the file written atomically) as ``DIR/<shot:04d>_<frame:02d>.<ext>`` — a name of
+our own: the camera's file name is never used as a path.
 """
 
 from __future__ import annotations
 
-import hashlib
+import argparse
 import json
 import re
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
-from rigs.errors import UnlightError
+from rigs.errors import CaptureError
+from rigs.exposure import format_exposure, parse_exposure
+
+from capture.camera import PtpCamera
+from capture.download import download_object, object_ext
+from capture.errors import TransportError
+from capture.ptp.codes import format_name
+from capture.shutterbox import find_shutterboxes
+from capture.transport.usb import list_devices
 
 MAX_RECONNECTS = 3
+PROBE_TIMEOUT_S = 0.5  # `capture devices`: how long a serial port has to answer HELLO
 
 
-class ShootError(UnlightError):
+class ShootError(CaptureError):
     """A shoot failed in a way that is not the camera's (bad arguments, output folder)."""
 
 
 # ------------------------------------------------------------------ devices
-def cmd_devices(args) -> int:
-    from capture.errors import TransportError
-    from capture.transport.usb import list_devices
-
+def cmd_devices(args: argparse.Namespace) -> int:
     try:
         devices = list_devices()
         error = None
@@ -57,28 +65,12 @@ def cmd_devices(args) -> int:
     return 0
 
 
-def _shutter_boxes() -> list[dict]:
-    """USB serial ports (ttyUSB/ttyACM/usbserial) that answer the shutter box's HELLO
-    within 0.5 s. Other serial ports are left alone (HELLO could disturb them)."""
-    try:
-        from serial.tools import list_ports
-
-        from capture.shutterbox import ShutterBox
-    except ImportError:
-        return []
-    found = []
-    for port in list_ports.comports():
-        dev = port.device
-        if not any(k in dev for k in ("ttyUSB", "ttyACM", "usbserial", "usbmodem")):
-            continue
-        try:
-            with ShutterBox.open(dev, timeout_s=0.5) as box:
-                info = box.hello()
-        except (UnlightError, OSError):
-            continue
-        found.append({"url": dev, "version": info.version, "channels": info.channels,
-                      "firmware": info.firmware})
-    return found
+def _shutter_boxes() -> list[dict[str, Any]]:
+    """USB serial ports that answer the shutter box's HELLO (other serial ports are left
+    alone: HELLO could disturb them)."""
+    return [{"url": port, "version": info.version, "channels": info.channels,
+             "firmware": info.firmware}
+            for port, info in find_shutterboxes(open_timeout_s=PROBE_TIMEOUT_S)]
 
 
 # ------------------------------------------------------------------ shoot
@@ -88,20 +80,7 @@ def _next_shot(out: Path) -> int:
     return max(shots) + 1 if shots else 0
 
 
-class _HashingWriter:
-    """File-like sink: writes through, hashes, counts (the resume offset)."""
-
-    def __init__(self, f):
-        self.f, self.sha, self.written = f, hashlib.sha256(), 0
-
-    def write(self, mv) -> int:
-        self.f.write(mv)
-        self.sha.update(mv)
-        self.written += len(mv)
-        return len(mv)
-
-
-def _progress(enabled: bool):
+def _progress(enabled: bool) -> Any:
     from rich.console import Console
     from rich.progress import BarColumn, DownloadColumn, Progress, TransferSpeedColumn
 
@@ -117,23 +96,30 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
     Every frame: set exposure → trigger → wait ObjectAdded (by handle) → download with
     resume → size check → atomic write under ``<shot:04d>_<frame:02d>.<ext>``.
     """
-    from capture.camera import PtpCamera
-    from capture.errors import DisconnectedError
-    from capture.ptp.codes import FORMAT_EXTENSIONS, format_name
-    from rigs.atomic import atomic_open
-
     out = Path(out_dir)
     say = log or (lambda s: None)
+
+    def connect() -> PtpCamera:
+        return PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
+
     # open the camera before touching the output folder: a failed connection leaves nothing
-    cam = PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
+    cam = connect()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         cam.close()
         raise ShootError(f"{out}: cannot create the output folder: {exc.strerror}") from None
     shot = _next_shot(out)
-    frames = []
+    frames: list[dict[str, Any]] = []
     summary = {"camera": url, "identity": cam.identity, "shot": shot, "frames": frames}
+    link = [cam]  # the open camera: a lost link during a download reopens it
+
+    def reopen(attempt: int) -> PtpCamera:
+        if attempt > 1:
+            time.sleep(0.2 * (attempt - 1))
+            link[0] = connect()
+        return link[0]
+
     try:
         say(f"{url}: {cam.identity['manufacturer']} {cam.identity['model']} "
             f"(serial {cam.identity['serial'] or '?'}, {cam.vendor} PTP)")
@@ -145,30 +131,26 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
                 trigger_ns = cam.trigger()
                 obj = cam.wait_object(timeout_s=timeout_s, known_handles=known)
                 size = obj.info.compressed_size
-                ext = FORMAT_EXTENSIONS.get(obj.info.format, "raw")
-                name = f"{shot:04d}_{i:02d}.{ext}"
+                name = f"{shot:04d}_{i:02d}.{object_ext(obj.info.format)}"
                 task = bar.add_task(name, total=size)
-                with atomic_open(out / name) as f:
-                    sink = _HashingWriter(f)
-                    for attempt in range(MAX_RECONNECTS + 1):
-                        try:
-                            cam.download(obj.handle, sink, offset=sink.written, size=size,
-                                         progress=lambda d, n: bar.update(task, completed=d))
-                            break
-                        except DisconnectedError as exc:
-                            if attempt == MAX_RECONNECTS:
-                                raise
-                            say(f"{name}: {exc}; reconnecting to resume at byte {sink.written}")
-                            cam.close()
-                            time.sleep(0.2 * (attempt + 1))
-                            cam = PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
-                    if sink.written != size:
-                        raise ShootError(f"{name}: downloaded {sink.written} bytes, camera's ObjectInfo says {size}")
+
+                def lost(exc: BaseException, on_disk: int, name: str = name) -> None:
+                    say(f"{name}: {exc}; reconnecting to resume at byte {on_disk}")
+                    link[0].close()
+
+                got = download_object(reopen, obj.handle, obj.info, out / name,
+                                      attempts=MAX_RECONNECTS + 1, lost=lost,
+                                      say=lambda message, level, name=name: say(f"{name}: {message}"),
+                                      progress=lambda d, n, task=task: bar.update(task, completed=d))
+                if not got.ok:
+                    if got.error is not None:
+                        raise got.error
+                    raise ShootError(f"{name}: {got.reason}")
+                cam = link[0]
                 if delete:
                     cam.delete(obj.handle)
-                from rigs.exposure import format_exposure
                 frames.append({
-                    "file": name, "bytes": size, "sha256": sink.sha.hexdigest(), "handle": obj.handle,
+                    "file": name, "bytes": size, "sha256": got.sha256, "handle": obj.handle,
                     "format": format_name(obj.info.format),
                     "camera_filename": repr(obj.info.filename),   # untrusted: recorded, never used
                     "requested": {"exposure_s": format_exposure(t), "f_number": f_number, "iso": iso},
@@ -178,13 +160,11 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
                     f"({size} bytes, handle 0x{obj.handle:08X})")
             summary["events"] = [{"code": e.code, "params": list(e.params)} for e in cam.drain_events()]
     finally:
-        cam.close()
+        link[0].close()
     return summary
 
 
-def cmd_shoot(args) -> int:
-    from rigs.exposure import parse_exposure
-
+def cmd_shoot(args: argparse.Namespace) -> int:
     try:
         exposures = [parse_exposure(e) for e in (args.exposure or ["1/125"])]
     except ValueError as exc:
@@ -193,7 +173,7 @@ def cmd_shoot(args) -> int:
         v = getattr(args, name)
         if v is not None and v <= 0:
             raise ShootError(f"--{name.replace('_', '-')}: must be > 0, got {v}")
-    out = Path(args.output)
+    out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ShootError(f"-o {out}: exists and is not a directory")
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
@@ -206,7 +186,7 @@ def cmd_shoot(args) -> int:
     return 0
 
 
-def register(s):
+def register(s: Any) -> None:
     p = s.add_parser("devices", help="list USB PTP cameras and shutter boxes",
                      description="List USB PTP cameras (Still Image interface 6/1/1) via pyusb, "
                      "and shutter boxes answering HELLO on USB serial ports.")
@@ -219,7 +199,9 @@ def register(s):
                      "download it and write DIR/<shot>_<frame>.<ext> atomically.")
     p.add_argument("camera", metavar="CAMERA",
                    help="ptpip://HOST[:PORT], usb://VENDOR:PRODUCT[/SERIAL] (hex) or virtual://NAME")
-    p.add_argument("-o", "--output", required=True, metavar="DIR", help="output folder")
+    o = p.add_mutually_exclusive_group(required=True)
+    o.add_argument("-o", "--out", dest="out", metavar="DIR", help="output folder")
+    o.add_argument("--output", dest="out", metavar="DIR", help=argparse.SUPPRESS)  # the old name
     p.add_argument("--exposure", action="append", metavar="T", help="exposure time, e.g. 1/125 (repeat for a bracket)")
     p.add_argument("--f-number", type=float, default=None, help="f-number, e.g. 8")
     p.add_argument("--iso", type=int, default=None, help="ISO, e.g. 100")
