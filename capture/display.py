@@ -90,7 +90,7 @@ class Display(QuietDisplay):
 
         for cid, link in runner.links.items():
             self._row(cid)["role"] = link.spec.role
-        if any(l.spec.shutterbox_channel is not None for l in runner.links.values()):
+        if any(lk.spec.shutterbox_channel is not None for lk in runner.links.values()):
             self._row("shutterbox")["role"] = "box"
         self._live = Live(self._render(), console=self.console, refresh_per_second=4,
                           transient=False, get_renderable=self._render)

@@ -18,9 +18,8 @@ downloaded rather than shot again, and anything else is shot again and marked as
 
 Public objects
 --------------
-- :class:`SessionRunner` — ``run() -> RunSummary``
-- :class:`RunOptions`, :class:`Hooks` (:mod:`capture.options`), :class:`RunSummary`
-  (:mod:`capture.metrics`)
+- :class:`SessionRunner` — ``run() -> RunSummary`` (:mod:`capture.metrics`); its
+  :class:`RunOptions` and :class:`Hooks` come from :mod:`capture.options`
 """
 
 from __future__ import annotations
@@ -107,7 +106,7 @@ class SessionRunner:
 
     @property
     def _boxed(self) -> bool:
-        return any(l.spec.shutterbox_channel is not None for l in self.links.values())
+        return any(lk.spec.shutterbox_channel is not None for lk in self.links.values())
 
     @property
     def state(self) -> Any:
@@ -116,8 +115,8 @@ class SessionRunner:
 
     def _keys(self, shots: range | None = None) -> list[Key]:
         return [(s, f, cid) for s in (shots or range(self.shots))
-                for f in range(max(l.plan.frames for l in self.links.values()))
-                for cid, l in self.links.items() if f < l.plan.frames]
+                for f in range(max(lk.plan.frames for lk in self.links.values()))
+                for cid, lk in self.links.items() if f < lk.plan.frames]
 
     # -- the run ------------------------------------------------------------------------
     def run(self) -> RunSummary:
@@ -152,9 +151,8 @@ class SessionRunner:
         n = max(k[1] for k in keys) + 1
         self.display.shot_started(shot, self.shots, n)
         for key in keys:  # saved by an earlier run whose deletion from the card is pending
-            link = self.links[key[2]]
-            if self.rec.status(key) is FrameStatus.SAVED and link.spec.delete_after_download:
-                self.collector.delete(link, key)
+            if self.rec.status(key) is FrameStatus.SAVED and self.links[key[2]].spec.delete_after_download:
+                self.collector.delete(self.links[key[2]], key)
         t0 = time.perf_counter()
         for frame in range(n):
             self._run_frame(shot, frame)
@@ -166,8 +164,8 @@ class SessionRunner:
         t_frame = time.perf_counter()
         fired_any = False
         for _ in range(self.opt.max_attempts + 1):
-            todo = [cid for cid, l in self.links.items()
-                    if frame < l.plan.frames and not self.rec.done((shot, frame, cid))]
+            todo = [cid for cid, lk in self.links.items()
+                    if frame < lk.plan.frames and not self.rec.done((shot, frame, cid))]
             if not todo:
                 break
             # releases of this frame in this run (a resume starts counting afresh)

@@ -20,7 +20,7 @@ def register(s):
         "exposure, fire them together (shutter box or PTP), download, verify and journal every "
         "frame to S/raw/<camera>/<shot>_<frame>.<ext>. Interrupted? `unlight capture resume S`.")
     p.add_argument("--rig", required=True, help="rig file (TOML), e.g. rigs/parthenon.toml")
-    p.add_argument("--out", required=True, metavar="S", help="session directory to create")
+    p.add_argument("-o", "--out", required=True, metavar="S", help="session directory to create")
     p.add_argument("--plan", default=None, help="bracket plan name (default: the rig's first)")
     p.add_argument("--shots", type=int, default=1, help="number of shots (default 1)")
     p.add_argument("--simulate", action="store_true",

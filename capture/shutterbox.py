@@ -239,7 +239,7 @@ class ShutterBox:
             self._closed = True
             try:
                 self._port.close()
-            except Exception:
+            except Exception:  # noqa: BLE001 - closing a dead port must not mask why it died
                 pass
 
     def __enter__(self) -> "ShutterBox":

@@ -152,7 +152,7 @@ class Journal:
     def __del__(self) -> None:  # pragma: no cover - best effort
         try:
             self.close()
-        except Exception:
+        except Exception:  # noqa: BLE001 - a destructor never raises
             pass
 
 
