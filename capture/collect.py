@@ -127,11 +127,15 @@ class Collector:
     def recover(self, link: CameraLink, key: Key) -> bool:
         """A matched frame from an earlier run or attempt: download its object if the camera
         still has it (same handle, size, format and capture date); else fail it (→ reshoot)."""
+        fs = self.rec.frames[key]
+        if fs.handle is None:
+            self.rec.frame(FrameStatus.FAILED, key, reshoot=True, error="matched without a handle")
+            return False
+        handle = fs.handle
         while True:
-            fs = self.rec.frames[key]
             cam = self.conn.camera(link)
             try:
-                info = cam.object_info(fs.handle)
+                info = cam.object_info(handle)
                 break
             except Exception as exc:  # noqa: BLE001 - any answer but the object: not there
                 if is_link_error(exc):
@@ -150,7 +154,7 @@ class Collector:
         self.rec.note(f"shot {key[0]} frame {key[1]} {key[2]}: object {fs.handle} still on the "
                       f"camera: downloading it instead of shooting again", camera=key[2])
         try:
-            return self.save(link, key, fs.handle, info)
+            return self.save(link, key, handle, info)
         except (CameraLostError, CardFullError, SessionError):
             raise
         except Exception as exc:  # noqa: BLE001 - the camera refused: shoot the frame again

@@ -30,10 +30,12 @@ from capture.errors import is_link_error
 from capture.hashing import HashingWriter
 from capture.ptp.codes import FORMAT_EXTENSIONS
 
+_EXTENSIONS: dict[int, str] = {int(k): v for k, v in FORMAT_EXTENSIONS.items()}
+
 
 def object_ext(fmt: int) -> str:
     """The file extension for a PTP object format (``dng``, ``cr3``…; ``fmtXXXX`` if unknown)."""
-    return FORMAT_EXTENSIONS.get(fmt) or f"fmt{fmt:04x}"
+    return _EXTENSIONS.get(int(fmt)) or f"fmt{int(fmt):04x}"
 
 
 @dataclass(frozen=True)

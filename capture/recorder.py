@@ -140,10 +140,15 @@ class Recorder:
         self.display.message(level, message)
 
     @property
-    def frames(self) -> dict[Key, FrameState]:
+    def session(self) -> SessionState:
+        """The state in memory (once :meth:`open` has run)."""
         if self.state is None:
             raise SessionError(f"{self.dir}: the journal is not open")
-        return self.state.frames
+        return self.state
+
+    @property
+    def frames(self) -> dict[Key, FrameState]:
+        return self.session.frames
 
     def status(self, key: Key) -> FrameStatus | None:
         """The frame's state (None: not planned yet)."""
@@ -166,12 +171,11 @@ class Recorder:
 
     def shot_started(self, shot: int, plan: str, info: dict[str, Any]) -> None:
         """Journal the start of a shot (once; a resumed shot only refreshes ``info``)."""
-        assert self.state is not None
-        known = self.state.shots.get(shot, {})
+        known = self.session.shots.get(shot, {})
         if "started" not in known:
             rec = {"type": "shot", "shot": shot, "plan": plan, "started": time.time(), **info}
             self.log(rec)
-            self.state.shots.setdefault(shot, {}).update(
+            self.session.shots.setdefault(shot, {}).update(
                 {k: v for k, v in rec.items() if k not in ("type", "shot")})
         elif info and "cameras" not in known:
             self.log({"type": "shot", "shot": shot, **info})

@@ -112,7 +112,7 @@ def _release(conn: Connections, cids: list[str], hold_ms: int
     barrier = threading.Barrier(len(ptp) + (1 if boxed else 0)) if ptp else None
 
     def fire_box(_: str) -> None:
-        chans = {conn.links[c].spec.shutterbox_channel: c for c in boxed}
+        chans = {ch: c for c in boxed if (ch := conn.links[c].spec.shutterbox_channel) is not None}
         try:
             box = conn.box()
             # the contacts of the last release are held for hold_ms: fire after they open

@@ -114,7 +114,7 @@ def quarantine_orphans(session_dir: str | os.PathLike, state: SessionState) -> l
     image data: a human decides). Returns their old relative paths."""
     d = Path(session_dir)
     ref = _referenced(state)
-    moved = []
+    moved: list[str] = []
     raw = d / "raw"
     if not raw.is_dir():
         return moved

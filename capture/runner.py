@@ -279,12 +279,12 @@ class SessionRunner:
         missing = [k for k in keys if not self.rec.done(k)]
         if missing:
             raise BracketError(f"{len(missing)} frames not captured, first {missing[0]}")
-        moved = quarantine_orphans(self.dir, self.rec.state)
+        moved = quarantine_orphans(self.dir, self.rec.session)
         if moved:
             self.rec.note(f"{len(moved)} file(s) under raw/ belonged to no saved frame: moved "
                           f"to quarantine/ ({moved[0]} …)", "warning", files=moved)
         self.rec.log({"type": "complete", "frames": len(keys)})
-        self.rec.state.complete = True
+        self.rec.session.complete = True
 
     def summary(self) -> RunSummary:
         """What this run did (also after it stopped with an error)."""

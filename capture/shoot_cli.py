@@ -138,10 +138,14 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
                     say(f"{name}: {exc}; reconnecting to resume at byte {on_disk}")
                     link[0].close()
 
-                got = download_object(reopen, obj.handle, obj.info, out / name,
-                                      attempts=MAX_RECONNECTS + 1, lost=lost,
-                                      say=lambda message, level, name=name: say(f"{name}: {message}"),
-                                      progress=lambda d, n, task=task: bar.update(task, completed=d))
+                def note(message: str, level: str, name: str = name) -> None:
+                    say(f"{name}: {message}")
+
+                def done(n: int, total: int, task: Any = task) -> None:
+                    bar.update(task, completed=n)
+
+                got = download_object(reopen, obj.handle, obj.info, out / name, progress=done,
+                                      attempts=MAX_RECONNECTS + 1, lost=lost, say=note)
                 if not got.ok:
                     if got.error is not None:
                         raise got.error
