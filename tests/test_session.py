@@ -116,3 +116,25 @@ def test_atomic_write_leaves_old_file_on_error(tmp_path):
 def test_atomic_files_have_ordinary_permissions(tmp_path):
     atomic_write_bytes(tmp_path / "g.bin", b"x")
     assert (tmp_path / "g.bin").stat().st_mode & 0o777 == 0o644
+
+
+def test_frame_states_are_an_enum_with_the_journal_strings(tmp_path):
+    from rigs.session import FRAME_RECORDS, FRAME_TRANSITIONS, FrameStatus
+
+    assert [s.value for s in FrameStatus] == ["planned", "exposure_set", "fired", "matched",
+                                              "saved", "deleted", "failed"]
+    assert FRAME_RECORDS == {s.value for s in FrameStatus} == set(FRAME_TRANSITIONS)
+    rig = load_rig(preset_path("virtual"))
+    state = rebuild(list(_records(rig)))
+    fs = state.frames[(0, 0, "structure")]
+    assert fs.state is FrameStatus.SAVED and fs.state.on_disk
+    write_session_json(tmp_path, state)
+    doc = json.loads((tmp_path / "session.json").read_text())
+    assert [f["state"] for f in doc["shots"][0]["frames"]] == ["saved", "saved"]
+    # a session read back from session.json alone has enum states again
+    back = load_session(tmp_path)
+    assert all(f.state is FrameStatus.SAVED for f in back.frames.values())
+    doc["shots"][0]["frames"][0]["state"] = "half-saved"
+    (tmp_path / "session.json").write_text(json.dumps(doc))
+    with pytest.raises(SessionError, match="unknown frame state 'half-saved'"):
+        load_session(tmp_path)
