@@ -1,7 +1,7 @@
 """Errors of the tethering layer (PTP, transports), each naming who is at fault.
 
-STYLE.md "Errors": h11 separates ``LocalProtocolError`` (our fault) from
-``RemoteProtocolError`` (the peer's). Here:
+As h11 separates ``LocalProtocolError`` (our fault) from
+``RemoteProtocolError`` (the peer's), so do these:
 
 - :class:`PtpLocalError` — we asked for something invalid (bad argument, wrong state,
   a value the camera cannot take); nothing went on the wire, or the session is unusable.

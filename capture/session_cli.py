@@ -1,8 +1,8 @@
 """``unlight capture run`` and ``unlight capture resume``: bracketed, synchronized sessions.
 
 ``run --simulate`` wires the rig to virtual cameras and a virtual shutter box (sim/rig.py);
-that import happens only inside the ``--simulate`` branch (DESIGN.md: nothing but tests, the
-demo and the --simulate wiring imports sim).
+that import happens only inside the ``--simulate`` branch: nothing in capture but this wiring
+imports sim (tests/test_import_graph.py checks it).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Camera addresses as URLs (DESIGN.md "The command line").
+"""Camera addresses as URLs (docs/conventions.md, "The command line").
 
 - ``ptpip://HOST[:PORT]``           PTP/IP over TCP (port 15740 by default)
 - ``usb://VENDOR:PRODUCT[/SERIAL]`` USB Still Image device, ids in hex (``usb://04a9:3218``)

@@ -1,6 +1,6 @@
 """The session directory: what capture writes and calibrate reads.
 
-Layout (DESIGN.md, "Session directory")::
+Layout (docs/session.md)::
 
     S/session.json                 snapshot rebuilt from the journal (schema: docs/session.schema.json)
     S/journal.jsonl                append-only, fsynced after every record: the source of truth
@@ -38,6 +38,7 @@ from typing import Any
 
 from rigs.atomic import atomic_write_json, fsync_dir
 from rigs.errors import SessionError
+from rigs.jsonio import read_json
 
 SCHEMA_VERSION = 1
 SESSION_JSON = "session.json"
@@ -76,7 +77,6 @@ FRAME_TRANSITIONS: dict[FrameStatus, tuple[FrameStatus | None, ...]] = {
                          FrameStatus.MATCHED),
 }
 FRAME_RECORDS = frozenset(str(f) for f in FrameStatus)
-SESSION_RECORDS = frozenset({"session", "camera", "shot", "note", "complete", "resume"})
 
 
 def raw_path(camera: str, shot: int, frame: int, ext: str) -> str:
@@ -386,10 +386,7 @@ def load_session(session_dir: str | os.PathLike[str]) -> SessionState:
     sj = d / SESSION_JSON
     if not sj.exists():
         raise SessionError(f"{d}: neither {JOURNAL} nor {SESSION_JSON} found")
-    try:
-        doc = json.loads(sj.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise SessionError(f"{sj}: cannot read: {exc}") from None
+    doc = read_json(sj, error=SessionError, what=SESSION_JSON)
     frames = {}
     for shot in doc.get("shots", []):
         for f in shot.get("frames", []):
