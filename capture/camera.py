@@ -307,7 +307,7 @@ class PtpCamera:
                 self.transport.cancel(init.tid)
             elif init.session_id is not None:
                 self.client.close_session()
-        except Exception:   # closing a dead link must not mask the error that killed it
+        except Exception:  # noqa: BLE001 - closing a dead link must not mask the error that killed it
             pass
         finally:
             self.transport.close()

@@ -31,7 +31,7 @@ from typing import Any
 
 from rigs.errors import SessionError
 from rigs.model import CameraSpec, Rig
-from rigs.session import FrameStatus
+from rigs.session import FrameStatus, SessionState
 
 from capture import release
 from capture.collect import Collector
@@ -109,12 +109,12 @@ class SessionRunner:
         return any(lk.spec.shutterbox_channel is not None for lk in self.links.values())
 
     @property
-    def state(self) -> Any:
+    def state(self) -> SessionState | None:
         """The session's state in memory (None before :meth:`run` opened the journal)."""
         return self.rec.state
 
     def _keys(self, shots: range | None = None) -> list[Key]:
-        return [(s, f, cid) for s in (shots or range(self.shots))
+        return [(s, f, cid) for s in (range(self.shots) if shots is None else shots)
                 for f in range(max(lk.plan.frames for lk in self.links.values()))
                 for cid, lk in self.links.items() if f < lk.plan.frames]
 

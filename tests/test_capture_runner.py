@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import jsonschema
 import pytest
 
-from capture.errors import TransportTimeout
 from capture.resume import prepare_resume, verify_session
 from capture.runner import (BracketError, CameraLostError, CardFullError, RunOptions,
                             SessionRunner)
@@ -325,7 +323,7 @@ def test_delete_refused_when_file_differs(tmp_path):
 def test_ptp_triggered_cameras_fire_together(tmp_path):
     text = rig_toml(structure_trigger="ptp", probe_trigger="ptp")
     text = text.replace("[shutterbox]", "[unused_shutterbox]")
-    text = "\n".join(l for l in text.splitlines() if not l.startswith(("port =", "baud =", "channels =")))
+    text = "\n".join(ln for ln in text.splitlines() if not ln.startswith(("port =", "baud =", "channels =")))
     text = text.replace("[unused_shutterbox]\n", "")
     s, sim, _ = run(tmp_path / "S", text)
     assert sim.box is None

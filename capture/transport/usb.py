@@ -58,7 +58,7 @@ def _string(dev, index) -> str:
         return ""
     try:
         return usb.util.get_string(dev, index) or ""
-    except Exception:   # a device that cannot answer string descriptors still works
+    except Exception:  # noqa: BLE001 - a device that cannot answer string descriptors still works
         return ""
 
 
@@ -239,5 +239,5 @@ class UsbTransport(Transport):
             import usb.util
             usb.util.release_interface(self.dev, self.intf_number)
             usb.util.dispose_resources(self.dev)
-        except Exception:   # releasing a vanished device must not mask the original error
+        except Exception:  # noqa: BLE001 - releasing a vanished device must not mask the original error
             pass
