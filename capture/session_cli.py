@@ -1,8 +1,8 @@
 """``unlight capture run`` and ``unlight capture resume``: bracketed, synchronized sessions.
 
 ``run --simulate`` wires the rig to virtual cameras and a virtual shutter box (sim/rig.py);
-that import happens only inside the ``--simulate`` branch (docs/conventions.md: nothing but tests, the
-demo and the --simulate wiring imports sim).
+that import happens only inside the ``--simulate`` branch: nothing in capture but this wiring
+imports sim (tests/test_import_graph.py checks it).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def register(s):
         "exposure, fire them together (shutter box or PTP), download, verify and journal every "
         "frame to S/raw/<camera>/<shot>_<frame>.<ext>. Interrupted? `unlight capture resume S`.")
     p.add_argument("--rig", required=True, help="rig file (TOML), e.g. rigs/parthenon.toml")
-    p.add_argument("--out", required=True, metavar="S", help="session directory to create")
+    p.add_argument("-o", "--out", required=True, metavar="S", help="session directory to create")
     p.add_argument("--plan", default=None, help="bracket plan name (default: the rig's first)")
     p.add_argument("--shots", type=int, default=1, help="number of shots (default 1)")
     p.add_argument("--simulate", action="store_true",
@@ -58,7 +58,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args):
-    from capture.runner import RunOptions
+    from capture.options import RunOptions
 
     return RunOptions(hold_ms=args.hold_ms, object_timeout_s=args.object_timeout,
                       reconnect_timeout_s=args.reconnect_timeout)
@@ -97,7 +97,8 @@ def _sim_quality(args) -> str:
 
 
 def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir):
-    from capture.runner import FieldHooks, SessionRunner
+    from capture.options import FieldHooks
+    from capture.runner import SessionRunner
 
     sim = None
     display = _display(args)
