@@ -1,4 +1,4 @@
-"""The initiator's transaction state machine and camera URLs."""
+"""The transaction state machine (both roles drive one table) and camera URLs."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import pytest
 
 from capture.errors import CameraUrlError, PtpLocalError, PtpProtocolError
 from capture.ptp.codes import OperationCode as OC
-from capture.ptp.session import (IDLE, TRANSITIONS, DataChunk, DataEnd, DataStart, Event,
-                                 Initiator, Response, TxState)
+from capture.ptp.session import (IDLE, TRANSITIONS, Command, DataChunk, DataEnd, DataStart, Event,
+                                 Initiator, Responder, Response, Role, TxState)
 from capture.urls import parse_camera_url
 
 
@@ -77,8 +77,101 @@ def test_one_transaction_at_a_time():
 
 
 def test_transition_table_is_closed():
-    states = {s for s, _ in TRANSITIONS} | set(TRANSITIONS.values())
-    assert TxState.ERROR not in states          # ERROR is terminal: no transition leaves it
+    sources = {s for _, s in TRANSITIONS}
+    targets = {t for row in TRANSITIONS.values() for t in row.values()}
+    assert TxState.ERROR not in sources | targets   # ERROR is terminal: no transition leaves it
+    assert targets | {TxState.ERROR} == set(TxState)  # every state is reachable
+    assert targets <= sources                        # and every reachable state has a way on
+
+
+class _Pair:
+    """An initiator and a responder in lock step: what one sends, the other receives
+    (h11's ``ConnectionPair``); both must end in the same state."""
+
+    def __init__(self):
+        self.i, self.r = Initiator(), Responder(max_data_out=64)
+
+    def initiator(self, ev):
+        self.r.receive(self.i.send(ev))
+        assert self.i.state is self.r.state
+
+    def responder(self, ev):
+        self.i.receive(self.r.send(ev))
+        assert self.i.state is self.r.state
+
+
+def test_initiator_and_responder_drive_one_table():
+    p = _Pair()
+    p.i.max_data_from_peer = 100
+    p.initiator(Command(OC.GetDeviceInfo, 0, (), 1))
+    assert p.r.state is TxState.SENT
+    p.responder(DataStart(OC.GetDeviceInfo, 0, 3))
+    p.responder(Event(0x4002, 0, (1,)))                  # events interleave anywhere
+    p.responder(DataChunk(0, memoryview(b"abc")))
+    p.responder(DataEnd(0))
+    p.responder(Response(0x2001, 0))
+    p.initiator(Command(OC.OpenSession, 0, (7,), 1))
+    p.responder(Response(0x2001, 0))
+    assert p.i.session_id == p.r.session_id == 7
+    p.initiator(Command(OC.SetDevicePropValue, 1, (0x5007,), 2))
+    assert p.r.state is TxState.SENT_DATA_OUT
+    for ev in (DataStart(OC.SetDevicePropValue, 1, 2), DataChunk(1, memoryview(b"\x20\x03")), DataEnd(1)):
+        p.initiator(ev)
+    assert p.r.data_received == 2
+    p.responder(Response(0x2001, 1))
+    assert p.r.state is IDLE
+
+
+@pytest.mark.parametrize("role,events,match", [
+    # the responder answers a command that still owes its data phase
+    (Role.RESPONDER, [Command(OC.SetDevicePropValue, 0, (0x5007,)), Response(0x2001, 0)],
+     "Response not allowed while sent_data_out"),
+    # the responder sends data for a transaction that is not running
+    (Role.RESPONDER, [DataStart(OC.GetObject, 0, 4)], "DataStart not allowed while idle"),
+    # the initiator sends a second command before the first is answered
+    (Role.INITIATOR, [Command(OC.GetDeviceInfo, 0), Command(OC.GetDeviceInfo, 0)],
+     "Command not allowed while sent"),
+    # the initiator cannot send an event
+    (Role.INITIATOR, [Event(0x4002, 0)], "Event not allowed while idle"),
+])
+def test_out_of_order_is_our_fault_or_the_peers(role, events, match):
+    """The same out-of-order container is PtpLocalError for the side that would send it and
+    PtpProtocolError (then ERROR) for the side that receives it."""
+    sender = Initiator() if role is Role.INITIATOR else Responder(64)
+    receiver = Responder(64) if role is Role.INITIATOR else Initiator()
+    *setup, bad = events
+    for ev in setup:
+        # the command comes from the initiator; the responder side receives it
+        (sender.send if role is Role.INITIATOR else sender.receive)(ev)
+        (receiver.receive if role is Role.INITIATOR else receiver.send)(ev)
+    state = sender.state
+    with pytest.raises(PtpLocalError, match=match):
+        sender.send(bad)
+    assert sender.state is state                         # nothing was sent: the state stands
+    with pytest.raises(PtpProtocolError, match=match + r".*\(sent by the (camera|initiator)\)"):
+        receiver.receive(bad)
+    assert receiver.state is TxState.ERROR
+
+
+def test_responder_limits_the_data_out_phase():
+    r = Responder(max_data_out=4)
+    r.receive(Command(OC.SetDevicePropValue, 3, (0x5011,)))
+    with pytest.raises(PtpProtocolError, match="data phase of 5 bytes exceeds the 4 bytes expected"):
+        r.receive(DataStart(OC.SetDevicePropValue, 3, 5))
+    r = Responder(max_data_out=4)
+    r.receive(Command(OC.SetDevicePropValue, 3, (0x5011,)))
+    with pytest.raises(PtpProtocolError, match="DataStart for transaction 4, expected 3"):
+        r.receive(DataStart(OC.SetDevicePropValue, 4, 2))
+
+
+def test_initiator_misuse_is_local():
+    i = Initiator()
+    with pytest.raises(PtpLocalError, match="has a data-out phase"):
+        i.start(OC.SetDevicePropValue, (0x5007,))
+    assert i.state is IDLE
+    i.start(OC.GetDeviceInfo, max_data_in=10)
+    with pytest.raises(PtpLocalError, match="DataStart not allowed while sent"):
+        i.send_data(b"xy")
 
 
 @pytest.mark.parametrize("url,expect", [

@@ -81,6 +81,7 @@ class PtpClient:
             self.transport.write([self.framing.command(code, tid, params, 2 if data_out is not None else 1)],
                                  timeout_s)
             if data_out is not None:
+                init.send_data(data_out)
                 self.transport.write(self.framing.data(code, tid, data_out), timeout_s)
             while True:
                 ev = self.parser.next_event()

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codes import PtpIpPacket as T
 from capture.ptp.session import (NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
-                                 Response, _check_params)
+                                 Response, check_params)
 
 PROTOCOL_VERSION = 0x00010000   # major 1, minor 0 (u16 minor then u16 major on the wire)
 HEADER = struct.Struct("<II")
@@ -280,17 +280,17 @@ class PtpIpFraming:
 
     @staticmethod
     def command(code: int, tid: int, params=(), data_phase: int | None = 1) -> bytes:
-        _check_params(params)
+        check_params(params)
         return _pkt(T.OperationRequest, struct.pack(f"<IHI{len(params)}I", data_phase or 1, code, tid, *params))
 
     @staticmethod
     def response(code: int, tid: int, params=()) -> bytes:
-        _check_params(params)
+        check_params(params)
         return _pkt(T.OperationResponse, struct.pack(f"<HI{len(params)}I", code, tid, *params))
 
     @staticmethod
     def event(code: int, tid: int, params=()) -> bytes:
-        _check_params(params)
+        check_params(params)
         return _pkt(T.Event, struct.pack(f"<HI{len(params)}I", code, tid, *params))
 
     @classmethod

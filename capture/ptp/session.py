@@ -10,15 +10,24 @@ Command, DataStart, DataChunk, DataEnd, Response, Event     wire events (frozen)
 NEED_DATA                    sentinel: feed more bytes
 ContainerParser              USB / in-memory framing: a byte stream → wire events
 UsbFraming                   encoders for the same framing
-TxState, TRANSITIONS         the initiator's transaction states and its one transition table
-Initiator                    transaction ids, session id, phase checking
+Role, TxState, TRANSITIONS   who sends, the transaction states, the one transition table
+DATA_OUT_OPERATIONS          operations whose data phase runs initiator → responder
+Transaction                  one side of a link: checks what it sends and what it receives
+Initiator, Responder         the two sides (the client and the virtual camera drive the table)
 
-A transaction (PIMA 15740 9.3) is: Command → [Data (either direction)] → Response.
-The initiator-side states::
+A transaction (PIMA 15740 9.3) is: Command → [Data (either direction)] → Response. Both
+sides track the same states; :data:`TRANSITIONS` is keyed, as h11's table is, by
+``(role that sends, state)`` and then by the event class::
 
-    IDLE --send command--> SENT --data start--> DATA_IN --data end--> AWAIT_RESPONSE
-    IDLE --send command + data out--> AWAIT_RESPONSE     SENT/AWAIT_RESPONSE --response--> IDLE
-    any --protocol violation--> ERROR (terminal: reopen the camera, never limp on)
+    IDLE --Command--> SENT --DataStart (responder)--> DATA_IN --DataEnd--> AWAIT_RESPONSE
+    IDLE --Command with data out--> SENT_DATA_OUT --DataStart (initiator)--> DATA_OUT
+         --DataEnd--> AWAIT_RESPONSE
+    SENT / DATA_IN / AWAIT_RESPONSE --Response--> IDLE
+    any --the peer's violation--> ERROR (terminal: reopen the camera, never limp on)
+
+An event that breaks the table is the fault of whoever sent it: :meth:`Transaction.send`
+raises :class:`PtpLocalError` (our misuse; nothing was sent, the state stands) and
+:meth:`Transaction.receive` raises :class:`PtpProtocolError` and moves to ``ERROR``.
 """
 
 from __future__ import annotations
@@ -27,10 +36,14 @@ import struct
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
+from typing import NoReturn, Sequence, Union
 
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codec import CONTAINER_HEADER_SIZE, MAX_PARAMS, container_header, decode_header
-from capture.ptp.codes import ContainerType, OperationCode, op_name
+from capture.ptp.codes import CanonOperation, ContainerType, OperationCode, ResponseCode, op_name
+
+#: what a parser accepts and an encoder may return: bytes-like, not copied
+Buffer = Union[bytes, bytearray, memoryview]
 
 
 # --------------------------------------------------------------------------- wire events
@@ -75,12 +88,20 @@ class Event:
     params: tuple[int, ...] = ()
 
 
+WireEvent = Union[Command, DataStart, DataChunk, DataEnd, Response, Event]
+
+
 class _NeedData:
-    def __repr__(self):
+    def __repr__(self) -> str:
         return "NEED_DATA"
 
 
 NEED_DATA = _NeedData()
+
+
+def as_view(data: Buffer) -> memoryview:
+    """A flat byte view of ``data`` (no copy)."""
+    return memoryview(data) if isinstance(data, bytes) else memoryview(data).cast("B")
 
 
 # --------------------------------------------------------------------------- USB framing
@@ -99,26 +120,20 @@ class ContainerParser:
         self._chunks: deque[memoryview] = deque()
         self._data_left = 0         # payload bytes still expected in the current data container
         self._data_tid = 0
-        self._pending: deque = deque()
-        self.closed = False
+        self._pending: deque[WireEvent] = deque()
 
-    def receive_data(self, data) -> None:
+    def receive_data(self, data: Buffer) -> None:
         if data:
-            self._chunks.append(memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data))
+            self._chunks.append(as_view(data))
 
-    @property
-    def in_data(self) -> bool:
-        return self._data_left > 0
-
-    def next_event(self):
+    def next_event(self) -> WireEvent | _NeedData:
         if self._pending:
             return self._pending.popleft()
         while True:
             if self._data_left:
                 if not self._chunks:
                     return NEED_DATA
-                mv = self._chunks[0]
-                take = mv[:self._data_left]
+                take = self._chunks[0][:self._data_left]
                 self._consume(len(take))
                 self._data_left -= len(take)
                 if not self._data_left:
@@ -157,10 +172,6 @@ class ContainerParser:
         else:
             self._chunks[0] = mv[n:]
 
-    @property
-    def buffered(self) -> int:
-        return len(self._hdr) + sum(len(c) for c in self._chunks)
-
 
 class UsbFraming:
     """Encoders for the generic-container framing (USB bulk pipes, in-memory transport)."""
@@ -168,25 +179,26 @@ class UsbFraming:
     name = "usb"
 
     @staticmethod
-    def command(code: int, tid: int, params=(), data_phase: int | None = None) -> bytes:
-        _check_params(params)
+    def command(code: int, tid: int, params: Sequence[int] = (), data_phase: int | None = None) -> bytes:
+        """A command container (``data_phase`` is not on the USB wire)."""
+        check_params(params)
         body = struct.pack(f"<{len(params)}I", *params)
         return container_header(ContainerType.COMMAND, code, tid, len(body)) + body
 
     @staticmethod
-    def data(code: int, tid: int, payload) -> list:
+    def data(code: int, tid: int, payload: Buffer) -> list[Buffer]:
         """Header and payload as separate buffers (the payload is not copied)."""
         return [container_header(ContainerType.DATA, code, tid, len(payload)), payload]
 
     @staticmethod
-    def response(code: int, tid: int, params=()) -> bytes:
-        _check_params(params)
+    def response(code: int, tid: int, params: Sequence[int] = ()) -> bytes:
+        check_params(params)
         body = struct.pack(f"<{len(params)}I", *params)
         return container_header(ContainerType.RESPONSE, code, tid, len(body)) + body
 
     @staticmethod
-    def event(code: int, tid: int, params=()) -> bytes:
-        _check_params(params[:3])
+    def event(code: int, tid: int, params: Sequence[int] = ()) -> bytes:
+        check_params(params[:3])
         body = struct.pack(f"<{len(params)}I", *params)
         return container_header(ContainerType.EVENT, code, tid, len(body)) + body
 
@@ -195,7 +207,8 @@ class UsbFraming:
         return ContainerParser(what)
 
 
-def _check_params(params) -> None:
+def check_params(params: Sequence[int]) -> None:
+    """At most five u32 parameters (PIMA 15740 9.3.1), or :class:`PtpLocalError`."""
     if len(params) > MAX_PARAMS:
         raise PtpLocalError(f"at most {MAX_PARAMS} parameters, got {len(params)}")
     for p in params:
@@ -204,119 +217,218 @@ def _check_params(params) -> None:
 
 
 # --------------------------------------------------------------------------- state machine
+class Role(Enum):
+    INITIATOR = "initiator"     # the host: sends commands (and data out)
+    RESPONDER = "responder"     # the camera: sends data in, responses and events
+
+
 class TxState(Enum):
-    NO_SESSION_IDLE = "idle"        # idle (session open or not is tracked separately)
-    SENT = "sent"                   # command sent; data in or response next
-    DATA_IN = "data_in"             # receiving the data phase
+    IDLE = "idle"                       # no transaction (session open or not is tracked apart)
+    SENT = "sent"                       # command sent; the responder's data or response next
+    SENT_DATA_OUT = "sent_data_out"     # command sent; the initiator's data phase next
+    DATA_OUT = "data_out"               # the initiator is sending the data phase
+    DATA_IN = "data_in"                 # the responder is sending the data phase
     AWAIT_RESPONSE = "await_response"
     ERROR = "error"
 
 
-IDLE = TxState.NO_SESSION_IDLE
+IDLE = TxState.IDLE
+INITIATOR, RESPONDER = Role.INITIATOR, Role.RESPONDER
 
-#: (state, input) → next state. The one place transitions live (STYLE.md, h11 _state.py).
-TRANSITIONS: dict[tuple[TxState, str], TxState] = {
-    (IDLE, "send_command"): TxState.SENT,
-    (IDLE, "send_command_data_out"): TxState.AWAIT_RESPONSE,
-    (TxState.SENT, "DataStart"): TxState.DATA_IN,
-    (TxState.SENT, "Response"): IDLE,
-    (TxState.DATA_IN, "DataChunk"): TxState.DATA_IN,
-    (TxState.DATA_IN, "DataEnd"): TxState.AWAIT_RESPONSE,
-    (TxState.DATA_IN, "Response"): IDLE,            # PTP/IP: response may close an unannounced-length phase
-    (TxState.AWAIT_RESPONSE, "DataEnd"): TxState.AWAIT_RESPONSE,  # PTP/IP empty EndData after Data packets
-    (TxState.AWAIT_RESPONSE, "Response"): IDLE,
+
+class CommandWithDataOut:
+    """Table key, not an event: a :class:`Command` whose data phase runs initiator →
+    responder (h11 keys its protocol switches the same way). See :func:`event_key`."""
+
+
+#: operations whose data phase goes from the initiator to the responder
+DATA_OUT_OPERATIONS = frozenset({OperationCode.SetDevicePropValue, OperationCode.SendObjectInfo,
+                                 OperationCode.SendObject, CanonOperation.SetDevicePropValueEx})
+
+_ANY = (IDLE, TxState.SENT, TxState.SENT_DATA_OUT, TxState.DATA_OUT, TxState.DATA_IN,
+        TxState.AWAIT_RESPONSE)
+
+#: (role that sends, state) → {event class: next state}. The one place transitions live
+#: (STYLE.md, h11 ``_state.py``); events (the responder's) interleave in every live state.
+TRANSITIONS: dict[tuple[Role, TxState], dict[type, TxState]] = {
+    (INITIATOR, IDLE): {Command: TxState.SENT, CommandWithDataOut: TxState.SENT_DATA_OUT},
+    (INITIATOR, TxState.SENT_DATA_OUT): {DataStart: TxState.DATA_OUT},
+    (INITIATOR, TxState.DATA_OUT): {DataChunk: TxState.DATA_OUT, DataEnd: TxState.AWAIT_RESPONSE},
+    **{(RESPONDER, s): {Event: s} for s in _ANY},
+    (RESPONDER, TxState.SENT): {Event: TxState.SENT, DataStart: TxState.DATA_IN, Response: IDLE},
+    (RESPONDER, TxState.DATA_IN): {Event: TxState.DATA_IN, DataChunk: TxState.DATA_IN,
+                                   DataEnd: TxState.AWAIT_RESPONSE,
+                                   Response: IDLE},     # PTP/IP: a response may end an unannounced phase
+    (RESPONDER, TxState.AWAIT_RESPONSE): {Event: TxState.AWAIT_RESPONSE,
+                                          DataEnd: TxState.AWAIT_RESPONSE,  # PTP/IP empty End Data
+                                          Response: IDLE},
 }
 
 
-class Initiator:
-    """Initiator side of PTP transactions: ids, session, and phase checking.
+def event_key(ev: WireEvent) -> type:
+    """The :data:`TRANSITIONS` key of ``ev``: its class, or :class:`CommandWithDataOut`
+    for a command announcing a data-out phase (PTP/IP phase 2, or an operation of
+    :data:`DATA_OUT_OPERATIONS`: USB commands do not say)."""
+    if isinstance(ev, Command) and (ev.data_phase == 2 or ev.code in DATA_OUT_OPERATIONS):
+        return CommandWithDataOut
+    return type(ev)
 
-    ``start(code, params, data_out=…, max_data_in=…)`` begins a transaction and returns its
-    transaction id; every incoming wire event goes through ``receive(event)``, which checks it
-    against :data:`TRANSITIONS`, the transaction id and the data length limits, and returns it.
-    Any violation moves to ``ERROR`` and raises :class:`PtpProtocolError`; after that the
-    initiator refuses further use (like h11's ``ERROR`` state).
+
+class Transaction:
+    """One side of the PTP transactions of one link, checked against :data:`TRANSITIONS`.
+
+    ``send(event)`` checks an event we are about to put on the wire (:class:`PtpLocalError`
+    if it breaks the protocol); ``receive(event)`` checks one the peer sent, plus its
+    transaction id and data lengths (any violation: ``ERROR`` and :class:`PtpProtocolError`;
+    after that the side refuses further use, like h11's ``ERROR`` state). Both return the
+    event. The session is tracked from OpenSession / CloseSession responses.
+
+    Parameters
+    ----------
+    our_role : Role
+    max_data_from_peer : int
+        The largest data phase the peer may send (bytes); the initiator sets it per
+        transaction (``max_data_in``), the responder once.
     """
 
-    def __init__(self):
+    def __init__(self, our_role: Role, max_data_from_peer: int = 0):
+        self.our_role = our_role
+        self._peer = RESPONDER if our_role is INITIATOR else INITIATOR
+        self._peer_name = "camera" if our_role is INITIATOR else "initiator"
         self.state = IDLE
         self.session_id: int | None = None
-        self._next_tid = 1
         self.tid = 0
         self.code = 0
-        self.max_data_in = 0
+        self.params: tuple[int, ...] = ()
+        self.max_data_from_peer = max_data_from_peer
         self.data_total: int | None = None
         self.data_received = 0
 
-    # ---- transitions
-    def _go(self, what: str) -> None:
-        nxt = TRANSITIONS.get((self.state, what))
-        if nxt is None:
-            self._fail(f"{what} not allowed while {self.state.value} in {op_name(self.code)}")
-        self.state = nxt
-
-    def _fail(self, msg: str):
-        self.state = TxState.ERROR
-        raise PtpProtocolError(msg)
-
-    def start(self, code: int, params=(), *, data_out: bool = False, max_data_in: int = 0) -> int:
-        if self.state is TxState.ERROR:
-            raise PtpLocalError("PTP session is in ERROR after a protocol violation: reopen the camera")
-        if self.state is not IDLE:
-            raise PtpLocalError(f"cannot start {op_name(code)}: a transaction is in progress ({self.state.value})")
-        _check_params(params)
-        if code == OperationCode.OpenSession or (self.session_id is None and code == OperationCode.GetDeviceInfo):
-            tid = 0
-        elif self.session_id is None:
-            tid = 0
-        else:
-            tid = self._next_tid
-            self._next_tid = 1 if self._next_tid >= 0xFFFFFFFE else self._next_tid + 1
-        self.tid, self.code, self.max_data_in = tid, code, max_data_in
-        self.data_total, self.data_received = None, 0
-        self._go("send_command_data_out" if data_out else "send_command")
-        return tid
-
-    def receive(self, ev):
-        kind = type(ev).__name__
-        if kind == "Event":
-            return ev   # events may interleave anywhere (PTP/IP event channel, USB interrupt)
-        tid = ev.transaction_id
-        if tid != self.tid:
-            self._fail(f"{op_name(self.code)}: {kind} for transaction {tid}, expected {self.tid}")
-        if kind == "DataStart":
-            if self.max_data_in <= 0:
-                self._fail(f"{op_name(self.code)}: camera sent a data phase this operation does not have")
-            if ev.total is not None and ev.total > self.max_data_in:
-                self._fail(f"{op_name(self.code)}: data phase of {ev.total} bytes exceeds the "
-                           f"{self.max_data_in} bytes expected")
-            self.data_total = ev.total
-        elif kind == "DataChunk":
-            self.data_received += len(ev.data)
-            if self.data_received > self.max_data_in or (
-                    self.data_total is not None and self.data_received > self.data_total):
-                self._fail(f"{op_name(self.code)}: data phase overran: {self.data_received} bytes, "
-                           f"announced {self.data_total}, limit {self.max_data_in}")
-        elif kind == "DataEnd" and self.state is TxState.DATA_IN:
-            if self.data_total is not None and self.data_received != self.data_total:
-                self._fail(f"{op_name(self.code)}: data phase ended after {self.data_received} of "
-                           f"{self.data_total} announced bytes")
-        self._go(kind)
-        if kind == "Response":
-            if self.code == OperationCode.OpenSession and ev.code in (0x2001, 0x201E):
-                self.session_id = 1
-            if self.code == OperationCode.CloseSession and ev.code == 0x2001:
-                self.session_id = None
-                self._next_tid = 1
+    def send(self, ev: WireEvent) -> WireEvent:
+        """Check one event of ours before it goes out; :class:`PtpLocalError` if it may not."""
+        self._step(self.our_role, ev)
         return ev
 
-    def open_session_params(self, session_id: int = 1) -> tuple[int]:
-        return (session_id,)
+    def receive(self, ev: WireEvent) -> WireEvent:
+        """Check one event from the peer; :class:`PtpProtocolError` (and ``ERROR``) if wrong."""
+        self._step(self._peer, ev)
+        return ev
+
+    # ---- transitions
+    def _step(self, sender: Role, ev: WireEvent) -> None:
+        local = sender is self.our_role
+        kind = type(ev).__name__
+        if local and self.state is TxState.ERROR:
+            raise PtpLocalError(f"cannot send {kind}: the PTP session is in ERROR after a protocol "
+                                f"violation: reopen the camera")
+        nxt = TRANSITIONS.get((sender, self.state), {}).get(event_key(ev))
+        if nxt is None:
+            by = "" if local else f" (sent by the {self._peer_name})"
+            self._violation(local, f"{kind} not allowed while {self.state.value} in {op_name(self.code)}{by}")
+        if isinstance(ev, Event):
+            return          # events (PTP/IP event channel, USB interrupt) belong to no transaction
+        if isinstance(ev, Command):
+            self.tid, self.code, self.params = ev.transaction_id, ev.code, ev.params
+            self.data_total, self.data_received = None, 0
+        else:
+            self._check_data(local, ev)
+        self.state = nxt
+        if isinstance(ev, Response):
+            self._track_session(ev)
+
+    def _check_data(self, local: bool, ev: DataStart | DataChunk | DataEnd | Response) -> None:
+        op = op_name(self.code)
+        if ev.transaction_id != self.tid:
+            self._violation(local, f"{op}: {type(ev).__name__} for transaction {ev.transaction_id}, "
+                                   f"expected {self.tid}")
+        limit = None if local else self.max_data_from_peer
+        if isinstance(ev, DataStart):
+            if limit is not None and limit <= 0:
+                self._violation(local, f"{op}: {self._peer_name} sent a data phase this operation does not have")
+            if limit is not None and ev.total is not None and ev.total > limit:
+                self._violation(local, f"{op}: data phase of {ev.total} bytes exceeds the {limit} bytes expected")
+            self.data_total = ev.total
+        elif isinstance(ev, DataChunk):
+            self.data_received += len(ev.data)
+            if (limit is not None and self.data_received > limit) or (
+                    self.data_total is not None and self.data_received > self.data_total):
+                self._violation(local, f"{op}: data phase overran: {self.data_received} bytes, "
+                                       f"announced {self.data_total}, limit {limit}")
+        elif isinstance(ev, DataEnd) and self.state in (TxState.DATA_IN, TxState.DATA_OUT):
+            if self.data_total is not None and self.data_received != self.data_total:
+                self._violation(local, f"{op}: data phase ended after {self.data_received} of "
+                                       f"{self.data_total} announced bytes")
+
+    def _track_session(self, resp: Response) -> None:
+        if self.code == OperationCode.OpenSession and resp.code in (ResponseCode.OK,
+                                                                    ResponseCode.SessionAlreadyOpened):
+            self.session_id = self.params[0] if self.params else 1
+        elif self.code == OperationCode.CloseSession and resp.code == ResponseCode.OK:
+            self.session_id = None
+
+    def _violation(self, local: bool, msg: str) -> NoReturn:
+        if local:
+            raise PtpLocalError(msg)
+        self.state = TxState.ERROR
+        raise PtpProtocolError(msg)
 
     def abort(self) -> None:
         """The transport failed mid-transaction: the session can no longer be trusted."""
         self.state = TxState.ERROR
 
-    def reset(self) -> None:
-        """Forget everything (after a transport reconnect)."""
-        self.__init__()
+
+class Initiator(Transaction):
+    """The initiator's side: transaction ids, and ``start`` / ``send_data`` for the client.
+
+    ``start(code, params, data_out=…, max_data_in=…)`` sends the command through the table
+    and returns its transaction id (0 outside a session and for OpenSession, then 1, 2, …);
+    ``send_data(payload)`` passes the data-out phase through it; every incoming wire event
+    goes through :meth:`receive`.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(INITIATOR)
+        self._next_tid = 1
+
+    def start(self, code: int, params: Sequence[int] = (), *, data_out: bool = False,
+              max_data_in: int = 0) -> int:
+        if self.state is TxState.ERROR:
+            raise PtpLocalError("PTP session is in ERROR after a protocol violation: reopen the camera")
+        if self.state is not IDLE:
+            raise PtpLocalError(f"cannot start {op_name(code)}: a transaction is in progress ({self.state.value})")
+        if not data_out and code in DATA_OUT_OPERATIONS:
+            raise PtpLocalError(f"{op_name(code)} has a data-out phase: pass its data")
+        check_params(params)
+        if self.session_id is None or code == OperationCode.OpenSession:
+            tid = 0
+        else:
+            tid = self._next_tid
+            self._next_tid = 1 if self._next_tid >= 0xFFFFFFFE else self._next_tid + 1
+        self.max_data_from_peer = max_data_in
+        self.send(Command(code, tid, tuple(params), 2 if data_out else 1))
+        return tid
+
+    def send_data(self, payload: Buffer) -> None:
+        """Pass the data-out phase of the current transaction through the table."""
+        mv = as_view(payload)
+        for ev in (DataStart(self.code, self.tid, len(mv)), DataChunk(self.tid, mv), DataEnd(self.tid)):
+            self.send(ev)
+
+    def _track_session(self, resp: Response) -> None:
+        super()._track_session(resp)
+        if self.code == OperationCode.CloseSession and resp.code == ResponseCode.OK:
+            self._next_tid = 1
+
+
+class Responder(Transaction):
+    """The responder's side (the virtual camera): each received command starts a
+    transaction; the reply goes out through :meth:`send`. ``max_data_out`` caps the data
+    phase an initiator may send (a bigger one is a protocol error, not an allocation)."""
+
+    def __init__(self, max_data_out: int):
+        super().__init__(RESPONDER, max_data_out)
+
+    def cancel(self) -> None:
+        """The initiator cancelled the transaction (USB class Cancel request, PTP/IP Cancel)."""
+        if self.state is not TxState.ERROR:
+            self.state = IDLE
