@@ -16,12 +16,18 @@ from __future__ import annotations
 
 import socket
 import threading
+from typing import TYPE_CHECKING
 
 from capture.errors import UnlightError
-from capture.ptp.ptpip import (NEED_DATA, InitCommandRequest, InitEventRequest, ProbeRequest,
-                               PtpIpFraming, PtpIpParser, Cancel)
-from capture.ptp.session import Command, DataChunk, DataEnd, DataStart
-from sim.ptp_camera import DATA_OUT_OPS, MAX_DATA_OUT, VirtualPtpCamera
+from capture.ptp.ptpip import (NEED_DATA, Cancel, InitCommandRequest, InitEventRequest, ProbeRequest,
+                               PtpIpFraming, PtpIpParser)
+from capture.ptp.session import Command, DataChunk, DataEnd, DataStart, Event, Response
+
+if TYPE_CHECKING:   # the camera is passed in: the server serves any responder with its methods
+    from sim.ptp_camera.device import Connection, VirtualPtpCamera
+    from sim.ptp_camera.link import Link, Transfers
+
+_TRANSACTION = (Command, DataStart, DataChunk, DataEnd, Response, Event)
 
 
 class PtpIpServer:
@@ -31,7 +37,7 @@ class PtpIpServer:
         self._sock: socket.socket | None = None
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._pending: dict[int, object] = {}
+        self._pending: dict[int, Connection] = {}
         self._next_conn = 1
         self._lock = threading.Lock()
         self._clients: list[socket.socket] = []
@@ -117,10 +123,10 @@ class PtpIpServer:
                     with self._lock:
                         number = self._next_conn
                         self._next_conn += 1
-                        conn = self.camera.connect()
-                        self._pending[number] = conn
+                        link = self.camera.open_link(PtpIpFraming)
+                        self._pending[number] = link.conn
                     c.sendall(PtpIpFraming.init_command_ack(number, self.camera.guid, self.camera.name))
-                    self._serve_commands(c, parser, conn)
+                    self._serve_commands(c, parser, link)
                     return
                 if isinstance(ev, InitEventRequest):
                     with self._lock:
@@ -144,9 +150,9 @@ class PtpIpServer:
             except OSError:
                 pass
 
-    def _serve_commands(self, c, parser, conn) -> None:
-        cmd = None
-        data = bytearray()
+    def _serve_commands(self, c: socket.socket, parser: PtpIpParser, link: Link) -> None:
+        """Operation Requests and data in, the link's transfers out; a host that breaks the
+        transaction table (PtpProtocolError) ends the connection."""
         try:
             while True:
                 ev = parser.next_event()
@@ -156,31 +162,17 @@ class PtpIpServer:
                         return
                     parser.receive_data(chunk)
                     continue
-                if isinstance(ev, Command):
-                    if ev.data_phase == 2 or ev.code in DATA_OUT_OPS:
-                        cmd, data = ev, bytearray()
-                        continue
-                    if not self._answer(c, conn, ev, None):
+                if isinstance(ev, Cancel):
+                    link.cancel()
+                elif isinstance(ev, _TRANSACTION):
+                    answer = link.receive(ev)
+                    if answer is not None and not self._send(c, answer):
                         return
-                elif isinstance(ev, DataStart):
-                    if ev.total is not None and ev.total > MAX_DATA_OUT:
-                        return
-                elif isinstance(ev, DataChunk):
-                    data += ev.data
-                    if len(data) > MAX_DATA_OUT:
-                        return
-                elif isinstance(ev, DataEnd) and cmd is not None:
-                    cmd_, cmd = cmd, None
-                    if not self._answer(c, conn, cmd_, bytes(data)):
-                        return
-                elif isinstance(ev, Cancel):
-                    cmd = None
         finally:
-            self.camera.disconnect(conn)
+            link.close()
 
-    def _answer(self, c, conn, cmd, data) -> bool:
-        reply = self.camera.handle(conn, cmd, data)
-        transfers, drop = self.camera.wire_reply(PtpIpFraming, cmd, reply)
+    def _send(self, c: socket.socket, answer: Transfers) -> bool:
+        transfers, drop = answer
         for bufs in transfers:
             small = sum(len(b) for b in bufs)
             if small <= 65536:

@@ -21,12 +21,16 @@ from __future__ import annotations
 import errno
 import struct
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import usb.backend
 import usb.core
 
 from capture.errors import DisconnectedError, TransportTimeout
-from sim.ptp_camera import UsbEndpoint, VirtualPtpCamera
+
+if TYPE_CHECKING:   # cameras are passed in; each makes its own endpoint (usb_endpoint())
+    from sim.ptp_camera.device import VirtualPtpCamera
+    from sim.ptp_camera.usb import UsbEndpoint
 
 EP_OUT, EP_IN, EP_INT = 0x01, 0x82, 0x83
 VENDOR_IDS = {"generic": (0x1D6B, 0x0104), "canon": (0x04A9, 0x3199), "nikon": (0x04B0, 0x0422)}
@@ -116,7 +120,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
     def claim_interface(self, dev_handle, intf):
         # claiming opens a fresh link to the camera (a new "connection": no session yet)
         if dev_handle.endpoint is None or dev_handle.endpoint.dead:
-            dev_handle.endpoint = UsbEndpoint(dev_handle.camera)
+            dev_handle.endpoint = dev_handle.camera.usb_endpoint()
             dev_handle.cur, dev_handle.zlp = [], False
 
     def release_interface(self, dev_handle, intf):

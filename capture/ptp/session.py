@@ -91,12 +91,15 @@ class Event:
 WireEvent = Union[Command, DataStart, DataChunk, DataEnd, Response, Event]
 
 
-class _NeedData:
+class _NeedData(Enum):
+    # a one-member enum, so that ``ev is NEED_DATA`` narrows the type (PEP 484 singletons)
+    NEED_DATA = "NEED_DATA"
+
     def __repr__(self) -> str:
         return "NEED_DATA"
 
 
-NEED_DATA = _NeedData()
+NEED_DATA = _NeedData.NEED_DATA
 
 
 def as_view(data: Buffer) -> memoryview:
