@@ -43,7 +43,7 @@ class PtpRemoteError(PtpError):
         self.operation = operation
 
     @classmethod
-    def from_response(cls, code: int, operation: int, params=()) -> "PtpRemoteError":
+    def from_response(cls, code: int, operation: int, params: tuple[int, ...] = ()) -> "PtpRemoteError":
         from capture.ptp.codes import op_name, response_name
 
         msg = f"camera answered {response_name(code)} (0x{code:04X}) to {op_name(operation)} (0x{operation:04X})"

@@ -19,11 +19,12 @@ from __future__ import annotations
 import struct
 import time
 from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping
 
 from capture.errors import PtpProtocolError, PtpRemoteError
 from capture.ptp import exposure as X
-from capture.ptp.client import DATASET_MAX
-from capture.ptp.codec import ObjectInfo
+from capture.ptp.client import DATASET_MAX, PtpClient, Sink
+from capture.ptp.codec import Buffer, DeviceInfo, ObjectInfo
 from capture.ptp.codes import CanonEvent as CE, CanonOperation as CO, CanonProp as CP
 from capture.ptp.codes import EventCode, OperationCode as OC
 from capture.ptp.generic import GenericDriver
@@ -46,14 +47,14 @@ class EosRecord:
     raw: bytes = field(default=b"", repr=False)
 
 
-def parse_eos_events(data) -> list[EosRecord]:
+def parse_eos_events(data: Buffer) -> list[EosRecord]:
     """Decode a GetEvent data phase; every size is checked against the bytes present."""
     mv = memoryview(data)
     out: list[EosRecord] = []
     pos = 0
     while True:
         if len(mv) - pos < 8:
-            if len(mv) - pos == 0 and out is not None:
+            if len(mv) == pos:
                 return out   # some bodies omit the terminator
             raise PtpProtocolError(f"Canon GetEvent: record header truncated at offset {pos}")
         size, rtype = struct.unpack_from("<II", mv, pos)
@@ -92,7 +93,7 @@ def parse_eos_events(data) -> list[EosRecord]:
         pos += size
 
 
-def encode_eos_events(records) -> bytes:
+def encode_eos_events(records: Iterable[EosRecord]) -> bytes:
     """Encode records (responder side): PropValueChanged, AvailListChanged, ObjectAddedEx."""
     parts = []
     for r in records:
@@ -101,7 +102,7 @@ def encode_eos_events(records) -> bytes:
         elif r.type == CE.AvailListChanged:
             parts.append(struct.pack(f"<IIIII{len(r.values)}I", 20 + 4 * len(r.values), r.type,
                                      r.prop, 6, len(r.values), *r.values))
-        elif r.type == CE.ObjectAddedEx:
+        elif r.type == CE.ObjectAddedEx and r.info is not None:
             name = r.info.filename.encode("latin-1", "replace") + b"\0"
             body = bytearray(OA_NAME - 8)
             struct.pack_into("<II", body, OA_OBJECT_ID - 8, r.handle, r.info.storage_id)
@@ -121,7 +122,7 @@ class CanonEosDriver(GenericDriver):
     vendor = "canon"
     poll_interval_s = 0.02
 
-    def __init__(self, client, info):
+    def __init__(self, client: PtpClient, info: DeviceInfo):
         super().__init__(client, info)
         self.props: dict[int, int] = {}
         self.avail: dict[int, tuple[int, ...]] = {}
@@ -157,19 +158,20 @@ class CanonEosDriver(GenericDriver):
                 return events
             time.sleep(min(self.poll_interval_s, max(0.0, deadline - time.monotonic())))
 
-    def _set_ex(self, prop: int, target: float, table: dict, what: str) -> None:
+    def _set_ex(self, prop: int, target: float, table: Mapping[int, Any]) -> None:
         allowed = self.avail.get(prop) or tuple(table)
         code = X.snap_log(allowed, float(target), lambda c: float(table[c]) if c in table else 0.0)
         if self.props.get(prop) != code:
             self.client.transact(CO.SetDevicePropValueEx, (), struct.pack("<III", 12, prop, code))
 
-    def set_exposure(self, exposure_s=None, f_number=None, iso=None) -> X.Exposure:
+    def set_exposure(self, exposure_s: X.Seconds | None = None, f_number: float | None = None,
+                     iso: float | None = None) -> X.Exposure:
         if exposure_s is not None:
-            self._set_ex(CP.ShutterSpeed, float(exposure_s), X.CANON_SHUTTER, "shutter speed")
+            self._set_ex(CP.ShutterSpeed, float(exposure_s), X.CANON_SHUTTER)
         if f_number is not None:
-            self._set_ex(CP.Aperture, float(f_number), X.CANON_APERTURE, "aperture")
+            self._set_ex(CP.Aperture, float(f_number), X.CANON_APERTURE)
         if iso is not None:
-            self._set_ex(CP.ISOSpeed, float(iso), X.CANON_ISO, "ISO")
+            self._set_ex(CP.ISOSpeed, float(iso), X.CANON_ISO)
         self._pending += self.get_event()   # the camera reports the values it took
         return self.get_exposure()
 
@@ -201,7 +203,7 @@ class CanonEosDriver(GenericDriver):
         out, self._pending = self._pending, []
         return out
 
-    def get_partial(self, handle, offset, size, sink) -> int:
+    def get_partial(self, handle: int, offset: int, size: int, sink: Sink) -> int:
         if self.has_op(OC.GetPartialObject):
             return self.client.get_partial_object(handle, offset, size, sink)
         return self.client.get_partial_object(handle, offset, size, sink, op=CO.GetPartialObject)

@@ -14,14 +14,35 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from typing import Any, Callable, Iterable, Protocol, Sequence, Union
 
 from capture.errors import (DeviceBusyError, DisconnectedError, PtpLocalError, PtpProtocolError,
                             PtpRemoteError, TransportError)
 from capture.ptp import codec
-from capture.ptp.codes import DataType, OperationCode as OC, ResponseCode as RC
-from capture.ptp.session import NEED_DATA, DataChunk, Event, Initiator, Response
+from capture.ptp.codes import DataType, OperationCode as OC, ResponseCode as RC, op_name
+from capture.ptp.ptpip import PtpIpFraming
+from capture.ptp.codec import Buffer
+from capture.ptp.session import (NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
+                                 Initiator, Response, UsbFraming)
 
 DATASET_MAX = 16 << 20
+
+#: where a streamed data phase goes, chunk by chunk (a view valid during the call)
+Sink = Callable[[memoryview], object]
+_WIRE = (Command, DataStart, DataChunk, DataEnd, Response, Event)
+
+
+class PtpTransport(Protocol):
+    """What the client needs of a :class:`~capture.transport.base.Transport`."""
+
+    framing: Union[type[UsbFraming], type[PtpIpFraming]]
+    description: str
+
+    def write(self, buffers: Iterable[Buffer], timeout_s: float) -> None: ...
+
+    def read(self, timeout_s: float) -> Buffer: ...
+
+    def read_event(self, timeout_s: float) -> Buffer | None: ...
 
 
 class PtpClient:
@@ -37,7 +58,7 @@ class PtpClient:
         to 200 ms, before :class:`DeviceBusyError` is raised.
     """
 
-    def __init__(self, transport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0):
+    def __init__(self, transport: PtpTransport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0):
         self.transport = transport
         self.framing = transport.framing
         self.parser = self.framing.parser(f"{transport.description} command pipe")
@@ -51,8 +72,9 @@ class PtpClient:
         self.lock = threading.RLock()
 
     # ------------------------------------------------------------------ transactions
-    def transact(self, code: int, params=(), data_out=None, *, sink=None, max_in: int = 0,
-                 timeout_s: float | None = None, busy_retry: bool = True, check: bool = True):
+    def transact(self, code: int, params: Sequence[int] = (), data_out: Buffer | None = None, *,
+                 sink: Sink | None = None, max_in: int = 0, timeout_s: float | None = None,
+                 busy_retry: bool = True, check: bool = True) -> tuple[Response, bytes | None]:
         """Run one transaction; returns ``(response, data)`` (``data`` None when streamed to
         ``sink`` or absent). Non-OK responses raise :class:`PtpRemoteError` when ``check``."""
         deadline = time.monotonic() + self.busy_deadline_s
@@ -72,7 +94,8 @@ class PtpClient:
                 raise PtpRemoteError.from_response(resp.code, code, resp.params)
             return resp, data
 
-    def _once(self, code, params, data_out, sink, max_in, timeout_s):
+    def _once(self, code: int, params: Sequence[int], data_out: Buffer | None, sink: Sink | None,
+              max_in: int, timeout_s: float) -> tuple[Response, bytes | None, int]:
         init = self.initiator
         tid = init.start(code, params, data_out=data_out is not None, max_data_in=max_in)
         buf = bytearray() if (sink is None and max_in) else None
@@ -88,12 +111,15 @@ class PtpClient:
                 if ev is NEED_DATA:
                     self.parser.receive_data(self.transport.read(timeout_s))
                     continue
-                ev = init.receive(ev)
+                if not isinstance(ev, _WIRE):     # a PTP/IP handshake packet mid-session
+                    raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} "
+                                           f"during {op_name(code)}")
+                init.receive(ev)
                 if isinstance(ev, DataChunk):
                     received += len(ev.data)
                     if sink is not None:
                         sink(ev.data)
-                    else:
+                    elif buf is not None:
                         buf += ev.data
                 elif isinstance(ev, Event):
                     self.events.append(ev)
@@ -101,12 +127,17 @@ class PtpClient:
                     return ev, (bytes(buf) if buf is not None else None), received
         except DisconnectedError as exc:
             init.abort()
-            raise DisconnectedError(f"{exc} (during {codec_name(code)}, {received} of "
+            raise DisconnectedError(f"{exc} (during {op_name(code)}, {received} of "
                                     f"{init.data_total if init.data_total is not None else '?'} data bytes received)",
                                     received=received, expected=init.data_total) from None
         except (TransportError, PtpProtocolError):
             init.abort()
             raise
+
+    def _dataset(self, code: int, params: Sequence[int] = ()) -> bytes:
+        """The data phase of a dataset-returning operation (at most :data:`DATASET_MAX`)."""
+        _, data = self.transact(code, params, max_in=DATASET_MAX)
+        return data if data is not None else b""
 
     # ------------------------------------------------------------------ events
     def poll_events(self, timeout_s: float = 0.0) -> list[Event]:
@@ -134,7 +165,7 @@ class PtpClient:
 
     # ------------------------------------------------------------------ operations
     def get_device_info(self) -> codec.DeviceInfo:
-        _, data = self.transact(OC.GetDeviceInfo, max_in=DATASET_MAX)
+        data = self._dataset(OC.GetDeviceInfo)
         return codec.DeviceInfo.from_bytes(data)
 
     def open_session(self, session_id: int = 1) -> None:
@@ -146,38 +177,39 @@ class PtpClient:
         self.transact(OC.CloseSession)
 
     def get_storage_ids(self) -> list[int]:
-        _, data = self.transact(OC.GetStorageIDs, max_in=DATASET_MAX)
+        data = self._dataset(OC.GetStorageIDs)
         return codec.decode_u32_array(data, "StorageIDs")
 
     def get_storage_info(self, storage_id: int) -> codec.StorageInfo:
-        _, data = self.transact(OC.GetStorageInfo, (storage_id,), max_in=DATASET_MAX)
+        data = self._dataset(OC.GetStorageInfo, (storage_id,))
         return codec.StorageInfo.from_bytes(data)
 
     def get_object_handles(self, storage_id: int = 0xFFFFFFFF, fmt: int = 0, parent: int = 0) -> list[int]:
-        _, data = self.transact(OC.GetObjectHandles, (storage_id, fmt, parent), max_in=DATASET_MAX)
+        data = self._dataset(OC.GetObjectHandles, (storage_id, fmt, parent))
         return codec.decode_u32_array(data, "ObjectHandles")
 
     def get_object_info(self, handle: int) -> codec.ObjectInfo:
-        _, data = self.transact(OC.GetObjectInfo, (handle,), max_in=DATASET_MAX)
+        data = self._dataset(OC.GetObjectInfo, (handle,))
         return codec.ObjectInfo.from_bytes(data)
 
-    def get_object(self, handle: int, sink, max_size: int) -> int:
+    def get_object(self, handle: int, sink: Sink, max_size: int) -> int:
         n = [0]
 
-        def count(mv):
+        def count(mv: memoryview) -> None:
             n[0] += len(mv)
             sink(mv)
         self.transact(OC.GetObject, (handle,), sink=count, max_in=max_size)
         return n[0]
 
-    def get_partial_object(self, handle: int, offset: int, size: int, sink, *, op: int = OC.GetPartialObject) -> int:
+    def get_partial_object(self, handle: int, offset: int, size: int, sink: Sink, *,
+                           op: int = OC.GetPartialObject) -> int:
         """GetPartialObject(handle, offset, max bytes) → bytes streamed to ``sink``; returns the
         count the camera reports (response param 1) and checks it against the bytes seen."""
         if not (0 <= offset <= 0xFFFFFFFF and 0 < size <= 0xFFFFFFFF):
             raise PtpLocalError(f"GetPartialObject offset {offset} / size {size} out of u32 range")
         n = [0]
 
-        def count(mv):
+        def count(mv: memoryview) -> None:
             n[0] += len(mv)
             sink(mv)
         resp, _ = self.transact(op, (handle, offset, size), sink=count, max_in=size)
@@ -186,8 +218,7 @@ class PtpClient:
         return n[0]
 
     def get_thumb(self, handle: int) -> bytes:
-        _, data = self.transact(OC.GetThumb, (handle,), max_in=DATASET_MAX)
-        return data or b""
+        return self._dataset(OC.GetThumb, (handle,))
 
     def delete_object(self, handle: int) -> None:
         self.transact(OC.DeleteObject, (handle, 0))
@@ -196,23 +227,18 @@ class PtpClient:
         self.transact(OC.InitiateCapture, (storage_id, fmt))
 
     def get_device_prop_desc(self, prop: int) -> codec.DevicePropDesc:
-        _, data = self.transact(OC.GetDevicePropDesc, (prop,), max_in=DATASET_MAX)
+        data = self._dataset(OC.GetDevicePropDesc, (prop,))
         desc = codec.DevicePropDesc.from_bytes(data)
         if desc.code != prop:
             raise PtpProtocolError(f"GetDevicePropDesc(0x{prop:04X}) returned the descriptor of 0x{desc.code:04X}")
         return desc
 
-    def get_device_prop_value(self, prop: int, datatype: int):
-        _, data = self.transact(OC.GetDevicePropValue, (prop,), max_in=DATASET_MAX)
+    def get_device_prop_value(self, prop: int, datatype: int) -> Any:
+        data = self._dataset(OC.GetDevicePropValue, (prop,))
         return codec.Reader(data, f"DevicePropValue 0x{prop:04X}").value(datatype)
 
-    def set_device_prop_value(self, prop: int, datatype: int, value) -> None:
+    def set_device_prop_value(self, prop: int, datatype: int, value: Any) -> None:
         self.transact(OC.SetDevicePropValue, (prop,), codec.encode_value(datatype, value))
-
-
-def codec_name(code: int) -> str:
-    from capture.ptp.codes import op_name
-    return op_name(code)
 
 
 __all__ = ["PtpClient", "DATASET_MAX", "DataType"]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Any, ClassVar, Iterable, Union
 
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codes import ContainerType, DataType
@@ -33,12 +34,15 @@ MAX_PARAMS = 5
 _HDR = struct.Struct("<IHHI")
 _U8, _U16, _U32, _U64 = (struct.Struct(f) for f in ("<B", "<H", "<I", "<Q"))
 
-_SCALAR = {
+#: what a decoder takes: bytes-like, never copied
+Buffer = Union[bytes, bytearray, memoryview]
+
+_SCALAR: dict[int, tuple[str, int]] = {
     DataType.INT8: ("<b", 1), DataType.UINT8: ("<B", 1), DataType.INT16: ("<h", 2),
     DataType.UINT16: ("<H", 2), DataType.INT32: ("<i", 4), DataType.UINT32: ("<I", 4),
     DataType.INT64: ("<q", 8), DataType.UINT64: ("<Q", 8),
 }
-_STRUCTS = {k: struct.Struct(f) for k, (f, _) in _SCALAR.items()}
+_STRUCTS: dict[int, struct.Struct] = {k: struct.Struct(f) for k, (f, _) in _SCALAR.items()}
 
 
 class Reader:
@@ -49,7 +53,7 @@ class Reader:
 
     __slots__ = ("buf", "pos", "what")
 
-    def __init__(self, data, what: str = "data"):
+    def __init__(self, data: Buffer, what: str = "data"):
         self.buf = memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data)
         self.pos = 0
         self.what = what
@@ -64,37 +68,37 @@ class Reader:
                 f"{self.what}: truncated at {field_name}: need {n} bytes at offset {self.pos}, "
                 f"have {len(self.buf) - self.pos}")
 
-    def _s(self, s: struct.Struct, name: str):
+    def _s(self, s: struct.Struct, name: str) -> int:
         self.need(s.size, name)
-        v = s.unpack_from(self.buf, self.pos)[0]
+        v: int = s.unpack_from(self.buf, self.pos)[0]
         self.pos += s.size
         return v
 
-    def u8(self, name="u8") -> int:
+    def u8(self, name: str = "u8") -> int:
         return self._s(_U8, name)
 
-    def u16(self, name="u16") -> int:
+    def u16(self, name: str = "u16") -> int:
         return self._s(_U16, name)
 
-    def u32(self, name="u32") -> int:
+    def u32(self, name: str = "u32") -> int:
         return self._s(_U32, name)
 
-    def u64(self, name="u64") -> int:
+    def u64(self, name: str = "u64") -> int:
         return self._s(_U64, name)
 
-    def raw(self, n: int, name="bytes") -> memoryview:
+    def raw(self, n: int, name: str = "bytes") -> memoryview:
         self.need(n, name)
         v = self.buf[self.pos:self.pos + n]
         self.pos += n
         return v
 
-    def string(self, name="string") -> str:
+    def string(self, name: str = "string") -> str:
         """A PTP string: u8 count of UCS-2 code units *including* the NUL, then the units."""
         n = self.u8(name + ".length")
         if n == 0:
             return ""
         raw = self.raw(2 * n, name)
-        if raw[-2:] != b"\x00\x00":
+        if raw[-2:].tobytes() != b"\x00\x00":
             raise PtpProtocolError(f"{self.what}: {name} at offset {self.pos - 2 * n - 1}: "
                                    f"string of {n} units is not NUL-terminated")
         try:
@@ -102,7 +106,7 @@ class Reader:
         except UnicodeDecodeError as exc:
             raise PtpProtocolError(f"{self.what}: {name}: invalid UCS-2 ({exc.reason})") from None
 
-    def array(self, dtype: int, name="array") -> list[int]:
+    def array(self, dtype: int, name: str = "array") -> list[int]:
         """A PTP array: u32 element count, then the elements (count checked against the bytes)."""
         base = dtype & ~0x4000
         if base not in _SCALAR:
@@ -117,7 +121,7 @@ class Reader:
         self.pos += n * size
         return vals
 
-    def value(self, dtype: int, name="value"):
+    def value(self, dtype: int, name: str = "value") -> Any:
         """A typed value (scalar, array or string) as DevicePropDesc uses."""
         if dtype == DataType.STR:
             return self.string(name)
@@ -145,7 +149,7 @@ def encode_string(text: str) -> bytes:
     return bytes([n]) + raw
 
 
-def encode_value(dtype: int, value) -> bytes:
+def encode_value(dtype: int, value: Any) -> bytes:
     """Encode a typed value (scalar, array or string); range errors raise PtpLocalError."""
     try:
         if dtype == DataType.STR:
@@ -163,7 +167,7 @@ def encode_value(dtype: int, value) -> bytes:
     raise PtpLocalError(f"unknown data type 0x{dtype:04X}")
 
 
-def encode_array(dtype_elem: int, values) -> bytes:
+def encode_array(dtype_elem: int, values: Iterable[int]) -> bytes:
     return encode_value(0x4000 | dtype_elem, values)
 
 
@@ -183,7 +187,7 @@ class Container:
     params: tuple[int, ...] = ()
     payload: bytes = b""
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.type not in (1, 2, 3, 4):
             raise PtpLocalError(f"container type must be 1..4, got {self.type}")
         if not 0 <= self.code <= 0xFFFF:
@@ -215,7 +219,7 @@ def encode_container(c: Container) -> bytes:
     return container_header(c.type, c.code, c.transaction_id, len(body)) + body
 
 
-def decode_header(data, what: str = "container") -> tuple[int, int, int, int]:
+def decode_header(data: Buffer, what: str = "container") -> tuple[int, int, int, int]:
     """Decode a 12-byte header → (length, type, code, transaction_id), checked."""
     if len(data) < CONTAINER_HEADER_SIZE:
         raise PtpProtocolError(f"{what}: header truncated: {len(data)} of 12 bytes")
@@ -232,7 +236,7 @@ def decode_header(data, what: str = "container") -> tuple[int, int, int, int]:
     return length, ctype, code, tid
 
 
-def decode_container(data, what: str = "container") -> Container:
+def decode_container(data: Buffer, what: str = "container") -> Container:
     """Decode exactly one whole container from ``data`` (its length must match)."""
     length, ctype, code, tid = decode_header(data, what)
     if length != len(data):
@@ -265,7 +269,7 @@ class DeviceInfo:
     serial_number: str = ""
 
     @classmethod
-    def from_bytes(cls, data) -> "DeviceInfo":
+    def from_bytes(cls, data: Buffer) -> "DeviceInfo":
         r = Reader(data, "DeviceInfo")
         return cls(
             r.u16("StandardVersion"), r.u32("VendorExtensionID"), r.u16("VendorExtensionVersion"),
@@ -279,7 +283,8 @@ class DeviceInfo:
             r.string("SerialNumber"))
 
     def to_bytes(self) -> bytes:
-        a = lambda v: encode_array(DataType.UINT16, v)  # noqa: E731
+        def a(v: tuple[int, ...]) -> bytes:
+            return encode_array(DataType.UINT16, v)
         return b"".join((
             _U16.pack(self.standard_version), _U32.pack(self.vendor_extension_id),
             _U16.pack(self.vendor_extension_version), encode_string(self.vendor_extension_desc),
@@ -303,7 +308,7 @@ class StorageInfo:
     volume_label: str = ""
 
     @classmethod
-    def from_bytes(cls, data) -> "StorageInfo":
+    def from_bytes(cls, data: Buffer) -> "StorageInfo":
         r = Reader(data, "StorageInfo")
         return cls(r.u16("StorageType"), r.u16("FilesystemType"), r.u16("AccessCapability"),
                    r.u64("MaxCapacity"), r.u64("FreeSpaceInBytes"), r.u32("FreeSpaceInImages"),
@@ -340,16 +345,17 @@ class ObjectInfo:
     modification_date: str = ""
     keywords: str = ""
 
-    _FIXED = struct.Struct("<IHHIHIIIIIIIHII")
+    _FIXED: ClassVar[struct.Struct] = struct.Struct("<IHHIHIIIIIIIHII")
 
     @classmethod
-    def from_bytes(cls, data) -> "ObjectInfo":
+    def from_bytes(cls, data: Buffer) -> "ObjectInfo":
         r = Reader(data, "ObjectInfo")
         r.need(cls._FIXED.size, "fixed fields (52 bytes)")
         fixed = cls._FIXED.unpack_from(r.buf, 0)
         r.pos = cls._FIXED.size
-        return cls(*fixed, r.string("Filename"), r.string("CaptureDate"),
-                   r.string("ModificationDate"), r.string("Keywords"))
+        names = (r.string("Filename"), r.string("CaptureDate"), r.string("ModificationDate"),
+                 r.string("Keywords"))
+        return cls(*(tuple(fixed) + names))
 
     def to_bytes(self) -> bytes:
         size = min(self.compressed_size, 0xFFFFFFFF)  # > 4 GiB objects report 0xFFFFFFFF
@@ -377,14 +383,14 @@ class DevicePropDesc:
     code: int
     datatype: int
     get_set: int = 1
-    factory_default: object = 0
-    current: object = 0
+    factory_default: Any = 0      # int, str or list[int] by ``datatype``
+    current: Any = 0
     form: int = FORM_NONE
-    range: tuple = ()
-    enum: tuple = ()
+    range: tuple[Any, ...] = ()
+    enum: tuple[Any, ...] = ()
 
     @classmethod
-    def from_bytes(cls, data) -> "DevicePropDesc":
+    def from_bytes(cls, data: Buffer) -> "DevicePropDesc":
         r = Reader(data, "DevicePropDesc")
         code = r.u16("DevicePropertyCode")
         dtype = r.u16("DataType")
@@ -392,8 +398,8 @@ class DevicePropDesc:
         default = r.value(dtype, "FactoryDefaultValue")
         current = r.value(dtype, "CurrentValue")
         form = r.u8("FormFlag")
-        rng: tuple = ()
-        enum: tuple = ()
+        rng: tuple[Any, ...] = ()
+        enum: tuple[Any, ...] = ()
         if form == FORM_RANGE:
             rng = (r.value(dtype, "MinimumValue"), r.value(dtype, "MaximumValue"),
                    r.value(dtype, "StepSize"))
@@ -419,20 +425,20 @@ class DevicePropDesc:
             out += [encode_value(self.datatype, v) for v in self.enum]
         return b"".join(out)
 
-    def allowed(self, value) -> bool:
+    def allowed(self, value: Any) -> bool:
         """Whether ``value`` is one the camera accepts per this descriptor's form."""
         if self.form == FORM_ENUM:
-            return value in self.enum
+            return bool(value in self.enum)
         if self.form == FORM_RANGE:
             lo, hi, step = self.range
-            return lo <= value <= hi and (not step or (value - lo) % step == 0)
+            return bool(lo <= value <= hi and (not step or (value - lo) % step == 0))
         return True
 
 
-def decode_u32_array(data, what: str) -> list[int]:
+def decode_u32_array(data: Buffer, what: str) -> list[int]:
     """A dataset that is just a u32 array (GetStorageIDs, GetObjectHandles)."""
     return Reader(data, what).array(DataType.AUINT32, what)
 
 
-def encode_u32_array(values) -> bytes:
+def encode_u32_array(values: Iterable[int]) -> bytes:
     return encode_array(DataType.UINT32, values)

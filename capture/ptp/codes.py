@@ -407,10 +407,10 @@ USB_STILL_IMAGE_CLASS = (6, 1, 1)
 PTPIP_PORT = 15740
 
 
-def _name(tables, code: int) -> str:
+def _name(tables: tuple[type[IntEnum], ...], code: int) -> str:
     for t in tables:
         try:
-            return t(code).name
+            return str(t(code).name)
         except ValueError:
             continue
     return f"0x{code:04X}(unnamed)"

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Any, Callable, Iterable, Union
 
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codec import FORM_ENUM, FORM_RANGE, DevicePropDesc
@@ -44,7 +45,11 @@ ISOS: tuple[int, ...] = (100, 125, 160, 200, 250, 320, 400, 500, 640, 800, 1000,
 _THIRDS = (0, 3, 5)
 
 
-def nominal_exposure(seconds) -> Fraction:
+#: an exposure time as callers give it (seconds)
+Seconds = Union[Fraction, float, int, str]
+
+
+def nominal_exposure(seconds: Seconds) -> Fraction:
     """The nominal speed within 1/6 stop of ``seconds`` (else the exact value as a Fraction)."""
     t = float(seconds)
     if t <= 0:
@@ -93,45 +98,54 @@ CANON_APERTURE = {_code(i, 0x08): n for i, n in enumerate(F_NUMBERS)}
 CANON_ISO = {_code(i, 0x48): n for i, n in enumerate(ISOS)}
 
 
-def _lookup(table: dict, code: int, what: str):
-    if code not in table:
-        raise PtpProtocolError(f"Canon {what} code 0x{code:X} is not a known value")
-    return table[code]
+def _unknown(code: int, what: str) -> PtpProtocolError:
+    return PtpProtocolError(f"Canon {what} code 0x{code:X} is not a known value")
 
 
 def canon_shutter_from_code(code: int) -> Fraction:
-    return _lookup(CANON_SHUTTER, code, "ShutterSpeed")
+    if code not in CANON_SHUTTER:
+        raise _unknown(code, "ShutterSpeed")
+    return CANON_SHUTTER[code]
 
 
 def canon_aperture_from_code(code: int) -> float:
-    return _lookup(CANON_APERTURE, code, "Aperture")
+    if code not in CANON_APERTURE:
+        raise _unknown(code, "Aperture")
+    return CANON_APERTURE[code]
 
 
 def canon_iso_from_code(code: int) -> int:
-    return _lookup(CANON_ISO, code, "ISOSpeed")
+    if code not in CANON_ISO:
+        raise _unknown(code, "ISOSpeed")
+    return CANON_ISO[code]
 
 
-def snap_log(allowed, target: float, decode=lambda v: v):
+def _same(v: Any) -> Any:
+    return v
+
+
+def snap_log(allowed: Iterable[Any], target: float, decode: Callable[[Any], Any] = _same) -> Any:
     """The allowed raw value whose decoded value is nearest ``target`` in log scale."""
-    allowed = list(allowed)
-    if not allowed:
+    choices = list(allowed)
+    if not choices:
         raise PtpLocalError("the camera allows no values for this property")
     if target <= 0:
         raise PtpLocalError(f"requested value {target} must be > 0")
 
-    def dist(v):
+    def dist(v: Any) -> float:
         try:
             d = float(decode(v))
         except PtpProtocolError:
             return math.inf
         return abs(math.log(d / target)) if d > 0 else math.inf
-    best = min(allowed, key=dist)
+    best = min(choices, key=dist)
     if dist(best) == math.inf:
         raise PtpLocalError("the camera allows no usable values for this property")
     return best
 
 
-def snap_desc(desc: DevicePropDesc, target: float, decode=lambda v: v, encode=lambda t: t):
+def snap_desc(desc: DevicePropDesc, target: float, decode: Callable[[Any], Any] = _same,
+              encode: Callable[[float], Any] = _same) -> Any:
     """Snap ``target`` (in decoded units: seconds, f-number, ISO) to a DevicePropDesc:
     enumeration → the member nearest in log scale; range → ``encode(target)`` clamped to
     [min, max] and rounded to the step; no form → ``encode(target)``. Returns the raw value."""
@@ -148,7 +162,6 @@ def snap_desc(desc: DevicePropDesc, target: float, decode=lambda v: v, encode=la
     return value
 
 
-
 @dataclass(frozen=True)
 class Exposure:
     """What a camera reports it will expose with: ``exposure_s`` (exact nominal Fraction,
@@ -158,6 +171,6 @@ class Exposure:
     f_number: float
     iso: int
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         from rigs.exposure import format_exposure
         return {"exposure_s": format_exposure(self.exposure_s), "f_number": self.f_number, "iso": self.iso}

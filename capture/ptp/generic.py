@@ -10,11 +10,12 @@ Vendor drivers (:mod:`capture.ptp.canon`, :mod:`capture.ptp.nikon`) subclass
 from __future__ import annotations
 
 from fractions import Fraction
+from typing import Any, Callable
 
 from capture.errors import PtpLocalError, PtpRemoteError
 from capture.ptp import exposure as X
-from capture.ptp.client import PtpClient
-from capture.ptp.codec import DeviceInfo, DevicePropDesc
+from capture.ptp.client import PtpClient, Sink
+from capture.ptp.codec import DeviceInfo, DevicePropDesc, ObjectInfo
 from capture.ptp.codes import DataType, DevicePropCode as P, OperationCode as OC
 from capture.ptp.session import Event
 
@@ -26,7 +27,7 @@ class GenericDriver:
         self.client = client
         self.info = info
         self._types: dict[int, int] = {}
-        self.object_cache: dict = {}
+        self.object_cache: dict[int, ObjectInfo | None] = {}
 
     # ---- capabilities
     def has_op(self, op: int) -> bool:
@@ -48,12 +49,13 @@ class GenericDriver:
         self._types[prop] = d.datatype
         return d
 
-    def value(self, prop: int):
+    def value(self, prop: int) -> Any:
         if prop not in self._types:
             return self.desc(prop).current
         return self.client.get_device_prop_value(prop, self._types[prop])
 
-    def _set(self, prop: int, target: float, decode, encode, what: str):
+    def _set(self, prop: int, target: float, decode: Callable[[Any], Any],
+             encode: Callable[[float], Any], what: str) -> None:
         if not self.has_prop(prop):
             raise PtpLocalError(f"camera {self.info.model!r} has no {what} property (0x{prop:04X})")
         d = self.desc(prop)
@@ -65,15 +67,19 @@ class GenericDriver:
             self.client.set_device_prop_value(prop, d.datatype, raw)
 
     # ---- exposure
-    exposure_prop = P.ExposureTime
+    @property
+    def exposure_prop(self) -> int:
+        """The property the exposure time is set through."""
+        return P.ExposureTime
 
-    def decode_exposure(self, v) -> Fraction:
+    def decode_exposure(self, v: int) -> Fraction:
         return X.units_to_exposure(v)
 
-    def encode_exposure(self, t) -> int:
+    def encode_exposure(self, t: Fraction) -> int:
         return X.exposure_to_units(Fraction(t))
 
-    def set_exposure(self, exposure_s=None, f_number=None, iso=None) -> X.Exposure:
+    def set_exposure(self, exposure_s: X.Seconds | None = None, f_number: float | None = None,
+                     iso: float | None = None) -> X.Exposure:
         if exposure_s is not None:
             self._set(self.exposure_prop, float(exposure_s), self.decode_exposure,
                       lambda t: self.encode_exposure(Fraction(t).limit_denominator(100000)), "exposure time")
@@ -97,7 +103,7 @@ class GenericDriver:
         return self.client.poll_events(timeout_s)
 
     # ---- objects
-    def get_partial(self, handle: int, offset: int, size: int, sink) -> int:
+    def get_partial(self, handle: int, offset: int, size: int, sink: Sink) -> int:
         return self.client.get_partial_object(handle, offset, size, sink)
 
     def can_partial(self) -> bool:

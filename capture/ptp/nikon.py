@@ -10,17 +10,20 @@ from __future__ import annotations
 
 import struct
 import time
+from fractions import Fraction
+from typing import Sequence
 
 from capture.errors import DeviceBusyError, PtpProtocolError, PtpRemoteError
 from capture.ptp import exposure as X
 from capture.ptp.client import DATASET_MAX
+from capture.ptp.codec import Buffer
 from capture.ptp.codes import DevicePropCode as P, NikonOperation as NO, NikonProp as NP
 from capture.ptp.codes import ResponseCode as RC
 from capture.ptp.generic import GenericDriver
 from capture.ptp.session import Event
 
 
-def parse_check_event(data) -> list[Event]:
+def parse_check_event(data: Buffer | None) -> list[Event]:
     mv = memoryview(data or b"\0\0")
     if len(mv) < 2:
         raise PtpProtocolError("Nikon CheckEvent: data shorter than its 2-byte count")
@@ -31,7 +34,7 @@ def parse_check_event(data) -> list[Event]:
             (struct.unpack_from("<HI", mv, 2 + 6 * i) for i in range(n))]
 
 
-def encode_check_event(events) -> bytes:
+def encode_check_event(events: Sequence[Event]) -> bytes:
     return struct.pack("<H", len(events)) + b"".join(
         struct.pack("<HI", e.code, e.params[0] if e.params else 0) for e in events)
 
@@ -42,15 +45,15 @@ class NikonDriver(GenericDriver):
     poll_interval_s = 0.02
 
     @property
-    def exposure_prop(self):
+    def exposure_prop(self) -> int:
         return NP.ExposureTime if self.has_prop(NP.ExposureTime) else P.ExposureTime
 
-    def decode_exposure(self, v):
+    def decode_exposure(self, v: int) -> Fraction:
         if self.exposure_prop == NP.ExposureTime:
             return X.nikon_decode_exposure(v)
         return X.units_to_exposure(v)
 
-    def encode_exposure(self, t):
+    def encode_exposure(self, t: Fraction) -> int:
         if self.exposure_prop == NP.ExposureTime:
             return X.nikon_encode_exposure(t)
         return X.exposure_to_units(t)

@@ -19,11 +19,13 @@ import struct
 import uuid
 from collections import deque
 from dataclasses import dataclass
+from typing import Sequence, Union
 
 from capture.errors import PtpLocalError, PtpProtocolError
 from capture.ptp.codes import PtpIpPacket as T
+from capture.ptp.codec import Buffer
 from capture.ptp.session import (NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
-                                 Response, check_params)
+                                 Response, WireEvent, NeedData, as_view, check_params)
 
 PROTOCOL_VERSION = 0x00010000   # major 1, minor 0 (u16 minor then u16 major on the wire)
 HEADER = struct.Struct("<II")
@@ -75,6 +77,10 @@ class ProbeResponse:
     pass
 
 
+PtpIpEvent = Union[WireEvent, InitCommandRequest, InitCommandAck, InitEventRequest, InitEventAck,
+                   InitFail, Cancel, ProbeRequest, ProbeResponse]
+
+
 def _name(body: memoryview, off: int, what: str) -> tuple[str, int]:
     """A NUL-terminated UTF-16LE name starting at ``off`` → (text, offset after the NUL)."""
     end = off
@@ -101,11 +107,11 @@ class PtpIpParser:
         self._data_left = 0
         self._data_tid = 0
         self._data_end = False
-        self._pending: deque = deque()
+        self._pending: deque[PtpIpEvent] = deque()
 
-    def receive_data(self, data) -> None:
+    def receive_data(self, data: Buffer) -> None:
         if data:
-            self._chunks.append(memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data))
+            self._chunks.append(as_view(data))
 
     def _consume(self, n: int) -> None:
         mv = self._chunks[0]
@@ -114,7 +120,7 @@ class PtpIpParser:
         else:
             self._chunks[0] = mv[n:]
 
-    def next_event(self):
+    def next_event(self) -> PtpIpEvent | NeedData:
         if self._pending:
             return self._pending.popleft()
         while True:
@@ -163,14 +169,14 @@ class PtpIpParser:
             self._hdr += take
             self._consume(len(take))
 
-    def _control(self, ptype: int, b: memoryview):
+    def _control(self, ptype: int, b: memoryview) -> PtpIpEvent:
         n = len(b)
 
-        def need(k, name):
+        def need(k: int, name: str) -> None:
             if n < k:
                 raise PtpProtocolError(f"{self.what}: {name} packet body of {n} bytes, need ≥ {k}")
 
-        def params(off):
+        def params(off: int) -> tuple[int, ...]:
             if (n - off) % 4 or (n - off) > 20:
                 raise PtpProtocolError(f"{self.what}: parameter block of {n - off} bytes is not 0..5 u32")
             return tuple(struct.unpack_from(f"<{(n - off) // 4}I", b, off))
@@ -279,26 +285,26 @@ class PtpIpFraming:
         return _pkt(T.Cancel, struct.pack("<I", tid))
 
     @staticmethod
-    def command(code: int, tid: int, params=(), data_phase: int | None = 1) -> bytes:
+    def command(code: int, tid: int, params: Sequence[int] = (), data_phase: int | None = 1) -> bytes:
         check_params(params)
         return _pkt(T.OperationRequest, struct.pack(f"<IHI{len(params)}I", data_phase or 1, code, tid, *params))
 
     @staticmethod
-    def response(code: int, tid: int, params=()) -> bytes:
+    def response(code: int, tid: int, params: Sequence[int] = ()) -> bytes:
         check_params(params)
         return _pkt(T.OperationResponse, struct.pack(f"<HI{len(params)}I", code, tid, *params))
 
     @staticmethod
-    def event(code: int, tid: int, params=()) -> bytes:
+    def event(code: int, tid: int, params: Sequence[int] = ()) -> bytes:
         check_params(params)
         return _pkt(T.Event, struct.pack(f"<HI{len(params)}I", code, tid, *params))
 
     @classmethod
-    def data(cls, code: int, tid: int, payload) -> list:
+    def data(cls, code: int, tid: int, payload: Buffer) -> list[Buffer]:
         """Start Data + Data… + End Data, payload slices not copied."""
         mv = memoryview(payload).cast("B") if not isinstance(payload, (bytes, bytearray)) else memoryview(payload)
         n = len(mv)
-        out = [_pkt(T.StartData, struct.pack("<IQ", tid, n))]
+        out: list[Buffer] = [_pkt(T.StartData, struct.pack("<IQ", tid, n))]
         off = 0
         while n - off > cls.chunk:
             out.append(HEADER.pack(12 + cls.chunk, T.Data) + struct.pack("<I", tid))

@@ -39,11 +39,9 @@ from enum import Enum
 from typing import NoReturn, Sequence, Union
 
 from capture.errors import PtpLocalError, PtpProtocolError
-from capture.ptp.codec import CONTAINER_HEADER_SIZE, MAX_PARAMS, container_header, decode_header
+from capture.ptp.codec import (CONTAINER_HEADER_SIZE, MAX_PARAMS, Buffer, container_header,
+                               decode_header)
 from capture.ptp.codes import CanonOperation, ContainerType, OperationCode, ResponseCode, op_name
-
-#: what a parser accepts and an encoder may return: bytes-like, not copied
-Buffer = Union[bytes, bytearray, memoryview]
 
 
 # --------------------------------------------------------------------------- wire events
@@ -91,7 +89,7 @@ class Event:
 WireEvent = Union[Command, DataStart, DataChunk, DataEnd, Response, Event]
 
 
-class _NeedData(Enum):
+class NeedData(Enum):
     # a one-member enum, so that ``ev is NEED_DATA`` narrows the type (PEP 484 singletons)
     NEED_DATA = "NEED_DATA"
 
@@ -99,7 +97,7 @@ class _NeedData(Enum):
         return "NEED_DATA"
 
 
-NEED_DATA = _NeedData.NEED_DATA
+NEED_DATA = NeedData.NEED_DATA
 
 
 def as_view(data: Buffer) -> memoryview:
@@ -129,7 +127,7 @@ class ContainerParser:
         if data:
             self._chunks.append(as_view(data))
 
-    def next_event(self) -> WireEvent | _NeedData:
+    def next_event(self) -> WireEvent | NeedData:
         if self._pending:
             return self._pending.popleft()
         while True:

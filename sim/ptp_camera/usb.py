@@ -14,7 +14,8 @@ from collections import deque
 from typing import TYPE_CHECKING, Any, Iterable
 
 from capture.errors import DisconnectedError, PtpProtocolError, TransportTimeout
-from capture.ptp.session import NEED_DATA, Buffer, ContainerParser, UsbFraming
+from capture.ptp.codec import Buffer
+from capture.ptp.session import NEED_DATA, ContainerParser, UsbFraming
 from sim.ptp_camera.link import Link
 
 if TYPE_CHECKING:
