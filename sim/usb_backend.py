@@ -50,6 +50,7 @@ class _Dev:
         self.endpoint: UsbEndpoint | None = None
         self.cur: list = []          # remaining buffers of the current IN transfer
         self.zlp = False             # a zero-length packet is owed after the current transfer
+        self.truncated = False       # the current transfer is cut short by a dropped link
         self.config = 0
         self.strings = {1: camera.device_info().manufacturer, 2: camera.device_info().model,
                         3: camera.serial}
@@ -175,7 +176,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
             dev_handle.cur = [memoryview(b).cast("B") if not isinstance(b, bytes) else memoryview(b) for b in t]
             total = sum(len(b) for b in dev_handle.cur)
             dev_handle.zlp = total > 0 and total % self.max_packet == 0
-            dev_handle.truncated = endpoint.out and endpoint.out[0] is None
+            dev_handle.truncated = bool(endpoint.out) and endpoint.out[0] is None
         mv = memoryview(buff).cast("B")
         n = 0
         while dev_handle.cur and n < len(mv):
@@ -187,7 +188,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
                 dev_handle.cur.pop(0)
             else:
                 dev_handle.cur[0] = b[k:]
-        if not dev_handle.cur and getattr(dev_handle, "truncated", False):
+        if not dev_handle.cur and dev_handle.truncated:
             dev_handle.zlp = False   # a dropped link sends no ZLP
         return n
 

@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable, Protocol, Sequence, Union
 from capture.errors import (DeviceBusyError, DisconnectedError, PtpLocalError, PtpProtocolError,
                             PtpRemoteError, TransportError)
 from capture.ptp import codec
-from capture.ptp.codes import DataType, OperationCode as OC, ResponseCode as RC, op_name
+from capture.ptp.codes import OperationCode as OC, ResponseCode as RC, op_name
 from capture.ptp.ptpip import PtpIpFraming
 from capture.ptp.codec import Buffer
 from capture.ptp.session import (NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
@@ -241,4 +241,4 @@ class PtpClient:
         self.transact(OC.SetDevicePropValue, (prop,), codec.encode_value(datatype, value))
 
 
-__all__ = ["PtpClient", "DATASET_MAX", "DataType"]
+__all__ = ["PtpClient", "PtpTransport", "Sink", "DATASET_MAX"]

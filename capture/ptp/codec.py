@@ -134,9 +134,6 @@ class Reader:
             return self.array(dtype, name)
         raise PtpProtocolError(f"{self.what}: {name}: unknown data type 0x{dtype:04X}")
 
-    def end(self) -> None:
-        """Datasets may carry vendor trailing bytes; nothing to check (kept for symmetry)."""
-
 
 def encode_string(text: str) -> bytes:
     """Encode a PTP string (≤ 254 UCS-2 units plus the NUL)."""

@@ -7,8 +7,8 @@ Objects
 -------
 ContainerType, DataType, OperationCode, ResponseCode, EventCode, DevicePropCode,
 ObjectFormat, VendorExtension, CanonOperation, CanonProp, CanonEvent, NikonOperation,
-NikonProp, PtpIpPacket, UsbClassRequest; ``op_name``, ``response_name``, ``event_name``,
-``prop_name``, ``format_name``.
+NikonProp, PtpIpPacket, UsbClassRequest; ``op_name``, ``response_name``,
+``format_name``.
 """
 
 from __future__ import annotations
@@ -424,14 +424,6 @@ def op_name(code: int) -> str:
 def response_name(code: int) -> str:
     """Name of a response code (every standard code is named)."""
     return _name((ResponseCode,), code)
-
-
-def event_name(code: int) -> str:
-    return _name((EventCode, CanonEvent), code)
-
-
-def prop_name(code: int) -> str:
-    return _name((DevicePropCode, CanonProp, NikonProp), code)
 
 
 def format_name(code: int) -> str:

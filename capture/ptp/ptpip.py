@@ -16,7 +16,6 @@ PtpIpFraming         encoders (both roles); ``PROTOCOL_VERSION``
 from __future__ import annotations
 
 import struct
-import uuid
 from collections import deque
 from dataclasses import dataclass
 from typing import Sequence, Union
@@ -244,10 +243,6 @@ class PtpIpFraming:
 
     name = "ptpip"
     chunk = 1 << 20
-
-    @staticmethod
-    def new_guid() -> bytes:
-        return uuid.uuid4().bytes
 
     @staticmethod
     def init_command_request(guid: bytes, name: str, version: int = PROTOCOL_VERSION) -> bytes:

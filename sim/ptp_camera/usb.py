@@ -30,6 +30,7 @@ class UsbEndpoint:
     def __init__(self, camera: VirtualPtpCamera):
         self.camera = camera
         self.link = Link(camera, UsbFraming)
+        self.conn = self.link.conn      # its session and event queues (a rig's unplug drops it)
         self.parser = ContainerParser("host→camera container")
         self.out: deque[list[Any] | None] = deque()
         self.dead = False
@@ -90,7 +91,7 @@ class UsbEndpoint:
     def host_read_event(self, timeout_s: float) -> bytes | None:
         if self.dead:
             raise DisconnectedError("virtual camera: link dropped")
-        ev = self.link.conn.wait_event(timeout_s)
+        ev = self.conn.wait_event(timeout_s)
         return None if ev is None else UsbFraming.event(ev.code, ev.transaction_id, ev.params)
 
     def host_cancel(self, tid: int) -> None:
