@@ -6,6 +6,11 @@ camera's GUID and friendly name; Init Event Request with that number → its eve
 connection; Probe Request → Probe Response). Interoperates with libgphoto2's initiator
 (``gphoto2 --port ptpip:127.0.0.1:PORT``) and with :mod:`capture.transport.ptpip`.
 
+Each command connection is one link of the camera (``camera.open_link(PtpIpFraming)``): the
+responder's side of capture's transaction table; a host that breaks it loses the
+connection, and the reason lands in ``errors``. The server imports nothing from
+:mod:`sim.ptp_camera`: it serves the camera it is given.
+
 Objects
 -------
 PtpIpServer(camera, host="127.0.0.1", port=0)  — ``start() -> (host, port)``, ``stop()``,

@@ -229,3 +229,29 @@ def test_any_event_sequence_is_accepted_or_a_protocol_error(events, max_in):
             assert i.data_received <= max_in
     except PtpProtocolError:
         assert i.state is TxState.ERROR
+
+
+_host_events = st.one_of(
+    st.builds(Command, st.sampled_from([OC.GetObject, OC.SetDevicePropValue]), st.integers(0, 3),
+              st.just(()), st.sampled_from([None, 1, 2])),
+    st.builds(DataStart, st.just(0x1016), st.integers(0, 3), st.one_of(st.none(), st.integers(0, 20))),
+    st.builds(lambda t, b: DataChunk(t, memoryview(b)), st.integers(0, 3), st.binary(max_size=8)),
+    st.builds(DataEnd, st.integers(0, 3)),
+    st.builds(Response, st.just(0x2001), st.integers(0, 3)),
+    st.builds(Event, st.just(0x4002), st.integers(0, 3), st.just((1,))))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_host_events, max_size=8))
+def test_any_host_sequence_is_accepted_or_a_protocol_error(events):
+    """The responder side: whatever a host sends is accepted within the limit or raises
+    PtpProtocolError (then ERROR) — nothing else."""
+    r = Responder(max_data_out=12)
+    try:
+        for e in events:
+            r.receive(e)
+            assert r.data_received <= 12
+            if r.state is TxState.SENT:     # answer at once, as the camera does
+                r.send(Response(0x2001, r.tid))
+    except PtpProtocolError:
+        assert r.state is TxState.ERROR
