@@ -222,6 +222,10 @@ class Role(Enum):
     INITIATOR = "initiator"     # the host: sends commands (and data out)
     RESPONDER = "responder"     # the camera: sends data in, responses and events
 
+    # members compare by identity, so identity hashing agrees (and is C-fast: every wire
+    # event looks its row up)
+    __hash__ = object.__hash__
+
 
 class TxState(Enum):
     IDLE = "idle"                       # no transaction (session open or not is tracked apart)
@@ -231,6 +235,8 @@ class TxState(Enum):
     DATA_IN = "data_in"                 # the responder is sending the data phase
     AWAIT_RESPONSE = "await_response"
     ERROR = "error"
+
+    __hash__ = object.__hash__      # as Role's
 
 
 IDLE = TxState.IDLE
@@ -264,6 +270,9 @@ TRANSITIONS: dict[tuple[Role, TxState], dict[type, TxState]] = {
                                           DataEnd: TxState.AWAIT_RESPONSE,  # PTP/IP empty End Data
                                           Response: IDLE},
 }
+
+
+_NO_ROW: dict[type, TxState] = {}
 
 
 def event_key(ev: WireEvent) -> type:
@@ -318,12 +327,13 @@ class Transaction:
     # ---- transitions
     def _step(self, sender: Role, ev: WireEvent) -> None:
         local = sender is self.our_role
-        kind = type(ev).__name__
         if local and self.state is TxState.ERROR:
-            raise PtpLocalError(f"cannot send {kind}: the PTP session is in ERROR after a protocol "
-                                f"violation: reopen the camera")
-        nxt = TRANSITIONS.get((sender, self.state), {}).get(event_key(ev))
+            raise PtpLocalError(f"cannot send {type(ev).__name__}: the PTP session is in ERROR after "
+                                f"a protocol violation: reopen the camera")
+        nxt = TRANSITIONS.get((sender, self.state), _NO_ROW).get(
+            event_key(ev) if type(ev) is Command else type(ev))
         if nxt is None:
+            kind = type(ev).__name__
             by = "" if local else f" (sent by the {self._peer_name})"
             self._violation(local, f"{kind} not allowed while {self.state.value} in {op_name(self.code)}{by}")
         if isinstance(ev, Event):
@@ -338,27 +348,27 @@ class Transaction:
             self._track_session(ev)
 
     def _check_data(self, local: bool, ev: DataStart | DataChunk | DataEnd | Response) -> None:
-        op = op_name(self.code)
+        def fail(msg: str) -> NoReturn:     # the operation is named only when it fails
+            self._violation(local, f"{op_name(self.code)}: {msg}")
+
         if ev.transaction_id != self.tid:
-            self._violation(local, f"{op}: {type(ev).__name__} for transaction {ev.transaction_id}, "
-                                   f"expected {self.tid}")
+            fail(f"{type(ev).__name__} for transaction {ev.transaction_id}, expected {self.tid}")
         limit = None if local else self.max_data_from_peer
         if isinstance(ev, DataStart):
             if limit is not None and limit <= 0:
-                self._violation(local, f"{op}: {self._peer_name} sent a data phase this operation does not have")
+                fail(f"{self._peer_name} sent a data phase this operation does not have")
             if limit is not None and ev.total is not None and ev.total > limit:
-                self._violation(local, f"{op}: data phase of {ev.total} bytes exceeds the {limit} bytes expected")
+                fail(f"data phase of {ev.total} bytes exceeds the {limit} bytes expected")
             self.data_total = ev.total
         elif isinstance(ev, DataChunk):
             self.data_received += len(ev.data)
             if (limit is not None and self.data_received > limit) or (
                     self.data_total is not None and self.data_received > self.data_total):
-                self._violation(local, f"{op}: data phase overran: {self.data_received} bytes, "
-                                       f"announced {self.data_total}, limit {limit}")
+                fail(f"data phase overran: {self.data_received} bytes, announced {self.data_total}, "
+                     f"limit {limit}")
         elif isinstance(ev, DataEnd) and self.state in (TxState.DATA_IN, TxState.DATA_OUT):
             if self.data_total is not None and self.data_received != self.data_total:
-                self._violation(local, f"{op}: data phase ended after {self.data_received} of "
-                                       f"{self.data_total} announced bytes")
+                fail(f"data phase ended after {self.data_received} of {self.data_total} announced bytes")
 
     def _track_session(self, resp: Response) -> None:
         if self.code == OperationCode.OpenSession and resp.code in (ResponseCode.OK,
