@@ -21,12 +21,16 @@ from __future__ import annotations
 import errno
 import struct
 from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import usb.backend
 import usb.core
 
 from capture.errors import DisconnectedError, TransportTimeout
-from sim.ptp_camera import UsbEndpoint, VirtualPtpCamera
+
+if TYPE_CHECKING:   # cameras are passed in; each makes its own endpoint (usb_endpoint())
+    from sim.ptp_camera.device import VirtualPtpCamera
+    from sim.ptp_camera.usb import UsbEndpoint
 
 EP_OUT, EP_IN, EP_INT = 0x01, 0x82, 0x83
 VENDOR_IDS = {"generic": (0x1D6B, 0x0104), "canon": (0x04A9, 0x3199), "nikon": (0x04B0, 0x0422)}
@@ -46,6 +50,7 @@ class _Dev:
         self.endpoint: UsbEndpoint | None = None
         self.cur: list = []          # remaining buffers of the current IN transfer
         self.zlp = False             # a zero-length packet is owed after the current transfer
+        self.truncated = False       # the current transfer is cut short by a dropped link
         self.config = 0
         self.strings = {1: camera.device_info().manufacturer, 2: camera.device_info().model,
                         3: camera.serial}
@@ -116,7 +121,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
     def claim_interface(self, dev_handle, intf):
         # claiming opens a fresh link to the camera (a new "connection": no session yet)
         if dev_handle.endpoint is None or dev_handle.endpoint.dead:
-            dev_handle.endpoint = UsbEndpoint(dev_handle.camera)
+            dev_handle.endpoint = dev_handle.camera.usb_endpoint()
             dev_handle.cur, dev_handle.zlp = [], False
 
     def release_interface(self, dev_handle, intf):
@@ -171,7 +176,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
             dev_handle.cur = [memoryview(b).cast("B") if not isinstance(b, bytes) else memoryview(b) for b in t]
             total = sum(len(b) for b in dev_handle.cur)
             dev_handle.zlp = total > 0 and total % self.max_packet == 0
-            dev_handle.truncated = endpoint.out and endpoint.out[0] is None
+            dev_handle.truncated = bool(endpoint.out) and endpoint.out[0] is None
         mv = memoryview(buff).cast("B")
         n = 0
         while dev_handle.cur and n < len(mv):
@@ -183,7 +188,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
                 dev_handle.cur.pop(0)
             else:
                 dev_handle.cur[0] = b[k:]
-        if not dev_handle.cur and getattr(dev_handle, "truncated", False):
+        if not dev_handle.cur and dev_handle.truncated:
             dev_handle.zlp = False   # a dropped link sends no ZLP
         return n
 

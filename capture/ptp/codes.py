@@ -7,8 +7,8 @@ Objects
 -------
 ContainerType, DataType, OperationCode, ResponseCode, EventCode, DevicePropCode,
 ObjectFormat, VendorExtension, CanonOperation, CanonProp, CanonEvent, NikonOperation,
-NikonProp, PtpIpPacket, UsbClassRequest; ``op_name``, ``response_name``, ``event_name``,
-``prop_name``, ``format_name``.
+NikonProp, PtpIpPacket, UsbClassRequest; ``op_name``, ``response_name``,
+``format_name``.
 """
 
 from __future__ import annotations
@@ -407,10 +407,10 @@ USB_STILL_IMAGE_CLASS = (6, 1, 1)
 PTPIP_PORT = 15740
 
 
-def _name(tables, code: int) -> str:
+def _name(tables: tuple[type[IntEnum], ...], code: int) -> str:
     for t in tables:
         try:
-            return t(code).name
+            return str(t(code).name)
         except ValueError:
             continue
     return f"0x{code:04X}(unnamed)"
@@ -424,14 +424,6 @@ def op_name(code: int) -> str:
 def response_name(code: int) -> str:
     """Name of a response code (every standard code is named)."""
     return _name((ResponseCode,), code)
-
-
-def event_name(code: int) -> str:
-    return _name((EventCode, CanonEvent), code)
-
-
-def prop_name(code: int) -> str:
-    return _name((DevicePropCode, CanonProp, NikonProp), code)
 
 
 def format_name(code: int) -> str:
