@@ -109,7 +109,7 @@ def accuracy(rig):
         row = {}
         try:
             res = recover_lighting(img, board=rig.probe, camera=cam, env_width=512)
-        except Exception as exc:  # report, do not hide: the table says what failed
+        except Exception as exc:  # noqa: BLE001 - report, do not hide: the table says what failed
             table[name] = {"error": str(exc)}
             continue
         row["recover_s"] = time.perf_counter() - t

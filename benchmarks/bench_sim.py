@@ -79,7 +79,8 @@ def main() -> int:
         _ = world.albedo, world.mesh_path, world.lighting(3)
         img, dt = _t(lambda: world.radiance("structure", 3))
         W, H = st.structure_size
-        rows.append({"what": "structure view (sunny-afternoon)", "size": f"{W}×{H} @ {st.spp} spp, depth {st.max_depth}",
+        rows.append({"what": "structure view (sunny-afternoon)",
+                     "size": f"{W}×{H} @ {st.spp} spp, depth {st.max_depth}",
                      "seconds": round(dt, 2), "cpu_s": round(CPU[0], 2),
                      "msamples_per_s": round(W * H * st.spp / dt / 1e6, 2)})
         _, dt = _t(lambda: world.radiance("structure", 6))

@@ -122,7 +122,7 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
             os.fsync(fh.fileno())
         os.replace(tmp, p)
         fsync_dir(p.parent)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - the OpenEXR binding raises bare RuntimeError/TypeError
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise ExrError(f"{p}: cannot write EXR: {exc}") from None
@@ -153,7 +153,7 @@ def read_exr(path: str | os.PathLike, *, extra_channels: bool = True) -> tuple[n
         f = OpenEXR.File(str(p))
         chans = f.channels()
         header = f.header()
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - the OpenEXR binding raises bare RuntimeError/TypeError
         raise ExrError(f"{p}: not a readable EXR file ({exc})") from None
     if "RGB" in chans:
         rgb = np.asarray(chans["RGB"].pixels, dtype=np.float32)

@@ -147,7 +147,7 @@ def read_exif(path: str | os.PathLike) -> dict[str, Any]:
     with open(path, "rb") as fh:
         try:
             tags = exifread.process_file(fh, details=False)
-        except Exception:  # exifread raises assorted errors on garbage
+        except Exception:  # noqa: BLE001 - exifread raises assorted errors on garbage
             tags = {}
     out: dict[str, Any] = {}
 

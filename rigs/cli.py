@@ -39,7 +39,8 @@ def cmd_check(args: argparse.Namespace) -> int:
         sb = rig.shutterbox
         con.print(f"shutter box: {sb.port} at {sb.baud} baud, {sb.channels} channels")
     if rig.probe:
-        t = Table("#", "kind", "diameter (mm)", "reflectance / albedo", title=f"probe board (camera {rig.probe.camera!r})")
+        t = Table("#", "kind", "diameter (mm)", "reflectance / albedo",
+                  title=f"probe board (camera {rig.probe.camera!r})")
         for i, s in enumerate(rig.probe.spheres):
             val = s.reflectance if s.reflectance is not None else s.albedo
             t.add_row(str(i), s.kind, f"{s.diameter_mm:g}", ", ".join(f"{v:.2f}" for v in val or ()))

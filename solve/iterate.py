@@ -73,7 +73,7 @@ SHAPE_ID = "building"
 TEXTURE_KEY = f"{SHAPE_ID}.bsdf.reflectance.data"
 ESTIMATORS = ("ls", "pooled", "pixel")
 MAX_SEED = 4000
-LS_FLOOR = 1e-3  # the "ls" update's lower clamp (see _ls_update)  # solve.scene.render multiplies the seed by 1000003 (uint32 sampler seed)
+LS_FLOOR = 1e-3  # the "ls" update's lower clamp (see _ls_update)
 
 
 @dataclass(frozen=True)

@@ -280,7 +280,7 @@ def load_scene(d: dict):
         raise SceneError("expected a scene dict (type 'scene')")
     try:
         return mi.load_dict(d)
-    except Exception as exc:  # Mitsuba raises RuntimeError with a multi-line message
+    except Exception as exc:  # noqa: BLE001 - Mitsuba raises RuntimeError with a multi-line message
         first = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
         raise SceneError(f"Mitsuba could not load the scene: {first}") from None
 

@@ -35,7 +35,7 @@ def _probe_llvm() -> str | None:
     try:
         if not dr.has_backend(dr.JitBackend.LLVM):
             return "Dr.Jit found no usable LLVM library (install Debian's libllvm19)"
-    except Exception as exc:  # pragma: no cover - depends on the machine
+    except Exception as exc:  # noqa: BLE001  # pragma: no cover - depends on the machine
         return f"LLVM backend probe failed: {exc}"
     return None
 
@@ -88,7 +88,7 @@ def use_variant(requested: str | None = None) -> str:
                     raise VariantError("cuda_ad_rgb is unavailable: no CUDA device")
             try:
                 mi.set_variant(requested)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - Mitsuba's ImportError/RuntimeError/AttributeError
                 raise VariantError(f"Mitsuba variant {requested!r} is unavailable: {exc}") from None
             _active = requested
             return _active
@@ -98,7 +98,7 @@ def use_variant(requested: str | None = None) -> str:
                 mi.set_variant("llvm_ad_rgb")
                 _active = "llvm_ad_rgb"
                 return _active
-            except Exception as exc:  # pragma: no cover - depends on the machine
+            except Exception as exc:  # noqa: BLE001  # pragma: no cover - depends on the machine
                 reason = str(exc)
         _fallback_reason = reason
         warnings.warn(f"Mitsuba llvm_ad_rgb unavailable ({reason}); using scalar_rgb (slower)",

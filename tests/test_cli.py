@@ -38,7 +38,8 @@ def test_rig_check_bad_is_one_line(tmp_path, capsys):
     assert main(["rig", "check", str(bad)]) == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1
-    assert err.startswith("unlight: error: ") and "camera[0].trigger: expected 'ptp' or 'shutterbox:<n>', got 'usb'" in err
+    assert err.startswith("unlight: error: ")
+    assert "camera[0].trigger: expected 'ptp' or 'shutterbox:<n>', got 'usb'" in err
 
 
 def test_console_script_runs(repo_root):

@@ -249,7 +249,8 @@ def test_demosaic_malvar_beats_bilinear_on_correlated_texture(cfa):
     assert np.percentile(e_h, 95) < 0.7 * np.percentile(e_m, 95)
     # measured samples pass through unchanged
     out = demosaic_Malvar2004(mos, c)
-    np.testing.assert_array_equal(np.take_along_axis(out, np.tile(c, (h // 2, w // 2))[..., None].astype(int), 2)[..., 0], mos)
+    idx = np.tile(c, (h // 2, w // 2))[..., None].astype(int)
+    np.testing.assert_array_equal(np.take_along_axis(out, idx, 2)[..., 0], mos)
 
 
 def test_demosaic_hdr_edge_does_not_ring():

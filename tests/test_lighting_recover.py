@@ -159,7 +159,7 @@ def test_outputs_written(tmp_path, rig, probe_camera, mitsuba_variant):
     from rigs.lighting import load_sun
 
     L, img = render_sky("sunny-afternoon", rig, probe_camera)
-    res = recover_lighting(img, board=rig.probe, camera=probe_camera, env_width=256, out_dir=tmp_path)
+    recover_lighting(img, board=rig.probe, camera=probe_camera, env_width=256, out_dir=tmp_path)
     env, meta = read_exr(tmp_path / "env.exr")
     assert env.shape == (128, 256, 3) and "mask" in meta["channels"]
     sun = load_sun(tmp_path / "sun.json")

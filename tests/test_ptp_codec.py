@@ -246,7 +246,8 @@ def test_ptpip_stream_round_trip_any_split(items, data):
                 expect.append(Event(code, tid, tuple(params[:3])))
             elif kind == "s":
                 raw += PtpIpFraming.init_command_request(bytes(range(16)), "host-é")
-                expect.append(PtpIpParser()._control(1, memoryview(PtpIpFraming.init_command_request(bytes(range(16)), "host-é"))[8:]))
+                req = PtpIpFraming.init_command_request(bytes(range(16)), "host-é")
+                expect.append(PtpIpParser()._control(1, memoryview(req)[8:]))
             else:
                 raw += b"".join(bytes(b) for b in PtpIpFraming.data(code, tid, payload))
                 expect += [DataStart(0, tid, len(payload))] + ([payload] if payload else []) + [DataEnd(tid)]

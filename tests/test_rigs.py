@@ -84,15 +84,18 @@ BAD = [
     (["probe", "spheres", 0, "reflectance"], [0.52, -0.1, 0.52], "probe.spheres[0].reflectance: must be >= 0"),
     (["probe", "spheres", 2, "albedo"], [0.3, 0.31], "probe.spheres[2].albedo: expected [r, g, b]"),
     (["probe", "spheres", 2, "albedo"], [0.3, 0.0, 0.3], "probe.spheres[2].albedo: must be > 0 in every channel"),
-    (["probe", "spheres", 1, "kind"], "glass", "probe.spheres[1].kind: expected one of 'mirror', 'black', 'diffuse', got 'glass'"),
+    (["probe", "spheres", 1, "kind"], "glass",
+     "probe.spheres[1].kind: expected one of 'mirror', 'black', 'diffuse', got 'glass'"),
     (["probe", "spheres", 0, "diameter_mm"], 0, "probe.spheres[0].diameter_mm: must be > 0"),
-    (["probe", "spheres", 0, "albedo"], [0.5, 0.5, 0.5], "probe.spheres[0].albedo: a mirror sphere has 'reflectance', not 'albedo'"),
+    (["probe", "spheres", 0, "albedo"], [0.5, 0.5, 0.5],
+     "probe.spheres[0].albedo: a mirror sphere has 'reflectance', not 'albedo'"),
     (["shutterbox", "baud"], "fast", "shutterbox.baud: expected an integer, got a string"),
     (["site", "latitude_deg"], 123.0, "site.latitude_deg: must be <= 90"),
 ]
 
 
-@pytest.mark.parametrize("path,value,message", BAD, ids=[m.split(":")[0] + "-" + str(i) for i, (_, _, m) in enumerate(BAD)])
+@pytest.mark.parametrize("path,value,message", BAD,
+                         ids=[m.split(":")[0] + "-" + str(i) for i, (_, _, m) in enumerate(BAD)])
 def test_bad_rig_messages(tmp_path, path, value, message):
     doc = copy.deepcopy(_base())
     _set(doc, path, value)

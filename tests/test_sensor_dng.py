@@ -10,6 +10,8 @@ import exifread
 import numpy as np
 import pytest
 import rawpy
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from calibrate.color import camera_neutral, camera_to_rec709, rec709_to_camera
 from sim.dng import DngError, write_dng
@@ -163,10 +165,6 @@ def test_errors():
         write_dng(np.zeros((4, 4), np.float32), make="a", model="b", cfa="RGGB", black_level=0,
                   white_level=1, color_matrix=np.eye(3), as_shot_neutral=[1, 1, 1],
                   exposure_s=Fraction(1, 2), f_number=2, iso=100)
-
-
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

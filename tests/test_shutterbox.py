@@ -120,7 +120,7 @@ class Raw:
         """Whatever non-comment bytes arrive within wait_s (expect none)."""
         time.sleep(wait_s)
         data = self.port.read(4096)
-        return b"".join(l for l in data.splitlines(keepends=True) if not l.startswith(b"#"))
+        return b"".join(ln for ln in data.splitlines(keepends=True) if not ln.startswith(b"#"))
 
     def close(self) -> None:
         self.port.close()

@@ -28,7 +28,7 @@ def test_firmware_compiles_for_atmega328p(tmp_path, channels):
     assert r.returncode == 0, r.stdout + r.stderr
     hexfile = tmp_path / "shutterbox.hex"
     lines = hexfile.read_text().splitlines()
-    assert lines and all(l.startswith(":") for l in lines) and lines[-1] == ":00000001FF"
+    assert lines and all(ln.startswith(":") for ln in lines) and lines[-1] == ":00000001FF"
     size = subprocess.run(["avr-size", str(tmp_path / "shutterbox.elf")], capture_output=True,
                           text=True, check=True).stdout.splitlines()[1].split()
     text, data, bss = (int(v) for v in size[:3])

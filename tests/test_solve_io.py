@@ -75,7 +75,8 @@ _DELETE = object()
 def _no_uv_mesh(tmp):
     hdr = "ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n" \
           "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-    (tmp / "nouv.ply").write_bytes(hdr.encode() + np.zeros(9, "<f4").tobytes() + b"\x03" + np.arange(3, dtype="<i4").tobytes())
+    (tmp / "nouv.ply").write_bytes(hdr.encode() + np.zeros(9, "<f4").tobytes() + b"\x03"
+                                   + np.arange(3, dtype="<i4").tobytes())
     return "nouv.ply"
 
 

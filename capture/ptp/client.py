@@ -161,7 +161,8 @@ class PtpClient:
                 out.append(ev)
                 wait = 0.0
             else:
-                raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} on the event pipe")
+                raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} "
+                                       "on the event pipe")
 
     # ------------------------------------------------------------------ operations
     def get_device_info(self) -> codec.DeviceInfo:

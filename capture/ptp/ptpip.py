@@ -138,7 +138,8 @@ class PtpIpParser:
                     raise PtpProtocolError(f"{self.what}: packet length {length} is shorter than its 8-byte header")
                 if ptype in (T.Data, T.EndData):
                     if length < 12:
-                        raise PtpProtocolError(f"{self.what}: {T(ptype).name} packet of {length} bytes has no transaction id")
+                        raise PtpProtocolError(f"{self.what}: {T(ptype).name} packet of {length} bytes "
+                                               "has no transaction id")
                     if len(self._hdr) >= 12:
                         tid = struct.unpack_from("<I", self._hdr, 8)[0]
                         self._hdr.clear()
