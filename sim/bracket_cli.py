@@ -20,10 +20,10 @@ import hashlib
 import json
 from pathlib import Path
 
-from rigs.errors import UnlightError
+from rigs.errors import UsageError
 
 
-class BracketCliError(UnlightError):
+class BracketCliError(UsageError):
     """Bad arguments to ``unlight sim bracket``."""
 
 

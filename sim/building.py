@@ -32,6 +32,7 @@ Public objects
 - :func:`write_ply`, :func:`read_ply` (binary little-endian PLY; per-face ``part`` and
   ``chart`` labels in a ``<name>.labels.npz`` sidecar, :func:`labels_path`)
 - :func:`rasterize_atlas` — which triangle covers each texel centre (texture baking, tests)
+- :func:`texel_labels` — which part of the building each texel of a texture belongs to
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 
 PART_NAMES = ("ground", "step", "column", "capital", "cella", "entablature", "cornice",
               "pediment", "roof")
@@ -62,7 +63,7 @@ DIMENSIONS = {
 }
 
 
-class BuildingError(UnlightError):
+class BuildingError(SimError):
     """Bad building parameters or an unreadable mesh file."""
 
 
@@ -662,3 +663,34 @@ def chart_coverage(mesh: Mesh, width: int, height: int, *, samples: int = 2) -> 
         t, _ = rasterize_atlas(sub, width, height, samples=samples)
         count += t >= 0
     return count
+
+
+def texel_labels(mesh: Mesh, width: int, height: int) -> dict[str, np.ndarray]:
+    """The texels of a ``width`` × ``height`` texture that each part of the building covers.
+
+    A texel belongs to the part of the triangle covering its centre
+    (:func:`rasterize_atlas`); gutter texels belong to no part.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        With per-face part labels (:attr:`Mesh.face_part`).
+    width, height : int
+        The texture's size in texels (any size: the atlas is resolution-independent).
+
+    Returns
+    -------
+    dict of str to (height, width) bool
+        One mask per name of :data:`PART_NAMES`, in that order; the masks are disjoint.
+
+    Raises
+    ------
+    BuildingError
+        A size is not a positive integer.
+    """
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise BuildingError(f"texel_labels: {name} must be a positive integer, got {v!r}")
+    tri, _ = rasterize_atlas(mesh, int(width), int(height))
+    part = np.where(tri >= 0, mesh.face_part[np.maximum(tri, 0)].astype(np.int16), -1)
+    return {name: part == k for k, name in enumerate(PART_NAMES)}

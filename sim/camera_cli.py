@@ -8,11 +8,15 @@ import json
 import sys
 import time
 
-from rigs.errors import UnlightError
+from rigs.errors import SimError, UsageError
 
 
-class SimCameraError(UnlightError):
-    """Bad ``unlight sim camera`` arguments (address, port in use)."""
+class SimCameraError(UsageError):
+    """Bad ``unlight sim camera`` arguments (the ``--ptpip`` address)."""
+
+
+class SimCameraServeError(SimError):
+    """The virtual camera cannot serve where it was asked to (the port is in use)."""
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -35,7 +39,7 @@ def run(args) -> int:
     try:
         host, port = server.start()
     except OSError as exc:
-        raise SimCameraError(f"--ptpip {args.ptpip}: cannot listen: {exc.strerror or exc}") from None
+        raise SimCameraServeError(f"--ptpip {args.ptpip}: cannot listen: {exc.strerror or exc}") from None
     url = f"ptpip://{host}:{port}"
     if args.json:
         print(json.dumps({"url": url, "host": host, "port": port, "vendor": args.vendor,

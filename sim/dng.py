@@ -34,7 +34,7 @@ from fractions import Fraction
 import numpy as np
 
 from rigs.atomic import atomic_write_bytes
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 
 BYTE, ASCII, SHORT, LONG, RATIONAL, UNDEFINED, SRATIONAL = 1, 2, 3, 4, 5, 7, 10
 _SIZE = {BYTE: 1, ASCII: 1, SHORT: 2, LONG: 4, RATIONAL: 8, UNDEFINED: 1, SRATIONAL: 8}
@@ -42,7 +42,7 @@ _CFA = {"RGGB": (0, 1, 1, 2), "BGGR": (2, 1, 1, 0), "GRBG": (1, 0, 2, 1), "GBRG"
 _STRIP_BYTES = 1 << 18  # ~256 KiB strips
 
 
-class DngError(UnlightError):
+class DngError(SimError):
     """A DNG cannot be written from what was given."""
 
 

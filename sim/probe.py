@@ -61,7 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rigs.camera import Camera, intrinsics, look_at
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 from rigs.lighting import Sun
 from rigs.model import ProbeBoard, Sphere
 
@@ -75,7 +75,7 @@ BOARD_DEPTH_M = 0.30
 PASS_SAMPLES = 6_000_000
 
 
-class ProbeRenderError(UnlightError):
+class ProbeRenderError(SimError):
     """The probe board cannot be laid out or rendered (bad board, camera, spp)."""
 
 

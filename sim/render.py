@@ -34,14 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from rigs.camera import Camera
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 from rigs.lighting import Sun
 
 RENDER_VERSION = 1
 PASS_SAMPLES = 6_000_000
 
 
-class RenderError(UnlightError):
+class RenderError(SimError):
     """A ground-truth render cannot be made (bad settings, missing files)."""
 
 

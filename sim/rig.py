@@ -29,13 +29,13 @@ import os
 import threading
 from typing import Any
 
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 from rigs.model import CameraSpec, Rig
 
 from capture.runner import Hooks
 
 
-class SimulationError(UnlightError):
+class SimulationError(SimError):
     """The virtual rig cannot be built as the rig file asks."""
 
 

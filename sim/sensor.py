@@ -61,7 +61,7 @@ from fractions import Fraction
 import numpy as np
 
 from calibrate.color import camera_neutral, rec709_to_camera
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 
 CFA_PATTERNS: dict[str, tuple[int, int, int, int]] = {
     "RGGB": (0, 1, 1, 2),
@@ -79,7 +79,7 @@ NIKON_D700_COLOR_MATRIX = np.array(
 DEFAULT_DATETIME = _dt.datetime(2004, 8, 1, 12, 0, 0)
 
 
-class SensorError(UnlightError):
+class SensorError(SimError):
     """A sensor model was given something it cannot expose (shape, value, missing rng)."""
 
 

@@ -23,11 +23,11 @@ def register(s):
 
 
 def cmd_shutterbox(args: argparse.Namespace) -> int:
-    from rigs.errors import UnlightError
+    from rigs.errors import UsageError
     from sim.shutterbox import VirtualShutterBox
 
     if not 1 <= args.channels <= 8:
-        raise UnlightError(f"--channels: expected 1..8, got {args.channels}")
+        raise UsageError(f"--channels: expected 1..8, got {args.channels}")
     box = VirtualShutterBox(channels=args.channels).start()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())

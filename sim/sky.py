@@ -58,7 +58,8 @@ from typing import Any
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import SimError
+from rigs.jsonio import to_jsonable
 from rigs.lighting import (SUN_ANGULAR_DIAMETER_DEG, Sun, direction_to_pixel, env_directions,
                            env_solid_angles, pixel_to_direction, save_sun)
 
@@ -76,7 +77,7 @@ ATHENS = {"latitude_deg": 37.9715, "longitude_deg": 23.7267, "elevation_m": 150.
           "utc_offset_h": 3.0}
 
 
-class SkyError(UnlightError):
+class SkyError(SimError):
     """Bad sky parameters (turbidity, size, a sun below the horizon, an unknown preset)."""
 
 
@@ -418,7 +419,7 @@ class Lighting:
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         attrs = {"unlight_lighting": self.name,
-                 "unlight_meta": {k: v for k, v in self.meta.items() if _jsonable(v)}}
+                 "unlight_meta": to_jsonable(self.meta)}
         env_path = write_exr(out / "env.exr", self.env, attributes=attrs)
         sun_path = None
         if self.sun is not None:
@@ -428,10 +429,6 @@ class Lighting:
 
     def env_with_sun(self) -> np.ndarray:
         return paint_sun(self.env, self.sun) if self.sun is not None else self.env.copy()
-
-
-def _jsonable(v) -> bool:
-    return isinstance(v, (str, int, float, bool, list, tuple, dict)) or v is None
 
 
 # name → (kind, local date-time at the site (UTC+3), turbidity)

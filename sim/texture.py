@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 from sim.building import PART_NAMES, Mesh, rasterize_atlas
 
 ALBEDO_MIN, ALBEDO_MAX = 0.04, 0.86
 
 
-class TextureError(UnlightError):
+class TextureError(SimError):
     """Bad texture parameters."""
 
 

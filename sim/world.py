@@ -44,7 +44,7 @@ from typing import Callable
 import numpy as np
 
 from rigs.camera import Camera, intrinsics, look_at
-from rigs.errors import UnlightError
+from rigs.errors import SimError
 
 DEFAULT_LIGHTINGS = ("sunny-morning", "sunny-afternoon", "overcast")
 VIEW_AZIMUTHS_DEG = (135.0, 225.0, 20.0, 310.0, 80.0, 170.0, 260.0, 350.0)
@@ -57,7 +57,7 @@ OVERCAST_TIME = "2004-06-16T11:00:00"
 ROLES = ("structure", "probe")
 
 
-class WorldError(UnlightError):
+class WorldError(SimError):
     """Bad use of the virtual world (unknown role, shot out of range, bad settings)."""
 
 

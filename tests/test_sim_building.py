@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim.building import (PART_NAMES, BuildingError, build_temple, chart_coverage, labels_path,
-                          rasterize_atlas, read_ply, write_ply)
+                          rasterize_atlas, read_ply, texel_labels, write_ply)
 from sim.texture import ALBEDO_MAX, ALBEDO_MIN, albedo_and_mask
 
 
@@ -103,6 +103,31 @@ def test_read_ply_rejects_ascii(tmp_path):
     p.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
     with pytest.raises(BuildingError, match="binary_little_endian"):
         read_ply(p)
+
+
+def test_texel_labels_follow_the_charts_of_each_part(low):
+    W = H = 128
+    labels = texel_labels(low, W, H)
+    assert tuple(labels) == PART_NAMES
+    stack = np.stack(list(labels.values()))
+    assert stack.sum(axis=0).max() == 1  # disjoint
+    tri, _ = rasterize_atlas(low, W, H)
+    assert np.array_equal(stack.any(axis=0), tri >= 0)  # every covered texel has a part, gutters none
+    # a part's texels lie inside its own charts' rectangles of the nominal atlas (rows down)
+    scale = W / low.atlas_px
+    rows, cols = np.mgrid[0:H, 0:W]
+    cx, cy = (cols + 0.5) / scale, (rows + 0.5) / scale
+    for name, mask in labels.items():
+        assert mask.sum() > 0, name
+        inside = np.zeros((H, W), bool)
+        for c in low.charts:
+            if c.part == name:
+                inside |= (cx >= c.x0) & (cx <= c.x0 + c.w) & (cy >= c.y0) & (cy <= c.y0 + c.h)
+        assert inside[mask].all(), name
+    # the ground has a quarter of the building's linear texel density: far fewer texels per m²
+    assert labels["ground"].sum() < labels["step"].sum()
+    with pytest.raises(BuildingError, match="width must be a positive integer"):
+        texel_labels(low, 0, 8)
 
 
 def test_rasterize_barycentrics_reconstruct_uv(low):

@@ -1,4 +1,4 @@
-"""``unlight demo``: the whole method on the virtual rig, and a report a person wants to read.
+"""The demo's pipeline: the whole method on the virtual rig, and a report a person wants to read.
 
 1. **capture** — ``unlight capture run --rig rigs/virtual.toml --simulate``: the virtual
    structure camera over USB PTP (a pyusb backend), the probe camera over PTP/IP on loopback,
@@ -17,13 +17,13 @@
 Each stage runs as the command a user would type (a subprocess of this Python), so the demo
 exercises exactly the command line; the ground truth comes from :class:`sim.world.VirtualWorld`
 built with the same seed and quality (its renders are cached on disk, never made twice).
+
+Public objects: :func:`run_demo`, :data:`PROFILES`, :data:`RIG`.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -32,43 +32,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from rigs.errors import UnlightError
+from rigs.errors import DemoError
 
 RIG = Path(__file__).resolve().parents[1] / "rigs" / "virtual.toml"
 
-
-class DemoError(UnlightError):
-    """A stage of the demo failed (the stage and its exit status are named)."""
-
-
-# quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores)
+# quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores);
+# ``relight``: the lighting preset the recovered albedo is relit under
 PROFILES: dict[str, dict[str, Any]] = {
-    "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25},
-    "default": {"quality": "default", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.5},
+    "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25,
+              "relight": "sunset"},
+    "default": {"quality": "default", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.5,
+                "relight": "sunset"},
 }
-RELIGHT = "sunset"
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the whole pipeline on the virtual rig → DIR/report.html",
-                       description="Run the whole method on the built-in virtual rig: a simulated "
-                       "field session, HDR and lighting calibration, the albedo solve and a "
-                       "relighting; write DIR/report.html with accuracies against the ground truth.")
-    p.add_argument("--out", default="demo-out", metavar="DIR", help="output folder (default demo-out)")
-    p.add_argument("--quick", action="store_true", help="small images and few samples (a few minutes)")
-    p.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")
-    p.add_argument("--keep", action="store_true", help="keep an existing DIR/session instead of starting over")
-    p.add_argument("--no-browser-check", action="store_true",
-                   help="do not load the report in headless Chromium at the end")
-    p.set_defaults(func=cmd_demo)
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    summary = run_demo(Path(args.out), quick=args.quick, seed=args.seed, keep=args.keep,
-                       browser_check=not args.no_browser_check)
-    return 0 if summary["ok"] else 1
 
 
 # --------------------------------------------------------------------------------------
@@ -77,6 +52,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 class _Stages:
+    """Runs each stage as a subprocess ``unlight …``, logging it and timing it."""
+
     def __init__(self, out: Path, console):
         self.out = out
         self.con = console
@@ -130,12 +107,45 @@ def _quote(a: str) -> str:
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = False,
              browser_check: bool = True) -> dict[str, Any]:
-    """Run the whole pipeline into ``out``; returns the summary written to ``out/demo.json``."""
+    """Run the whole pipeline into ``out``; returns the summary written to ``out/demo.json``.
+
+    Parameters
+    ----------
+    out : Path
+        The output folder (session, calibrated, scene, solve, relight, report.html, demo.json).
+    quick : bool
+        The ``quick`` profile (small images, few samples) instead of ``default``.
+    seed : int
+        The virtual world's seed.
+    keep : bool
+        Reuse a complete ``out/session`` instead of capturing again.
+    browser_check : bool
+        Load the report in headless Chromium at the end (:func:`demo.html.check_in_browser`).
+
+    Returns
+    -------
+    dict
+        ``ok``, ``report``, ``metrics``, ``timings``, ``commands``, ``browser_check``,
+        ``profile``, ``seed``, ``shots``.
+
+    Raises
+    ------
+    DemoError
+        The renderer is not installed, or a stage failed (the stage and its log are named).
+    """
     from rich.console import Console
 
+    from demo.scene import write_scene
     from rigs.atomic import atomic_write_json
+    from rigs.jsonio import to_jsonable
     from rigs.model import load_rig
+    from sim.render import renderer_missing
     from sim.world import VirtualWorld
+
+    missing = renderer_missing()
+    if missing:
+        raise DemoError(f"demo: the virtual world's renderer needs {missing}, which is not "
+                        "installed (pip install 'unlight[all]')")
 
     con = Console()
     profile = PROFILES["quick" if quick else "default"]
@@ -163,15 +173,15 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     # 3. scene.json from the calibrated session and the known poses, then solve --------------
     with st.timed("ground truth"):
         truth = world.write_ground_truth(out / "truth")
-    scene_path, scene_info = _write_scene(out, session, calibrated, world, profile)
+    scene_path, scene_info = write_scene(out, session, calibrated, world, profile)
     solve_dir = out / "solve"
     st.run("solve", ["solve", str(scene_path), "-o", str(solve_dir), "--iterations",
                      str(profile["iterations"]), "--spp", str(profile["spp"])])
     # 4. relight under a sunset: the recovered albedo, and (for comparison) the truth -------
     relight_dir = out / "relight"
     relight_dir.mkdir(exist_ok=True)
-    sunset = world.lighting_named(RELIGHT)
-    sunset_files = sunset.save(out / "truth" / "lighting" / RELIGHT)
+    sunset = world.lighting_named(profile["relight"])
+    sunset_files = sunset.save(out / "truth" / "lighting" / profile["relight"])
     view_cam = world.camera("structure", 0)
     cam_path = relight_dir / "camera.json"
     atomic_write_json(cam_path, view_cam.to_dict())
@@ -187,83 +197,34 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
 
     # 5. measure against the ground truth and write the report -----------------------------
     with st.timed("report"):
-        from sim import demo_report
+        from demo.accuracy import measure
+        from demo.report import print_summary, write_report
 
-        metrics = demo_report.measure(out, world, session, calibrated, solve_dir, relight_dir,
-                                      scene_info, profile)
+        metrics = measure(out, world, session, calibrated, solve_dir, relight_dir, scene_info, profile)
         st.timings["total"] = time.perf_counter() - t_start
-        report_path = demo_report.write_report(out, world, metrics, st.timings, st.commands, profile,
-                                               quick=quick)
+        report_path = write_report(out, world, metrics, st.timings, st.commands, profile, quick=quick)
     check = None
     if browser_check:
-        from sim.report import ReportError, check_in_browser
+        from demo.html import ReportError, check_in_browser
 
         try:
             check = check_in_browser(report_path)
         except ReportError as exc:
             check = {"loaded": False, "error": str(exc)}
-    summary = {"ok": bool(metrics.get("ok", True)) and (check is None or (check.get("loaded") and not check.get("broken") and not check.get("errors"))),
+    browser_ok = check is None or bool(check.get("loaded") and not check.get("broken") and not check.get("errors"))
+    summary = {"ok": bool(metrics.get("ok", True)) and browser_ok,
                "report": str(report_path), "metrics": metrics, "timings": st.timings,
                "commands": [c for _, c in st.commands], "browser_check": check,
                "profile": profile, "seed": seed, "shots": n_shots}
-    atomic_write_json(out / "demo.json", _jsonable(summary))
-    demo_report.print_summary(con, metrics, st.timings, report_path, check)
+    atomic_write_json(out / "demo.json", to_jsonable(_without_arrays(summary)))
+    print_summary(con, metrics, st.timings, report_path, check)
     return summary
 
 
-def _write_scene(out: Path, session: Path, calibrated: Path, world, profile) -> tuple[Path, dict]:
-    """scene.json: the structure HDRs, their known cameras, their recovered lighting."""
-    from rigs.atomic import atomic_write_json
-    from rigs.session import load_session
-
-    state = load_session(session)
-    cal = json.loads((calibrated / "calibration.json").read_text())
-    scene_dir = out / "scene"
-    (scene_dir / "cameras").mkdir(parents=True, exist_ok=True)
-    photos = []
-    for s in range(world.n_shots):
-        hdr = calibrated / "hdr" / "structure" / f"{s:04d}.exr"
-        if not hdr.exists():
-            raise DemoError(f"demo: calibrate produced no {hdr}")
-        cam = (state.shots.get(s, {}).get("cameras") or {}).get("structure")
-        if cam is None:
-            raise DemoError(f"demo: the session has no known structure camera for shot {s}")
-        cpath = scene_dir / "cameras" / f"{s:04d}.json"
-        atomic_write_json(cpath, cam)
-        light = calibrated / "lighting" / f"{s:04d}"
-        env = light / "env.exr"
-        sun = light / "sun.json"
-        if not env.exists():
-            raise DemoError(f"demo: calibrate recovered no sky for shot {s} ({env})")
-        sun_rel = None
-        if sun.exists():
-            doc = json.loads(sun.read_text())
-            if max(doc.get("irradiance", [0])) > 0:
-                sun_rel = os.path.relpath(sun, scene_dir)
-        photos.append({"image": os.path.relpath(hdr, scene_dir), "mask": None,
-                       "camera": os.path.relpath(cpath, scene_dir),
-                       "lighting": {"env": os.path.relpath(env, scene_dir), "sun": sun_rel}})
-    tw = max(8, int(round(world.albedo.shape[1] * profile["texture_scale"])))
-    th = max(8, int(round(world.albedo.shape[0] * profile["texture_scale"])))
-    scene = {"mesh": os.path.relpath(out / "truth" / "mesh.ply", scene_dir),
-             "texture": {"width": tw, "height": th}, "bsdf": {"type": "diffuse"}, "photos": photos}
-    path = scene_dir / "scene.json"
-    atomic_write_json(path, scene)
-    return path, {"texture": (tw, th), "photos": len(photos), "calibration": cal}
-
-
-def _jsonable(x):
+def _without_arrays(x: Any) -> Any:
+    """``x`` without the ``_arrays`` entries (the report's images, not demo.json's numbers)."""
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {k: _without_arrays(v) for k, v in x.items() if k != "_arrays"}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, Path):
-        return str(x)
+        return [_without_arrays(v) for v in x]
     return x

@@ -1,5 +1,5 @@
-"""The demo report: a self-contained HTML page (images beside it, no network) and its check
-in a real browser.
+"""The demo's report page: a self-contained HTML page (images beside it, no network) and its
+check in a real browser.
 
 The page carries a tiny script that, once loaded, records on ``<body>`` how many images it
 has, how many failed to load, and every error the page raised, so that
@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from rigs.atomic import atomic_write_text
-from rigs.errors import UnlightError
+from rigs.errors import DemoError
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -68,7 +68,7 @@ pre{white-space:pre-wrap;word-break:break-all;font-size:0.85em;background:#f1efe
 """
 
 
-class ReportError(UnlightError):
+class ReportError(DemoError):
     """The report could not be written or checked."""
 
 

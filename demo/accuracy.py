@@ -1,0 +1,306 @@
+"""The demo's measurements against the virtual world's ground truth.
+
+Every number in the report is measured here, against :class:`sim.world.VirtualWorld`:
+
+- **HDR**: each calibrated structure/probe HDR against the world's rendered radiance (relative
+  error over photosites not clipped in every frame and above 1e-3 of the image's p99).
+- **Sun**: the recovered direction (angle to the true one, degrees) and irradiance (relative
+  error per channel); under the overcast sky the recovery must report no sun.
+- **Sky**: the recovered env against the true one (median relative error over the measured,
+  upper hemisphere, more than 10° from the sun).
+- **Albedo**: the solved texture against the truth (box-filtered to the solve's resolution)
+  over texels with confidence > 0 (median and p90 of the per-texel relative error, mean over
+  channels), the coverage of the texels the photos see, and the same per part of the temple
+  (:data:`sim.building.PART_NAMES`: ground, step, column, capital, cella, entablature, cornice,
+  pediment, roof; the texels of each from :func:`sim.building.texel_labels`) — the steps, the
+  columns and the cella are where inter-reflection matters most.
+- **Relight**: the sunset render of the recovered albedo against the same render of the true
+  albedo.
+
+Public objects: :func:`measure`, :func:`albedo_accuracy`, :data:`TARGETS`,
+:data:`MIN_PART_TEXELS`.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrate.exr import read_exr
+from rigs.errors import DemoError
+from rigs.jsonio import read_json
+from rigs.lighting import env_directions, load_sun, sample_env
+
+# the accuracy targets the report marks pass/fail (from the issues; honest, not tuned)
+TARGETS = {
+    "hdr_median": 0.01, "hdr_p95": 0.04, "sun_angle_deg": 0.25, "sun_irradiance": 0.03,
+    "sky_median": 0.03, "albedo_median": 0.02, "albedo_p90": 0.08, "coverage": 0.90,
+}
+#: a part's median and p90 are reported only over at least this many seen texels
+MIN_PART_TEXELS = 20
+
+
+def _rel(a: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:
+    return np.abs(a - b) / np.maximum(np.abs(b), floor)
+
+
+# --------------------------------------------------------------------------------------
+# measurements
+# --------------------------------------------------------------------------------------
+
+
+def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, relight_dir: Path,
+            scene_info: dict, profile: dict) -> dict[str, Any]:
+    """Measure every stage's outputs under ``out`` against ``world``'s ground truth.
+
+    Returns
+    -------
+    dict
+        ``shots`` (per-shot HDR, sun and sky errors), ``hdr``, ``hdr_probe`` (pooled),
+        ``sun_angle_deg_max``, ``sun_irradiance_err_max``, ``overcast_no_sun``,
+        ``sky_median_max``, ``albedo`` (:func:`albedo_accuracy`, with ``parts``), ``relight``,
+        ``solve`` (the solver's report), ``verdicts`` (rows of the accuracy table), ``ok``.
+        Entries named ``_arrays`` hold images for the report, not numbers.
+    """
+    m: dict[str, Any] = {"shots": [], "profile": profile}
+    for s, shot in enumerate(world.shots):
+        row: dict[str, Any] = {"shot": s, "view": shot.view, "lighting": shot.lighting}
+        for role in ("structure", "probe"):
+            p = calibrated / "hdr" / role / f"{s:04d}.exr"
+            if not p.exists():
+                row[f"{role}_hdr"] = None
+                continue
+            hdr, meta = read_exr(p)
+            truth = world.radiance(role, s)
+            clipped = meta.get("channels", {}).get("clipped")
+            row[f"{role}_hdr"] = _hdr_error(hdr, truth, clipped)
+        row.update(_lighting_error(calibrated / "lighting" / f"{s:04d}", world.lighting(s)))
+        m["shots"].append(row)
+    m["hdr"] = _pool([r["structure_hdr"] for r in m["shots"] if r.get("structure_hdr")])
+    m["hdr_probe"] = _pool([r["probe_hdr"] for r in m["shots"] if r.get("probe_hdr")])
+    sunny = [r for r in m["shots"] if r.get("sun_true")]
+    m["sun_angle_deg_max"] = max((r["sun_angle_deg"] for r in sunny if r.get("sun_angle_deg") is not None), default=None)
+    m["sun_irradiance_err_max"] = max((max(r["sun_irradiance_err"]) for r in sunny if r.get("sun_irradiance_err")), default=None)
+    m["overcast_no_sun"] = all(not r.get("sun_found") for r in m["shots"] if not r.get("sun_true"))
+    m["sky_median_max"] = max((r["sky_median"] for r in m["shots"] if r.get("sky_median") is not None), default=None)
+    m["albedo"] = _albedo_error(world, solve_dir, scene_info, out)
+    m["relight"] = _relight_error(relight_dir)
+    solve_json = solve_dir / "solve.json"
+    m["solve"] = read_json(solve_json, error=DemoError, what="solve report") if solve_json.exists() else {}
+    m["verdicts"] = _verdicts(m)
+    m["ok"] = True  # the demo ran end to end; the verdicts say how accurate it was
+    return m
+
+
+def _hdr_error(hdr: np.ndarray, truth: np.ndarray, clipped) -> dict[str, float]:
+    if hdr.shape != truth.shape:
+        return {"error": f"shape {hdr.shape} vs truth {truth.shape}"}
+    lum = truth.mean(axis=2)
+    ok = lum > 1e-3 * float(np.percentile(lum, 99))
+    if clipped is not None:
+        ok &= clipped < 0.5
+    e = _rel(hdr, truth, 1e-6).mean(axis=2)[ok]
+    # the same on 2×2-binned images: what is left once demosaicing (which must interpolate
+    # two of three channels at every photosite) is averaged over whole CFA tiles
+    h2, w2 = (truth.shape[0] // 2) * 2, (truth.shape[1] // 2) * 2
+
+    def bin2(x):
+        x = x[:h2, :w2]
+        return x.reshape(h2 // 2, 2, w2 // 2, 2, *x.shape[2:]).mean(axis=(1, 3))
+
+    ok2 = bin2(ok.astype(np.float32)) == 1.0
+    e2 = _rel(bin2(hdr), bin2(truth), 1e-6).mean(axis=2)[ok2]
+    return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+            "median_2x2": float(np.median(e2)), "p95_2x2": float(np.percentile(e2, 95)),
+            "pixels": int(ok.sum()), "clipped_fraction": float(0 if clipped is None else (clipped >= 0.5).mean())}
+
+
+def _pool(rows: list[dict]) -> dict[str, float] | None:
+    rows = [r for r in rows if "median" in r]
+    if not rows:
+        return None
+    return {"median": float(np.median([r["median"] for r in rows])), "p95": float(max(r["p95"] for r in rows)),
+            "median_2x2": float(np.median([r["median_2x2"] for r in rows])),
+            "p95_2x2": float(max(r["p95_2x2"] for r in rows)), "images": len(rows)}
+
+
+def _lighting_error(ldir: Path, truth) -> dict[str, Any]:
+    out: dict[str, Any] = {"sun_true": truth.sun is not None and max(truth.sun.irradiance) > 0}
+    sun_p = ldir / "sun.json"
+    rec = load_sun(sun_p) if sun_p.exists() else None
+    out["sun_found"] = rec is not None and max(rec.irradiance) > 0
+    if out["sun_true"] and out["sun_found"]:
+        c = float(np.clip(np.dot(rec.direction, truth.sun.direction), -1, 1))
+        out["sun_angle_deg"] = math.degrees(math.acos(c))
+        out["sun_irradiance_err"] = [abs(a - b) / b for a, b in zip(rec.irradiance, truth.sun.irradiance)]
+        out["sun_irradiance"] = list(rec.irradiance)
+        out["sun_irradiance_true"] = list(truth.sun.irradiance)
+    env_p = ldir / "env.exr"
+    if env_p.exists():
+        env, meta = read_exr(env_p)
+        filled = meta.get("channels", {}).get("mask")  # 1 where filled, not measured
+        d = env_directions(env.shape[1], env.shape[0])
+        t = sample_env(truth.env.astype(np.float32), d)
+        ok = d[..., 1] > 0.05
+        if filled is not None:
+            ok &= filled < 0.5
+        if truth.sun is not None:
+            ok &= (d @ truth.sun.direction) < math.cos(math.radians(10))
+        if ok.any():
+            e = _rel(env, t, 1e-6).mean(axis=2)[ok]
+            out["sky_median"] = float(np.median(e))
+            out["sky_p90"] = float(np.percentile(e, 90))
+    lj = ldir / "lighting.json"
+    if lj.exists():
+        out["sun_sky_ratio"] = read_json(lj, error=DemoError, what="lighting report").get("sun_sky_ratio")
+    return out
+
+
+def _box_down(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if img.shape[1] == w and img.shape[0] == h:
+        return img
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _albedo_error(world, solve_dir: Path, scene_info: dict, out: Path) -> dict[str, Any]:
+    from sim.building import texel_labels
+
+    p = solve_dir / "albedo.exr"
+    if not p.exists():
+        return {"error": "no albedo.exr"}
+    albedo, _ = read_exr(p)
+    conf, _ = read_exr(solve_dir / "confidence.exr")
+    h, w = albedo.shape[:2]
+    truth = _box_down(world.albedo.astype(np.float32), w, h)
+    visible = _visible_texels(out / "scene" / "scene.json", w, h)
+    return albedo_accuracy(albedo, conf[..., 0], truth, visible, texel_labels(world.mesh, w, h))
+
+
+def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarray,
+                    visible: np.ndarray, parts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The solved albedo's errors against the truth, over all texels and per part.
+
+    The error of a texel is its relative error ``|a − t| / max(t, 0.02)``, mean over the three
+    channels; a texel counts as *seen* where ``confidence > 0`` and *firm* where
+    ``confidence ≥ 1`` (at least a pixel's worth of evidence).
+
+    Parameters
+    ----------
+    albedo, truth : (H, W, 3) float32
+        The solved texture and the ground truth at the same resolution (linear Rec.709
+        reflectance).
+    confidence : (H, W) float32
+        The solver's confidence (pixels of evidence per texel).
+    visible : (H, W) bool
+        Texels some photo's rays hit: what ``coverage`` is out of.
+    parts : dict of str to (H, W) bool
+        The texels of each part of the building (:func:`sim.building.texel_labels`).
+
+    Returns
+    -------
+    dict
+        ``texture`` [W, H]; ``median``, ``p90``, ``seen_texels`` (seen texels);
+        ``median_firm``, ``p90_firm``, ``firm_texels``; ``visible_texels``, ``coverage``;
+        ``parts``: for every part with a seen texel, ``texels`` (seen), ``median`` and
+        ``p90`` (None below :data:`MIN_PART_TEXELS` seen texels); ``_arrays`` (the images
+        the report shows).
+
+    Raises
+    ------
+    DemoError
+        The arrays' shapes disagree.
+    """
+    h, w = albedo.shape[:2]
+    if truth.shape != albedo.shape or confidence.shape != (h, w) or visible.shape != (h, w):
+        raise DemoError(f"demo: albedo {albedo.shape}, truth {truth.shape}, confidence "
+                        f"{confidence.shape} and visibility {visible.shape} disagree")
+    seen = confidence > 0
+    firm = confidence >= 1.0
+    err = _rel(albedo, truth, 0.02).mean(axis=2)
+    res: dict[str, Any] = {
+        "texture": [w, h],
+        "median_firm": float(np.median(err[firm])) if firm.any() else None,
+        "p90_firm": float(np.percentile(err[firm], 90)) if firm.any() else None,
+        "firm_texels": int(firm.sum()),
+        "median": float(np.median(err[seen])) if seen.any() else None,
+        "p90": float(np.percentile(err[seen], 90)) if seen.any() else None,
+        "seen_texels": int(seen.sum()),
+        "visible_texels": int(visible.sum()),
+        "coverage": float((seen & visible).sum() / max(1, visible.sum())),
+        "parts": {},
+    }
+    for name, mask in parts.items():
+        if mask.shape != (h, w):
+            raise DemoError(f"demo: part {name!r} labels are {mask.shape}, the albedo {(h, w)}")
+        sel = seen & mask
+        n = int(sel.sum())
+        if n == 0:
+            continue
+        enough = n >= MIN_PART_TEXELS
+        res["parts"][name] = {"texels": n,
+                              "median": float(np.median(err[sel])) if enough else None,
+                              "p90": float(np.percentile(err[sel], 90)) if enough else None}
+    res["_arrays"] = {"albedo": albedo, "truth": truth, "err": np.where(seen, err, np.nan), "seen": seen}
+    return res
+
+
+def _visible_texels(scene_json: Path, w: int, h: int) -> np.ndarray:
+    """Texels hit by at least one photo's rays (front faces): what 'coverage' is out of."""
+    from rigs.camera import load_camera
+    from solve.raycast import cast_photo_rays
+
+    doc = read_json(scene_json, error=DemoError, what="scene")
+    base = scene_json.parent
+    mesh = base / doc["mesh"]
+    vis = np.zeros((h, w), bool)
+    for ph in doc["photos"]:
+        hits = cast_photo_rays(mesh, load_camera(base / ph["camera"]), None, rays_per_axis=2)
+        uv = hits.uv[hits.front]
+        col = np.clip((uv[:, 0] * w).astype(np.int64), 0, w - 1)
+        row = np.clip((uv[:, 1] * h).astype(np.int64), 0, h - 1)  # internal uv: row 0 at v = 0
+        vis[row, col] = True
+    return vis
+
+
+def _relight_error(relight_dir: Path) -> dict[str, Any] | None:
+    a, b = relight_dir / "sunset.exr", relight_dir / "sunset_truth.exr"
+    if not (a.exists() and b.exists()):
+        return None
+    ra, _ = read_exr(a)
+    rb, _ = read_exr(b)
+    lum = rb.mean(axis=2)
+    ok = lum > 1e-3 * float(np.percentile(lum, 99))
+    e = _rel(ra, rb, 1e-6).mean(axis=2)
+    return {"median": float(np.median(e[ok])), "p90": float(np.percentile(e[ok], 90)),
+            "_arrays": {"err": np.where(ok, e, np.nan)}}
+
+
+def _verdicts(m: dict) -> list[tuple[str, str, float | None, float, bool | None]]:
+    """(metric, unit, measured, target, passed) rows for the accuracy table."""
+    rows = []
+
+    def add(name, unit, value, target, lower_is_better=True):
+        ok = None if value is None else (value <= target if lower_is_better else value >= target)
+        rows.append((name, unit, value, target, ok))
+
+    add("HDR structure: median relative error", "", (m["hdr"] or {}).get("median"), TARGETS["hdr_median"])
+    add("HDR structure: p95 relative error", "", (m["hdr"] or {}).get("p95"), TARGETS["hdr_p95"])
+    add("HDR structure, 2×2 binned: median error", "", (m["hdr"] or {}).get("median_2x2"), TARGETS["hdr_median"])
+    add("HDR structure, 2×2 binned: p95 error", "", (m["hdr"] or {}).get("p95_2x2"), TARGETS["hdr_p95"])
+    add("HDR probe: median relative error", "", (m["hdr_probe"] or {}).get("median"), TARGETS["hdr_median"])
+    add("sun direction: worst angle error", "°", m["sun_angle_deg_max"], TARGETS["sun_angle_deg"])
+    add("sun irradiance: worst channel error", "", m["sun_irradiance_err_max"], TARGETS["sun_irradiance"])
+    add("sky: worst median relative error", "", m["sky_median_max"], TARGETS["sky_median"])
+    a = m["albedo"]
+    add("albedo: median relative error", "", a.get("median"), TARGETS["albedo_median"])
+    add("albedo: p90 relative error", "", a.get("p90"), TARGETS["albedo_p90"])
+    add("albedo: coverage of visible texels", "", a.get("coverage"), TARGETS["coverage"], lower_is_better=False)
+    add("albedo (confidence ≥ 1 px): median error", "", a.get("median_firm"), TARGETS["albedo_median"])
+    add("albedo (confidence ≥ 1 px): p90 error", "", a.get("p90_firm"), TARGETS["albedo_p90"])
+    rows.append(("overcast: no sun reported", "", None, float("nan"), m["overcast_no_sun"]))
+    return rows

@@ -1,0 +1,218 @@
+"""The demo's report page and its terminal summary, from :func:`demo.accuracy.measure`'s numbers.
+
+The page (``DIR/report.html``, images under ``DIR/report_files``): the accuracy table against
+the targets, timings and the commands run; the structure photographs; the recovered skies
+with the sun marked and the diffuse-sphere check; the albedo recovered vs the truth with its
+error map, the whole texture's and each part's errors; the convergence plot; the relit
+building beside the same render of the true albedo.
+
+Public objects: :func:`write_report`, :func:`print_summary`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrate.exr import read_exr
+from calibrate.preview import false_colour, tonemap, write_png
+
+
+def _fmt(v, unit="") -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        if unit == "°":
+            return f"{v:.3f}°"
+        if abs(v) < 1:
+            return f"{100 * v:.2f} %"
+        return f"{v:.3g}"
+    return str(v)
+
+
+def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *, quick: bool) -> Path:
+    """Write ``out/report.html`` (images in ``out/report_files``); returns its path.
+
+    Parameters
+    ----------
+    out : Path
+        The demo's output folder (the calibrated HDRs and lighting are read from it).
+    world : sim.world.VirtualWorld
+    m : dict
+        :func:`demo.accuracy.measure`'s metrics.
+    timings : dict of str to float
+        Seconds per stage.
+    commands : list of (stage, command line)
+    profile : dict
+        The demo profile (quality, the relight lighting).
+    quick : bool
+        Whether this was the quick demo (the subtitle says so).
+    """
+    from demo.html import Report, Verdict
+
+    assets = out / "report_files"
+    assets.mkdir(exist_ok=True)
+    r = Report(out, "unlight — the virtual Parthenon, unlit",
+               f"{'quick' if quick else 'full'} demo · {len(world.shots)} shots · world quality "
+               f"'{profile['quality']}' · seed {world.seed}")
+    r.text("Photographs of a virtual temple under three skies were captured by two virtual cameras "
+           "over PTP (USB and PTP/IP), merged to HDR, the sky and sun recovered from the probe spheres, "
+           "and the surface albedo solved by iterative inverse global illumination (Debevec et al. 2004). "
+           "Every number below is measured against the virtual world's ground truth.")
+    r.section("Accuracy")
+    rows = []
+    for name, unit, value, target, ok in m["verdicts"]:
+        tgt = "" if target != target else ("≥ " if "coverage" in name else "≤ ") + _fmt(target, unit)
+        rows.append([name, _fmt(value, unit) if value is not None else ("yes" if ok else "no"), tgt,
+                     Verdict("pass" if ok else ("fail" if ok is not None else "n/a"), bool(ok))])
+    r.table(["metric", "measured", "target", ""], rows)
+    r.section("Timings")
+    r.table(["stage", "seconds"], [[k, round(v, 1)] for k, v in timings.items()])
+    r.html("<p class='note'>Commands run:</p><pre>" + "\n".join(c for _, c in commands) + "</pre>")
+
+    # 1. photos
+    r.section("1 · Capture: the structure photographs (calibrated HDR, tonemapped)")
+    figs = []
+    for s, shot in enumerate(world.shots):
+        p = out / "calibrated" / "hdr" / "structure" / f"{s:04d}.exr"
+        if p.exists():
+            img, _ = read_exr(p)
+            figs.append((write_png(assets / f"photo_{s:02d}.png", tonemap(img)),
+                         f"shot {s}: view {shot.view}, {shot.lighting}"))
+    r.figures(figs, width=360)
+    rows = []
+    for row in m["shots"]:
+        hs, hp = row.get("structure_hdr") or {}, row.get("probe_hdr") or {}
+        rows.append([row["shot"], row["lighting"], _fmt(hs.get("median")), _fmt(hs.get("p95")),
+                     _fmt(hs.get("median_2x2")), _fmt(hs.get("p95_2x2")),
+                     _fmt(hp.get("median")), _fmt(hs.get("clipped_fraction"))])
+    r.table(["shot", "lighting", "structure HDR median err", "p95", "2×2 binned median", "p95",
+             "probe HDR median err", "clipped"], rows)
+    r.text("HDR errors are per pixel against the rendered radiance, over pixels not clipped in every "
+           "frame. The structure views are full of texture near the sensor's Nyquist rate, and a Bayer "
+           "sensor measures one channel per photosite: the 2×2-binned columns show how much of the "
+           "per-pixel error is demosaicing.")
+
+    # 2. lighting
+    r.section("2 · Lighting: the sky from the mirror sphere, the sun from the black and grey spheres")
+    for s, shot in enumerate(world.shots):
+        if s >= 1 and shot.view != 0:
+            continue  # one per lighting (the probe sees the same sky for every view of a lighting)
+        ldir = out / "calibrated" / "lighting" / f"{s:04d}"
+        items = [(ldir / n, c) for n, c in (("sky_preview.png", f"shot {s} ({shot.lighting}): recovered sky, sun marked"),
+                                               ("diffuse_check.png", "diffuse sphere: observed | predicted"))]
+        r.figures([(p, c) for p, c in items if p.exists()], width=520)
+    rows = []
+    for row in m["shots"]:
+        rows.append([row["shot"], row["lighting"], "yes" if row.get("sun_true") else "no",
+                     "yes" if row.get("sun_found") else "no", _fmt(row.get("sun_angle_deg"), "°"),
+                     _fmt(max(row["sun_irradiance_err"])) if row.get("sun_irradiance_err") else "—",
+                     _fmt(row.get("sky_median")), _fmt(row.get("sun_sky_ratio"))])
+    r.table(["shot", "lighting", "true sun", "sun found", "direction error", "irradiance error (worst channel)",
+             "sky median error", "sun:sky"], rows)
+
+    # 3. albedo
+    a = m["albedo"]
+    r.section("3 · Solve: the albedo recovered vs the truth")
+    if "_arrays" in a:
+        arr = a["_arrays"]
+        from calibrate.preview import srgb_encode
+
+        def albedo_png(name, x):
+            return write_png(assets / name, (srgb_encode(np.clip(x, 0, 1)) * 255 + 0.5).astype(np.uint8))
+
+        shown = np.where(arr["seen"][..., None], arr["albedo"], arr["albedo"] * 0.35)
+        r.figures([(albedo_png("albedo_recovered.png", shown), "recovered albedo (texels no photo sees dimmed)"),
+                   (albedo_png("albedo_truth.png", arr["truth"]), "ground-truth albedo"),
+                   (write_png(assets / "albedo_error.png", false_colour(arr["err"], vmin=0, vmax=0.10)),
+                    "relative error, 0 (black) … 10 % (yellow); grey: not seen")], width=360)
+        r.table(["texels", "seen (confidence > 0)", "coverage of visible", "median error", "p90 error",
+                 "confidence ≥ 1 px", "median error", "p90 error"],
+                [[f"{a['texture'][0]}×{a['texture'][1]}", a["seen_texels"], _fmt(a["coverage"]),
+                  _fmt(a["median"]), _fmt(a["p90"]), a["firm_texels"], _fmt(a["median_firm"]),
+                  _fmt(a["p90_firm"])]])
+        if a.get("parts"):
+            r.table(["part", "texels seen", "median error", "p90 error"], part_rows(a["parts"]),
+                    caption="per part of the temple (steps, columns and cella inter-reflect most)")
+    conv = _convergence_plot(m.get("solve", {}), assets / "convergence.png")
+    if conv:
+        r.figures([(conv, "per iteration: photo-vs-render residual and relative albedo change")], width=560)
+
+    # 4. relight
+    r.section(f"4 · Relighting under a new light ({profile['relight']})")
+    rd = out / "relight"
+    items = []
+    if (rd / "sunset.exr").exists() and (rd / "sunset_truth.exr").exists():
+        ra, _ = read_exr(rd / "sunset.exr")
+        rb, _ = read_exr(rd / "sunset_truth.exr")
+        lum = rb.mean(axis=2)
+        exposure = 1.0 / max(float(np.percentile(lum[lum > 0], 99)), 1e-9) if (lum > 0).any() else 1.0
+        items = [(write_png(assets / "relit.png", tonemap(ra, exposure=exposure)), "recovered albedo, relit"),
+                 (write_png(assets / "relit_truth.png", tonemap(rb, exposure=exposure)), "true albedo, same light")]
+        if m.get("relight"):
+            items.append((write_png(assets / "relit_error.png", false_colour(m["relight"]["_arrays"]["err"], vmin=0, vmax=0.10)),
+                          f"relative difference (median {_fmt(m['relight']['median'])})"))
+    r.figures(items, width=360)
+    r.section("Method and honesty")
+    r.text("Ground truth is rendered with the sun as a real 0.53° disk and more samples than the solver uses; "
+           "the solver sees only what the pipeline recovered: the calibrated HDR photographs, the recovered "
+           "skies and suns, and the known camera poses. Texels no photograph sees are reported, not counted.")
+    return r.write()
+
+
+def part_rows(parts: dict[str, dict[str, Any]]) -> list[list[Any]]:
+    """The per-part table's rows: part, seen texels, median and p90 relative error."""
+    return [[k, v["texels"], _fmt(v["median"]), _fmt(v["p90"])] for k, v in parts.items()]
+
+
+def _convergence_plot(solve: dict, path: Path) -> Path | None:
+    iters = [h for h in solve.get("iterations", []) if not h.get("final")]
+    if not iters:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.2), dpi=100)
+    it = [h["iteration"] for h in iters]
+    ax.semilogy(it, [max(h.get("residual") or 1e-9, 1e-9) for h in iters], "o-", label="residual (photo vs render)")
+    ch = [h.get("change") for h in iters]
+    if any(c is not None for c in ch):
+        ax.semilogy([i for i, c in zip(it, ch) if c], [c for c in ch if c], "s--", label="relative albedo change")
+    ax.set_xlabel("iteration")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None) -> None:
+    """Print the accuracy and timing tables and the report's path on a rich console."""
+    from rich.table import Table
+
+    t = Table(title="unlight demo: accuracy against the ground truth")
+    for c in ("metric", "measured", "target", ""):
+        t.add_column(c)
+    for name, unit, value, target, ok in m["verdicts"]:
+        tgt = "" if target != target else _fmt(target, unit)
+        t.add_row(name, _fmt(value, unit) if value is not None else ("yes" if ok else "no"), tgt,
+                  "[green]pass[/green]" if ok else ("[red]fail[/red]" if ok is not None else "n/a"))
+    con.print(t)
+    tt = Table(title="timings (s)")
+    tt.add_column("stage")
+    tt.add_column("seconds", justify="right")
+    for k, v in timings.items():
+        tt.add_row(k, f"{v:.1f}")
+    con.print(tt)
+    if check is not None:
+        if check.get("loaded") and not check.get("broken") and not check.get("errors"):
+            con.print(f"browser check: loaded in headless Chromium, {check['images']} images, no errors")
+        else:
+            con.print(f"[red]browser check failed[/red]: {check}")
+    con.print(f"report: [bold]{report}[/bold]")
