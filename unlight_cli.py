@@ -20,7 +20,7 @@ STAGES = (
     "calibrate.cli",
     "solve.cli",
     "sim.cli",
-    "sim.demo",
+    "demo.cli",
 )
 
 

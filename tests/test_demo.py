@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from sim.report import check_in_browser, find_chromium
+from demo.html import check_in_browser, find_chromium
 
 
 @pytest.fixture(scope="module")

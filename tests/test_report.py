@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from calibrate.preview import tonemap, write_png
-from sim.report import Report, Verdict, check_in_browser, find_chromium
+from demo.html import Report, Verdict, check_in_browser, find_chromium
 
 pytestmark = pytest.mark.skipif(find_chromium() is None, reason="Chromium not installed (make setup installs it)")
 
