@@ -1,6 +1,6 @@
 """``unlight sim bracket``: one bracket of DNG files of the virtual world.
 
-Writes into ``--out``::
+Writes into ``-o/--out``::
 
     frame_00.dng … frame_NN.dng   the bracket (the rig's plan for that camera: "sunny" when
                                   the shot's lighting has a sun, else "cloudy")
@@ -31,7 +31,7 @@ def register(s):
     p = s.add_parser("bracket", help="a DNG bracket of the virtual world",
                      description="Render (or reuse) one shot of the virtual world and expose it "
                                  "through the virtual camera's sensor into a bracket of DNG files.")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--camera", choices=("structure", "probe"), default="structure",
                    help="which camera of the virtual rig (default: structure)")
     p.add_argument("--seed", type=int, default=0, help="world seed: texture and noise (default 0)")

@@ -151,21 +151,15 @@ class SimulatedRig:
             self._register_memory(spec.id, cam)
             self.urls[spec.id] = f"virtual://{spec.id}"
         elif t == "ptpip":
-            try:
-                from sim.ptpip_server import PtpIpServer
-            except ImportError as exc:
-                raise SimulationError(f"camera {spec.id}: virtual transport 'ptpip' needs "
-                                      f"sim.ptpip_server ({exc})") from None
+            from sim.ptpip_server import PtpIpServer
+
             srv = PtpIpServer(cam, host="127.0.0.1", port=0)
             srv.start()
             self._servers[spec.id] = srv
             self.urls[spec.id] = f"ptpip://127.0.0.1:{srv.port}"
         elif t == "usb":
-            try:
-                from sim.usb_backend import VirtualUsbBackend
-            except ImportError as exc:
-                raise SimulationError(f"camera {spec.id}: virtual transport 'usb' needs "
-                                      f"sim.usb_backend ({exc})") from None
+            from sim.usb_backend import VirtualUsbBackend
+
             backend = VirtualUsbBackend(cam)
             self._usb[spec.id] = backend
             dev = backend.devs[0]
