@@ -21,11 +21,14 @@ Public objects
   ``"reference"``)
 - :func:`render_structure` → ``(H, W, 3) float32``
 - :class:`RadianceCache` (``get``, ``put``, ``key``), :func:`default_cache_dir`
+- :func:`renderer_missing` — which of Mitsuba and OpenEXR are not installed (the world then
+  photographs :mod:`sim.pattern` instead)
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -78,6 +81,20 @@ QUALITY: dict[str, RenderSettings] = {
     # offline references
     "reference": RenderSettings((1200, 800), 1024, (1024, 768), 256, 1024, 16, 2048, (2048, 1024), "high"),
 }
+
+
+#: what the ground-truth renders need: module → what to call it in a message
+RENDERER_MODULES = {"mitsuba": "Mitsuba", "OpenEXR": "OpenEXR"}
+
+
+def renderer_missing() -> str:
+    """The packages the ground-truth renders need that are not installed, named for a
+    message (``"Mitsuba"``, ``"Mitsuba and OpenEXR"``), or ``""`` when all are there.
+
+    Only looks the modules up (nothing is imported).
+    """
+    gone = [name for mod, name in RENDERER_MODULES.items() if importlib.util.find_spec(mod) is None]
+    return " and ".join(gone)
 
 
 def quality_settings(quality: str | RenderSettings) -> RenderSettings:

@@ -61,7 +61,7 @@ class SimHooks(Hooks):
             w.radiance(spec.role, ws)
         cams = {spec.id: w.camera(spec.role, ws).to_dict() for spec in self.sim.rig.cameras}
         return {"cameras": cams, "lighting": w.shots[ws].lighting, "world_shot": ws,
-                "simulated": True}
+                "simulated": True, "radiance": w.radiance_source}
 
     def before_frame(self, shot: int, frame: int, requested: dict[str, dict[str, Any]]) -> None:
         with self.sim.lock:

@@ -15,7 +15,9 @@ demo and the tests photograph. It holds
   ``probe`` camera looking at the probe board (:func:`sim.probe.default_probe_camera`);
 - radiance per (role, shot), rendered once at the quality's settings and cached on disk
   (:class:`sim.render.RadianceCache`; the probe view comes from
-  :func:`sim.probe.render_probe`);
+  :func:`sim.probe.render_probe`) — or, where Mitsuba or OpenEXR is not installed (a field
+  laptop has only the core dependencies), the procedural test pattern of :mod:`sim.pattern`,
+  said once on stderr and named by :attr:`VirtualWorld.radiance_source`;
 - the sensors (:func:`sim.sensor.structure_sensor`, :func:`sim.sensor.probe_sensor`) that
   expose that radiance into DNG bytes: :meth:`VirtualWorld.frame_source` returns the callable
   a virtual camera calls per frame, with the ND filter set by :meth:`VirtualWorld.set_nd`
@@ -35,6 +37,7 @@ from __future__ import annotations
 import datetime as _dt
 import math
 import os
+import sys
 import threading
 from dataclasses import dataclass
 from fractions import Fraction
@@ -55,6 +58,7 @@ VIEW_HFOV_DEG = 55.0
 PROBE_POSITION = (-14.0, 1.2, 16.0)  # in the open, south-west of the temple
 OVERCAST_TIME = "2004-06-16T11:00:00"
 ROLES = ("structure", "probe")
+RENDERERS = ("auto", "mitsuba", "pattern")
 
 
 class WorldError(SimError):
@@ -114,12 +118,31 @@ class VirtualWorld:
     cache_dir : path-like, optional
         Where renders, the mesh and the texture are cached (default
         :func:`sim.render.default_cache_dir`).
+    renderer : {"auto", "mitsuba", "pattern"}
+        How radiance is made: ``"mitsuba"`` renders the temple; ``"pattern"`` computes the
+        procedural test pattern (:mod:`sim.pattern`); ``"auto"`` (default) renders when
+        Mitsuba and OpenEXR are installed, else uses the pattern and says so once on stderr.
+
+    Raises
+    ------
+    WorldError
+        A bad schedule, views or renderer; ``"mitsuba"`` when it is not installed.
     """
 
     def __init__(self, quality="default", *, rig=None, seed: int = 0, views: int = 3,
-                 lightings=DEFAULT_LIGHTINGS, schedule=None, cache_dir: str | os.PathLike | None = None):
-        from sim.render import RadianceCache, quality_settings
+                 lightings=DEFAULT_LIGHTINGS, schedule=None, cache_dir: str | os.PathLike | None = None,
+                 renderer: str = "auto"):
+        from sim.render import RadianceCache, quality_settings, renderer_missing
         from sim.sky import PRESETS
+
+        if renderer not in RENDERERS:
+            raise WorldError(f"virtual world: renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
+        missing = renderer_missing() if renderer != "pattern" else ""
+        if renderer == "mitsuba" and missing:
+            raise WorldError(f"virtual world: the renderer needs {missing}, which is not installed "
+                             "(pip install 'unlight[solve]')")
+        self._pattern_reason = "asked for" if renderer == "pattern" else (missing or None)
+        self._pattern_said = False
 
         self.quality = quality if isinstance(quality, str) else "custom"
         self.settings = quality_settings(quality)
@@ -309,15 +332,23 @@ class VirtualWorld:
         return cams[0] if cams else None
 
     # ------------------------------------------------------------------ radiance
+    @property
+    def radiance_source(self) -> str:
+        """What :meth:`radiance` returns: ``"rendered"`` (Mitsuba) or ``"test pattern"``."""
+        return "rendered" if self._pattern_reason is None else "test pattern"
+
     def radiance(self, role: str, shot: int | None = None) -> np.ndarray:
         """Scene radiance (H, W, 3) float32 seen by ``role`` at ``shot`` (rendered once,
-        cached on disk)."""
+        cached on disk; the test pattern of :mod:`sim.pattern` where the renderer is
+        missing, see :attr:`radiance_source`)."""
         s = self._shot_obj(shot)
         role = _role(role)
         L = self.lighting(s.index)
         cam = self.camera(role, s.index)
         st = self.settings
         with self._lock:
+            if self._pattern_reason is not None:
+                return self._pattern(cam, L)
             if role == "structure":
                 from sim.render import render_structure
 
@@ -328,6 +359,19 @@ class VirtualWorld:
                 self.renders["structure"] += self.cache.misses - before
                 return img
             return self._probe_radiance(cam, L)
+
+    def _pattern(self, cam: Camera, L) -> np.ndarray:
+        from sim.pattern import pattern_radiance
+
+        if self._pattern_reason != "asked for" and not self._pattern_said:
+            # a designed fallback: said once, and recorded (radiance_source, the shot records)
+            verb = "are" if " and " in self._pattern_reason else "is"
+            print(f"unlight: warning: {self._pattern_reason} {verb} not installed: the virtual cameras "
+                  "photograph a procedural test pattern (sky over a checkered ground), not the "
+                  "rendered temple (pip install 'unlight[solve]' for the rendered world)",
+                  file=sys.stderr, flush=True)
+            self._pattern_said = True
+        return pattern_radiance(cam, L)
 
     def _render_seed(self, k: int) -> int:
         # solve.scene.render seeds pass p with seed·1000003 + p, which must fit 32 bits
