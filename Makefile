@@ -16,7 +16,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@bash tools/setup-system.sh
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	@$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[all,test]'
 	@touch $(STAMP)
 	@echo "setup: $(VENV) ready ($$($(BIN)/python -c 'import solve.variant as v; print(v.use_variant())' 2>/dev/null || echo 'variant check failed'))"
 

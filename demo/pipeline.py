@@ -144,7 +144,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
 
     missing = renderer_missing()
     if missing:
-        raise DemoError(f"demo: the virtual world's renderer needs {missing}, which is not "
+        verb = "are" if " and " in missing else "is"
+        raise DemoError(f"demo: the virtual world's renderer needs {missing}, which {verb} not "
                         "installed (pip install 'unlight[all]')")
 
     con = Console()

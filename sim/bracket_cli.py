@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 from pathlib import Path
 
-from rigs.errors import UsageError
+from rigs.errors import SimError, UsageError
 
 
 class BracketCliError(UsageError):
@@ -56,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
 
     from sim.world import DEFAULT_LIGHTINGS, VirtualWorld
 
+    if importlib.util.find_spec("OpenEXR") is None:
+        raise SimError("sim bracket: writing radiance.exr needs OpenEXR, which is not installed "
+                       "(pip install 'unlight[calibrate]')")
     quality = args.quality or ("quick" if args.quick else "default")
     rig = None
     if args.rig:

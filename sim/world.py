@@ -139,7 +139,8 @@ class VirtualWorld:
             raise WorldError(f"virtual world: renderer must be one of {', '.join(RENDERERS)}, got {renderer!r}")
         missing = renderer_missing() if renderer != "pattern" else ""
         if renderer == "mitsuba" and missing:
-            raise WorldError(f"virtual world: the renderer needs {missing}, which is not installed "
+            verb = "are" if " and " in missing else "is"
+            raise WorldError(f"virtual world: the renderer needs {missing}, which {verb} not installed "
                              "(pip install 'unlight[solve]')")
         self._pattern_reason = "asked for" if renderer == "pattern" else (missing or None)
         self._pattern_said = False
