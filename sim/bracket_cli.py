@@ -5,7 +5,7 @@ Writes into ``-o/--out``::
     frame_00.dng … frame_NN.dng   the bracket (the rig's plan for that camera: "sunny" when
                                   the shot's lighting has a sun, else "cloudy")
     radiance.exr                  the ground-truth scene radiance the frames expose
-    camera.json                   the camera (DESIGN.md camera JSON)
+    camera.json                   the camera (camera JSON, docs/conventions.md)
     bracket.json                  manifest: shot, lighting, camera, per-frame file, sha256,
                                   exposure (exact rational), f-number, ISO, ND transmittance
 

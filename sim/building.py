@@ -1,7 +1,7 @@
 """A procedural Doric temple: one triangle mesh with normals, a packed UV atlas and part labels.
 
-The building (world frame of DESIGN.md: metres, +Y up, north = −Z, east = +X) is a scaled-down
-peripteral Doric temple in the manner of the Parthenon, its long axis east–west:
+The building (world frame of docs/conventions.md: metres, +Y up, north = −Z, east = +X) is a
+scaled-down peripteral Doric temple in the manner of the Parthenon, its long axis east–west:
 
 - a three-step crepidoma (stepped base) on flat ground (y = 0), the top step the stylobate,
   15.0 m × 7.0 m;
@@ -22,7 +22,7 @@ building's texel density.
 every subdivision: 6.9 k triangles at 1, 101 k at 4 (default), 897 k at 12 and 3.58 M at
 24 (the count grows as detail²).
 
-UVs follow DESIGN.md "Textures": v up (OBJ/PLY convention), a texel (row i, col j) of a W×H
+UVs follow docs/conventions.md, "Textures": v up (OBJ/PLY convention), a texel (row i, col j) of a W×H
 texture covers uv ((j+0.5)/W, 1 − (i+0.5)/H).
 
 Public objects
@@ -585,7 +585,7 @@ def rasterize_atlas(mesh: Mesh, width: int, height: int, *, samples: int = 1
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Which triangle covers each texel centre of a ``width`` × ``height`` texture.
 
-    Texel (i, j) has centre uv ((j+0.5)/W, 1 − (i+0.5)/H) (DESIGN.md "Textures").
+    Texel (i, j) has centre uv ((j+0.5)/W, 1 − (i+0.5)/H) (docs/conventions.md, "Textures").
 
     Parameters
     ----------

@@ -2,7 +2,7 @@
 
 Scenes are built with :mod:`solve.scene` (the one place that knows Mitsuba's conventions):
 the temple PLY with its albedo texture (``filter_type="nearest"``: a texel *covers* its uv
-square, DESIGN.md), the sky env map (sun removed) and the sun as a real 0.53° disk
+square, docs/conventions.md), the sky env map (sun removed) and the sun as a real 0.53° disk
 (:func:`solve.scene.sun_disk_dict`; the solver uses a ``directional`` sun, so the ground
 truth's penumbrae and the disk's finite size keep the tests clear of the inverse crime).
 The ``path`` integrator with ``max_depth`` 16 (fifteen bounces: inter-reflection between the

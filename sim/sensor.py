@@ -1,6 +1,6 @@
 """A camera sensor model: linear Rec.709 radiance → Bayer photosites → a real DNG file.
 
-The model is the exact inverse of the calibrate convention (DESIGN.md, "HDR images")::
+The model is the exact inverse of the calibrate convention (docs/conventions.md, "HDR images")::
 
     V = (raw − black) / (white − black) × N² / (t × ISO/100) / T_nd × gain      (camera RGB)
     V_709 = camera_to_rec709(ColorMatrix1) · V                                  (green-preserving)
@@ -248,7 +248,7 @@ class SensorModel:
         f_number, iso : float
         nd_transmittance : float in (0, 1]
         gain : float
-            The rig's camera gain (DESIGN.md): the camera records ``V / gain``.
+            The rig's camera gain (docs/conventions.md): the camera records ``V / gain``.
         rng : numpy Generator
             Required: noise is seeded by the caller (same seed → same mosaic).
         rows : int

@@ -1,4 +1,4 @@
-"""Analytic skies and the sun for the virtual world, in the DESIGN.md env-map convention.
+"""Analytic skies and the sun for the virtual world, in the env-map convention of docs/conventions.md.
 
 Units: the HDR units of the rig, which sim makes photometric — a pixel value of the G
 channel is ≈ luminance in cd/m² (Y of linear Rec.709, D65), the sun's ``irradiance`` is ≈

@@ -1,6 +1,6 @@
 """The ground-truth albedo of the virtual temple: a procedural texture over its UV atlas.
 
-Every texel of the atlas (DESIGN.md "Textures": texel (i, j) covers uv ((j+0.5)/W,
+Every texel of the atlas (docs/conventions.md, "Textures": texel (i, j) covers uv ((j+0.5)/W,
 1 − (i+0.5)/H)) is mapped back to the point of the building it covers
 (:func:`sim.building.rasterize_atlas`), and the albedo is a function of that world point and
 its part, so patterns run continuously across chart seams:

@@ -55,6 +55,13 @@ def test_numbers_are_measured_and_sane(demo_out):
     a = m["albedo"]
     assert a["median"] is not None and a["median"] < 0.15
     assert 0.5 < a["coverage"] <= 1.0
+    # the per-part table: every part the photos see, measured on its own texels
+    parts = a["parts"]
+    assert {"step", "column", "cella", "entablature", "ground"} <= set(parts)
+    assert sum(v["texels"] for v in parts.values()) <= a["seen_texels"]  # gutters have no part
+    for name in ("step", "column"):
+        assert parts[name]["median"] is not None and parts[name]["median"] < 0.3, (name, parts[name])
+    assert "_arrays" not in a  # demo.json carries numbers, not the report's images
 
 
 @pytest.mark.skipif(find_chromium() is None, reason="Chromium not installed (make setup installs it)")
