@@ -94,7 +94,7 @@ class Report:
         self.subtitle = subtitle
         self.sections: list[_Section] = []
 
-    def section(self, title: str) -> "Report":
+    def section(self, title: str) -> Report:
         self.sections.append(_Section(title))
         return self
 
@@ -103,16 +103,16 @@ class Report:
             self.section("")
         return self.sections[-1]
 
-    def text(self, text: str, *, cls: str = "note") -> "Report":
+    def text(self, text: str, *, cls: str = "note") -> Report:
         self._cur().blocks.append(f'<p class="{cls}">{html.escape(text)}</p>')
         return self
 
-    def html(self, fragment: str) -> "Report":
+    def html(self, fragment: str) -> Report:
         """Add trusted HTML (our own markup only)."""
         self._cur().blocks.append(fragment)
         return self
 
-    def table(self, header: list[str], rows: list[list[Any]], *, caption: str | None = None) -> "Report":
+    def table(self, header: list[str], rows: list[list[Any]], *, caption: str | None = None) -> Report:
         h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
         body = []
         for row in rows:
@@ -129,7 +129,7 @@ class Report:
         self._cur().blocks.append(f"<table>{cap}<thead><tr>{h}</tr></thead><tbody>{''.join(body)}</tbody></table>")
         return self
 
-    def figures(self, items: list[tuple[str | os.PathLike, str]], *, width: int | None = None) -> "Report":
+    def figures(self, items: list[tuple[str | os.PathLike, str]], *, width: int | None = None) -> Report:
         """A row of figures: (image path, caption); paths must exist (checked now)."""
         figs = []
         for path, caption in items:

@@ -29,10 +29,9 @@ import os
 import threading
 from typing import Any
 
+from capture.runner import Hooks
 from rigs.errors import SimError
 from rigs.model import CameraSpec, Rig
-
-from capture.runner import Hooks
 
 
 class SimulationError(SimError):
@@ -49,7 +48,7 @@ def _quality_from_env(quick: bool) -> str:
 class SimHooks(Hooks):
     """Moves the virtual world along with the runner: shot, frame, ND per camera."""
 
-    def __init__(self, sim: "SimulatedRig"):
+    def __init__(self, sim: SimulatedRig):
         self.sim = sim
 
     def shot_info(self, shot: int) -> dict[str, Any]:

@@ -55,7 +55,7 @@ def _core_venv() -> Path:
             subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, env=_env())
             r = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet",
                                 "-e", str(ROOT)], capture_output=True, text=True, env=_env(),
-                               timeout=900)
+                               timeout=900, check=False)
             assert r.returncode == 0, f"pip install of the core failed:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
             ready.write_text("ok\n")
     return venv
@@ -68,21 +68,22 @@ def test_capture_runs_simulated_with_only_the_core_installed(tmp_path):
     # it really is a core-only environment, and unlight comes from this checkout
     probe = ("import importlib.util, json, unlight_cli; print(json.dumps({'file': unlight_cli.__file__, "
              f"'heavy': [m for m in {HEAVY!r} if importlib.util.find_spec(m)]}}))")
-    r = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path)
+    r = subprocess.run([str(py), "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path,
+                       check=False)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["heavy"] == []
     assert Path(info["file"]).resolve() == ROOT / "unlight_cli.py"
 
     r = subprocess.run([str(unlight), "rig", "check", str(ROOT / "rigs" / "virtual.toml")],
-                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120, check=False)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
     assert "virtual" in r.stdout
 
     session = tmp_path / "S"
     r = subprocess.run([str(unlight), "capture", "run", "--rig", str(ROOT / "rigs" / "virtual.toml"),
                         "--simulate", "--out", str(session), "--shots", "1", "--quick", "--quiet"],
-                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300, check=False)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
     assert r.stderr.count("procedural test pattern") == 1
     assert "Mitsuba and OpenEXR are not installed" in r.stderr
