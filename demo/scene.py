@@ -3,7 +3,8 @@ lighting, in the solver's scene format (docs/conventions.md).
 
 The virtual rig knows every camera's pose (the session's shot records carry them), so the
 demo writes the scene the solver reads directly from the calibrated session; a field session
-would get its poses from a photogrammetry tool instead.
+would get its poses from a photogrammetry tool instead. This is the demo's own writer until
+the scene stage has a command of its own (``unlight scene build``), which will replace it.
 
 Public objects: :func:`write_scene`.
 """

@@ -68,8 +68,8 @@ def make_fixtures(out: str | Path = DEFAULT_OUT, *, seed: int = 0) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.make_fixtures", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(DEFAULT_OUT), help="output folder (default fixtures/sim)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("-o", "--out", default=str(DEFAULT_OUT), help="output folder (default fixtures/sim)")
+    ap.add_argument("--seed", type=int, default=0, help="the virtual world's seed (default 0)")
     args = ap.parse_args(argv)
     m = make_fixtures(args.out, seed=args.seed)
     total = sum((Path(args.out) / f).stat().st_size for f in m["files"])
