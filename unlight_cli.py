@@ -26,7 +26,7 @@ STAGES = (
     "calibrate.cli",
     "solve.cli",
     "sim.cli",
-    "sim.demo",
+    "demo.cli",
 )
 
 

@@ -29,13 +29,12 @@ import os
 import threading
 from typing import Any
 
-from rigs.errors import UnlightError
+from capture.runner import Hooks
+from rigs.errors import SimError
 from rigs.model import CameraSpec, Rig
 
-from capture.runner import Hooks
 
-
-class SimulationError(UnlightError):
+class SimulationError(SimError):
     """The virtual rig cannot be built as the rig file asks."""
 
 
@@ -49,7 +48,7 @@ def _quality_from_env(quick: bool) -> str:
 class SimHooks(Hooks):
     """Moves the virtual world along with the runner: shot, frame, ND per camera."""
 
-    def __init__(self, sim: "SimulatedRig"):
+    def __init__(self, sim: SimulatedRig):
         self.sim = sim
 
     def shot_info(self, shot: int) -> dict[str, Any]:
@@ -61,7 +60,7 @@ class SimHooks(Hooks):
             w.radiance(spec.role, ws)
         cams = {spec.id: w.camera(spec.role, ws).to_dict() for spec in self.sim.rig.cameras}
         return {"cameras": cams, "lighting": w.shots[ws].lighting, "world_shot": ws,
-                "simulated": True}
+                "simulated": True, "radiance": w.radiance_source}
 
     def before_frame(self, shot: int, frame: int, requested: dict[str, dict[str, Any]]) -> None:
         with self.sim.lock:
@@ -151,21 +150,15 @@ class SimulatedRig:
             self._register_memory(spec.id, cam)
             self.urls[spec.id] = f"virtual://{spec.id}"
         elif t == "ptpip":
-            try:
-                from sim.ptpip_server import PtpIpServer
-            except ImportError as exc:
-                raise SimulationError(f"camera {spec.id}: virtual transport 'ptpip' needs "
-                                      f"sim.ptpip_server ({exc})") from None
+            from sim.ptpip_server import PtpIpServer
+
             srv = PtpIpServer(cam, host="127.0.0.1", port=0)
             srv.start()
             self._servers[spec.id] = srv
             self.urls[spec.id] = f"ptpip://127.0.0.1:{srv.port}"
         elif t == "usb":
-            try:
-                from sim.usb_backend import VirtualUsbBackend
-            except ImportError as exc:
-                raise SimulationError(f"camera {spec.id}: virtual transport 'usb' needs "
-                                      f"sim.usb_backend ({exc})") from None
+            from sim.usb_backend import VirtualUsbBackend
+
             backend = VirtualUsbBackend(cam)
             self._usb[spec.id] = backend
             dev = backend.devs[0]
