@@ -1,6 +1,6 @@
 # unlight — the two commands a newcomer needs: `make demo` and `make test`.
-# `make setup` is idempotent: it creates .venv, installs unlight editable with its test
-# extra, and (as root, where apt-get exists) Debian's libllvm19 for Mitsuba's llvm_ad_rgb and
+# `make setup` is idempotent: it creates .venv, installs unlight editable with every stage and
+# its test extra (`.[all,test]`), and (as root, where apt-get exists) Debian's libllvm19 for Mitsuba's llvm_ad_rgb and
 # chromium for the report's browser test.
 PYTHON ?= python3
 VENV   := .venv
@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.unlight-setup
 OUT    ?= demo-out
 PYTEST_ARGS ?=
 
-.PHONY: setup demo demo-quick test test-slow bench clean
+.PHONY: setup demo demo-quick test lint test-slow bench clean
 
 setup: $(STAMP)
 
@@ -26,8 +26,14 @@ demo: setup
 demo-quick: setup
 	$(BIN)/unlight demo --quick --out $(OUT)
 
-test: setup
+# the style and the types are checked before the tests: ruff (rules in pyproject.toml) and
+# mypy --strict on rigs/ and capture/ptp/ ([tool.mypy]); then pytest, slow tests deselected
+test: setup lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+lint: setup
+	$(BIN)/ruff check --quiet .
+	$(BIN)/mypy
 
 test-slow: setup
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)

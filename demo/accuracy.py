@@ -82,8 +82,10 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
     m["hdr"] = _pool([r["structure_hdr"] for r in m["shots"] if r.get("structure_hdr")])
     m["hdr_probe"] = _pool([r["probe_hdr"] for r in m["shots"] if r.get("probe_hdr")])
     sunny = [r for r in m["shots"] if r.get("sun_true")]
-    m["sun_angle_deg_max"] = max((r["sun_angle_deg"] for r in sunny if r.get("sun_angle_deg") is not None), default=None)
-    m["sun_irradiance_err_max"] = max((max(r["sun_irradiance_err"]) for r in sunny if r.get("sun_irradiance_err")), default=None)
+    m["sun_angle_deg_max"] = max((r["sun_angle_deg"] for r in sunny if r.get("sun_angle_deg") is not None),
+                                 default=None)
+    m["sun_irradiance_err_max"] = max((max(r["sun_irradiance_err"]) for r in sunny if r.get("sun_irradiance_err")),
+                                      default=None)
     m["overcast_no_sun"] = all(not r.get("sun_found") for r in m["shots"] if not r.get("sun_true"))
     m["sky_median_max"] = max((r["sky_median"] for r in m["shots"] if r.get("sky_median") is not None), default=None)
     m["albedo"] = _albedo_error(world, solve_dir, scene_info, out)

@@ -101,8 +101,9 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
         if s >= 1 and shot.view != 0:
             continue  # one per lighting (the probe sees the same sky for every view of a lighting)
         ldir = out / "calibrated" / "lighting" / f"{s:04d}"
-        items = [(ldir / n, c) for n, c in (("sky_preview.png", f"shot {s} ({shot.lighting}): recovered sky, sun marked"),
-                                               ("diffuse_check.png", "diffuse sphere: observed | predicted"))]
+        captions = (("sky_preview.png", f"shot {s} ({shot.lighting}): recovered sky, sun marked"),
+                    ("diffuse_check.png", "diffuse sphere: observed | predicted"))
+        items = [(ldir / n, c) for n, c in captions]
         r.figures([(p, c) for p, c in items if p.exists()], width=520)
     rows = []
     for row in m["shots"]:
@@ -152,8 +153,9 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
         items = [(write_png(assets / "relit.png", tonemap(ra, exposure=exposure)), "recovered albedo, relit"),
                  (write_png(assets / "relit_truth.png", tonemap(rb, exposure=exposure)), "true albedo, same light")]
         if m.get("relight"):
-            items.append((write_png(assets / "relit_error.png", false_colour(m["relight"]["_arrays"]["err"], vmin=0, vmax=0.10)),
-                          f"relative difference (median {_fmt(m['relight']['median'])})"))
+            err_png = write_png(assets / "relit_error.png",
+                                false_colour(m["relight"]["_arrays"]["err"], vmin=0, vmax=0.10))
+            items.append((err_png, f"relative difference (median {_fmt(m['relight']['median'])})"))
     r.figures(items, width=360)
     r.section("Method and honesty")
     r.text("Ground truth is rendered with the sun as a real 0.53° disk and more samples than the solver uses; "

@@ -61,7 +61,8 @@ def run(args) -> int:
 def register(s):
     p = s.add_parser("camera", help="a virtual PTP camera (PTP/IP server)",
                      description="Serve a virtual PTP camera over PTP/IP on loopback until Ctrl-C.")
-    p.add_argument("--ptpip", required=True, metavar="HOST:PORT", help="listen address, e.g. 127.0.0.1:15740 (port 0: any)")
+    p.add_argument("--ptpip", required=True, metavar="HOST:PORT",
+                   help="listen address, e.g. 127.0.0.1:15740 (port 0: any)")
     p.add_argument("--vendor", choices=("generic", "canon", "nikon"), default="generic", help="personality")
     p.add_argument("--serial", default="UNL0001", help="serial number it reports")
     p.add_argument("--width", type=int, default=96, help="frame width (sensor model)")

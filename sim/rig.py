@@ -244,7 +244,7 @@ class SimulatedRig:
         for srv in self._servers.values():
             try:
                 srv.stop()
-            except Exception:
+            except Exception:  # noqa: BLE001 - shutting down: one server's failure must not keep the others up
                 pass
         for cid in self._endpoints:
             unregister_responder(cid)

@@ -268,7 +268,7 @@ class VirtualShutterBox:
     def _press(self, ch: int, cam: object) -> None:
         try:
             cam.external_release()  # type: ignore[attr-defined]
-        except Exception as exc:  # a camera that refuses a release must not kill the box
+        except Exception as exc:  # noqa: BLE001 - a camera that refuses a release must not kill the box
             self.release_errors.append(f"ch{ch}: {type(exc).__name__}: {exc}")
 
     def stop(self) -> None:

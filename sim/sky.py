@@ -454,8 +454,8 @@ def clear_lighting(to_sun, *, turbidity: float = 3.0, width: int = 1024, height:
     from calibrate.ephemeris import azimuth_elevation
 
     az, el = azimuth_elevation(d)
-    m = {"model": "Preetham1999 (level: IES clear sky, see sky_calibration)", "turbidity": float(turbidity), "sun_azimuth_deg": az,
-         "sun_elevation_deg": el, "ground_albedo": list(map(float, ground_albedo))}
+    m = {"model": "Preetham1999 (level: IES clear sky, see sky_calibration)", "turbidity": float(turbidity),
+         "sun_azimuth_deg": az, "sun_elevation_deg": el, "ground_albedo": list(map(float, ground_albedo))}
     m.update(meta or {})
     e_sky = sky_illuminance(env)
     m["sky_illuminance_lux"] = float(e_sky[1])
