@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from rigs.errors import CaptureError
+from rigs.errors import CaptureError, UsageError
 from rigs.exposure import format_exposure, parse_exposure
 
 from capture.camera import PtpCamera
@@ -169,14 +170,15 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
 
 
 def cmd_shoot(args: argparse.Namespace) -> int:
+    # the option values are the user's typing: UsageError, exit status 2
     try:
         exposures = [parse_exposure(e) for e in (args.exposure or ["1/125"])]
     except ValueError as exc:
-        raise ShootError(f"--exposure: {exc}") from None
+        raise UsageError(f"--exposure: {exc}") from None
     for name in ("f_number", "iso"):
         v = getattr(args, name)
-        if v is not None and v <= 0:
-            raise ShootError(f"--{name.replace('_', '-')}: must be > 0, got {v}")
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise UsageError(f"--{name.replace('_', '-')}: must be a finite number > 0, got {v}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ShootError(f"-o {out}: exists and is not a directory")

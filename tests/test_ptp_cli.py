@@ -70,18 +70,22 @@ def _free_port():
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("args,match", [
-    (["capture", "shoot", "camera1", "-o", "x"], "camera 'camera1': expected ptpip://HOST[:PORT]"),
-    (["capture", "shoot", "virtual://nope", "-o", "x"], "no in-process camera of that name"),
-    (["capture", "shoot", "ptpip://127.0.0.1:{port}", "-o", "x"], "cannot connect"),
-    (["capture", "shoot", "virtual://a", "-o", "x", "--exposure", "1/0"], "--exposure: exposure '1/0' divides by zero"),
-    (["sim", "camera", "--ptpip", "10.0.0.1:15740"], "loopback only"),
-    (["sim", "camera", "--ptpip", "nonsense"], "expected HOST:PORT"),
+@pytest.mark.parametrize("args,match,status", [
+    (["capture", "shoot", "camera1", "-o", "x"], "camera 'camera1': expected ptpip://HOST[:PORT]", 1),
+    (["capture", "shoot", "virtual://nope", "-o", "x"], "no in-process camera of that name", 1),
+    (["capture", "shoot", "ptpip://127.0.0.1:{port}", "-o", "x"], "cannot connect", 1),
+    # a bad option value is a usage error: exit status 2
+    (["capture", "shoot", "virtual://a", "-o", "x", "--exposure", "1/0"], "--exposure: exposure '1/0' divides by zero",
+     2),
+    (["capture", "shoot", "virtual://a", "-o", "x", "--f-number", "-8"], "--f-number: must be a finite number > 0", 2),
+    (["capture", "shoot", "virtual://a", "-o", "x", "--iso", "0"], "--iso: must be a finite number > 0", 2),
+    (["sim", "camera", "--ptpip", "10.0.0.1:15740"], "loopback only", 2),
+    (["sim", "camera", "--ptpip", "nonsense"], "expected HOST:PORT", 2),
 ])
-def test_errors_are_one_line(tmp_path, args, match):
+def test_errors_are_one_line(tmp_path, args, match, status):
     args = [a.format(port=_free_port()) for a in args]
     r = run(*args, cwd=tmp_path)
-    assert r.returncode == 1
+    assert r.returncode == status
     assert list(tmp_path.iterdir()) == []  # a failed command leaves nothing behind
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("unlight: error: ") and match in lines[0], r.stderr

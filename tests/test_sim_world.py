@@ -161,7 +161,7 @@ def test_bracket_cli_writes_dngs_radiance_and_manifest(world, tmp_path, capsys):
     for f in man["frames"]:
         with rawpy.imread(str(out / f["file"])) as r:
             assert r.raw_image_visible.shape == rad.shape[:2]
-    assert main(["sim", "bracket", "--out", str(out), "--shot", "42"]) == 1
+    assert main(["sim", "bracket", "--out", str(out), "--shot", "42"]) == 2  # a usage error
     assert "--shot" in capsys.readouterr().err
 
 
