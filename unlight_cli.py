@@ -30,6 +30,13 @@ STAGES = (
 )
 
 
+# top-level modules of the optional extras (pyproject.toml) → the extra that installs them
+OPTIONAL_MODULES = {
+    "scipy": "calibrate", "exifread": "calibrate", "cv2": "calibrate", "OpenEXR": "calibrate",
+    "matplotlib": "calibrate", "mitsuba": "solve", "drjit": "solve",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="unlight",
@@ -75,6 +82,15 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except BrokenPipeError:
         return 0
+    except ModuleNotFoundError as exc:
+        # a field laptop installs only the core (rigs + capture): a stage whose optional
+        # dependencies are missing says which extra brings them, in one line
+        extra = OPTIONAL_MODULES.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"unlight: error: '{args.command}' needs the {exc.name!r} module, which this install lacks: "
+              f"pip install 'unlight[{extra}]'", file=sys.stderr)
+        return 1
     if os.environ.get("UNLIGHT_DEBUG_EXIT"):
         print(f"exit {code}", file=sys.stderr)
     return int(code or 0)

@@ -98,3 +98,10 @@ def test_capture_runs_simulated_with_only_the_core_installed(tmp_path):
     records = [json.loads(line) for line in (session / "journal.jsonl").read_text().splitlines()]
     started = [r for r in records if r.get("type") == "shot" and "started" in r]
     assert len(started) == 1 and started[0]["radiance"] == "test pattern"  # the fallback is recorded
+
+    # a stage whose extra is missing says which extra to install, in one line
+    r = subprocess.run([str(unlight), "calibrate", "session", str(session), "-o", str(tmp_path / "cal")],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120, check=False)
+    assert r.returncode == 1, (r.stdout[-2000:], r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pip install 'unlight[calibrate]'" in lines[0], r.stderr
