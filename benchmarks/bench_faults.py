@@ -104,15 +104,15 @@ def plan_run(campaign_seed: int, index: int, *, n_seeds: int, shots: int) -> dic
         elif kind == "box_mute":
             f["unmute_s"] = None if r.random() < 0.2 else round(r.uniform(0.1, 1.5), 3)
         plan["faults"].append(f)
-    plan["kill"] = _kill(r) if r.random() < 0.5 else None
-    plan["kill_resume"] = _kill(r) if plan["kill"] and r.random() < 0.3 else None
+    plan["kill"] = _kill(r, shots) if r.random() < 0.5 else None
+    plan["kill_resume"] = _kill(r, shots) if plan["kill"] and r.random() < 0.3 else None
     return plan
 
 
-def _kill(r: random.Random) -> dict:
+def _kill(r: random.Random, shots: int) -> dict:
     # after the journal has ``after_records`` lines (a clean 1-shot run writes 79), wait
     # ``delay_s`` more: the kill lands between records too (mid-download, mid-rename, ...)
-    return {"after_records": r.randint(2, 80), "delay_s": round(r.uniform(0.0, 0.06), 4)}
+    return {"after_records": r.randint(2, 80 * shots), "delay_s": round(r.uniform(0.0, 0.06), 4)}
 
 
 def rig_file(transport: str, workdir: Path) -> Path:
@@ -481,9 +481,11 @@ def campaign_run(plan: dict, refs: References, workdir: Path, *, keep: bool = Fa
 
 def campaign(runs: int, seed: int, *, jobs: int = 1, shots: int = 1, n_seeds: int = 4,
              workdir: Path, only: list[int] | None = None, keep: bool = False,
-             progress=None) -> list[dict]:
-    """Run the campaign's plans (all ``runs`` of them, or the indices ``only``)."""
-    refs = References(workdir, shots)
+             progress=None, refs: References | None = None) -> list[dict]:
+    """Run the campaign's plans (all ``runs`` of them, or the indices ``only``); ``refs``:
+    the undisturbed runs to compare with (made in ``workdir`` as needed when None)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    refs = refs or References(workdir, shots)
     plans = [plan_run(seed, i, n_seeds=n_seeds, shots=shots)
              for i in (only if only is not None else range(runs))]
     rows = []
@@ -526,6 +528,26 @@ def table(rows: list[dict]) -> list[dict]:
     return out
 
 
+def write_results(out: Path, rows: list[dict], *, args, wall: float, planned: int) -> None:
+    """The results file (rewritten as runs finish: an interrupted campaign leaves its numbers)."""
+    rows = sorted(rows, key=lambda r: r["index"])
+    doc = {"benchmark": "faults", "machine": platform.platform(), "cpus": os.cpu_count(),
+           "python": platform.python_version(), "campaign_seed": args.seed,
+           "runs": len(rows), "runs_planned": planned, "finished": len(rows) == planned,
+           "shots": args.shots, "seeds": args.seeds, "jobs": args.jobs, "wall_s": round(wall, 1),
+           "note": "each run: `capture run --simulate` with random device faults and maybe "
+                   "kill -9, then `capture resume` until complete; compared by (shot, frame, "
+                   "camera) and sha256 with an undisturbed run of the same seed",
+           "rows": table(rows) if rows else [], "failed": [r for r in rows if not r["ok"]],
+           "runs_detail": [{k: r[k] for k in ("index", "seed", "transport", "fired", "killed",
+                                               "exit_codes", "process_s", "ok", "wall_s")}
+                           for r in rows]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, out)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--inject"]:
@@ -551,24 +573,30 @@ def main(argv: list[str] | None = None) -> int:
         print("bench_faults: error: --runs, --jobs, --shots and --seeds must be at least 1",
               file=sys.stderr)
         return 2
+    out = Path(args.json) if args.json else ROOT / "benchmarks" / "results" / "faults.json"
+    planned = len(args.only) if args.only is not None else runs
     t0 = time.monotonic()
+    done: list[dict] = []
 
-    def progress(row, done, total):
+    def progress(row, n, total):
+        done.append(row)
         mark = "ok" if row["ok"] else "FAIL"
-        print(f"[{done}/{total}] run {row['index']} {mark} {row['wall_s']:.1f}s "
+        print(f"[{n}/{total}] run {row['index']} {mark} {row['wall_s']:.1f}s "
               f"faults={','.join(row['fired']) or '-'} kills={row['killed']} "
               f"exits={row['exit_codes']} process_s={row['process_s']}", file=sys.stderr, flush=True)
+        if n % 10 == 0 or not row["ok"]:
+            write_results(out, done, args=args, wall=time.monotonic() - t0, planned=planned)
 
-    if args.keep:
-        workdir = Path(args.keep)
-        workdir.mkdir(parents=True, exist_ok=True)
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-faults-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
         rows = campaign(runs, args.seed, jobs=args.jobs, shots=args.shots, n_seeds=args.seeds,
-                        workdir=workdir, only=args.only, keep=True, progress=progress)
-    else:
-        with tempfile.TemporaryDirectory(prefix="bench-faults-") as d:
-            rows = campaign(runs, args.seed, jobs=args.jobs, shots=args.shots, n_seeds=args.seeds,
-                            workdir=Path(d), only=args.only, progress=progress)
+                        workdir=work, only=args.only, keep=bool(args.keep), progress=progress)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
     wall = time.monotonic() - t0
+    write_results(out, rows, args=args, wall=wall, planned=planned)
     summary = table(rows)
     cols = list(summary[0])
     print(" | ".join(cols))
@@ -579,20 +607,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"FAILED run {r['index']}: {'; '.join(r.get('details', [])[:3]) or r['exit_codes']}\n"
               f"  reproduce: benchmarks/bench_faults.py --seed {args.seed} --shots {args.shots} "
               f"--seeds {args.seeds} --only {r['index']} --keep /tmp/faults-{r['index']}")
-    out = Path(args.json) if args.json else ROOT / "benchmarks" / "results" / "faults.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"benchmark": "faults", "machine": platform.platform(), "cpus": os.cpu_count(),
-           "python": platform.python_version(), "campaign_seed": args.seed, "runs": len(rows),
-           "shots": args.shots, "jobs": args.jobs, "wall_s": round(wall, 1),
-           "note": "each run: `capture run --simulate` with random device faults and maybe "
-                   "kill -9, then `capture resume` until complete; compared by (shot, frame, "
-                   "camera) and sha256 with an undisturbed run of the same seed",
-           "rows": summary, "failed": failed,
-           "runs_detail": [{k: r[k] for k in ("index", "seed", "transport", "fired", "killed",
-                                               "exit_codes", "ok", "wall_s")} for r in rows]}
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, out)
     try:
         shown = out.relative_to(ROOT)
     except ValueError:
