@@ -34,7 +34,8 @@ resume S``): the fault is gone, as after a card swap or a replugged cable.
 
 Usage: benchmarks/bench_faults.py [--runs N] [--seed S] [--jobs J] [--shots K] [--only I ...]
        [--quick] [--keep DIR] [--json PATH]
-Writes benchmarks/results/faults.json (or --json PATH).
+Writes benchmarks/results/faults.json (or --json PATH): the table, and every failed run with
+its plan, details and stderr; one line per run in faults_runs.jsonl beside it.
 """
 
 from __future__ import annotations
@@ -539,13 +540,24 @@ def write_results(out: Path, rows: list[dict], *, args, wall: float, planned: in
                    "kill -9, then `capture resume` until complete; compared by (shot, frame, "
                    "camera) and sha256 with an undisturbed run of the same seed",
            "rows": table(rows) if rows else [], "failed": [r for r in rows if not r["ok"]],
-           "runs_detail": [{k: r[k] for k in ("index", "seed", "transport", "fired", "killed",
-                                               "exit_codes", "process_s", "ok", "wall_s")}
-                           for r in rows]}
+           "runs_file": runs_file(out).name}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, out)
+    detail = "".join(json.dumps({k: r[k] for k in RUN_KEYS if k in r}) + "\n" for r in rows)
+    for path, text in ((runs_file(out), detail), (out, json.dumps(doc, indent=1) + "\n")):
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+
+
+#: what the per-run file (one JSON line per run, next to the results) keeps of each run
+RUN_KEYS = ("index", "seed", "transport", "faults", "fired", "kill", "killed", "exit_codes",
+            "process_s", "errors", "quarantined", "lost", "duplicated", "corrupted", "ok", "wall_s")
+
+
+def runs_file(out: Path) -> Path:
+    """``faults.json`` → ``faults_runs.jsonl`` (kept apart: benchmarks/run tabulates the
+    results file, and a table of 1000 runs is not a summary)."""
+    return out.with_name(out.stem + "_runs.jsonl")
 
 
 def main(argv: list[str] | None = None) -> int:
