@@ -34,7 +34,7 @@ resume S``): the fault is gone, as after a card swap or a replugged cable.
 
 Usage: benchmarks/bench_faults.py [--runs N] [--seed S] [--jobs J] [--shots K] [--only I ...]
        [--quick] [--keep DIR] [--json PATH]
-Writes benchmarks/results/faults.json (or --json PATH): the table, and every failed run with
+Writes benchmarks/results/faults.json (--quick: faults_quick.json; or --json PATH): the table, and every failed run with
 its plan, details and stderr; one line per run in faults_runs.jsonl beside it.
 """
 
@@ -575,7 +575,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shots", type=int, default=1, help="shots per session (default 1: 14 frames)")
     ap.add_argument("--seeds", type=int, default=4, help="distinct world seeds (one reference each)")
     ap.add_argument("--only", type=int, nargs="*", help="run only these run indices (reproduce)")
-    ap.add_argument("--quick", action="store_true", help="30 runs")
+    ap.add_argument("--quick", action="store_true",
+                    help="30 runs, written to faults_quick.json")
     ap.add_argument("--keep", metavar="DIR", help="work in DIR and keep every run's session")
     ap.add_argument("--json", metavar="PATH", help="write results here instead of "
                     "benchmarks/results/faults.json")
@@ -585,7 +586,8 @@ def main(argv: list[str] | None = None) -> int:
         print("bench_faults: error: --runs, --jobs, --shots and --seeds must be at least 1",
               file=sys.stderr)
         return 2
-    out = Path(args.json) if args.json else ROOT / "benchmarks" / "results" / "faults.json"
+    out = Path(args.json) if args.json else (
+        ROOT / "benchmarks" / "results" / ("faults_quick.json" if args.quick else "faults.json"))
     planned = len(args.only) if args.only is not None else runs
     t0 = time.monotonic()
     done: list[dict] = []
