@@ -24,13 +24,11 @@ by frame and hash by hash with an undisturbed run of the same world seed:
 - and each run must end complete, with no traceback on any stderr, no leftover ``*.part``
   file, no hang (every process under a timeout) and exit status 0 from its last resume.
 
-How faults reach a CLI process: `capture run` has no public switch for the virtual devices'
-fault knobs, so this script starts the faulted run as ``bench_faults.py --inject PLAN.json --
-capture run ...``: it wraps ``sim.rig.SimulatedRig`` so that right after the rig is built its
-hooks apply the plan's faults (through the documented knobs ``rig.cameras[id].faults``,
-``rig.unplug``/``replug`` and ``rig.box.mute``) at the planned (shot, frame), then runs
-``unlight_cli.main`` unchanged. Resumes are the plain CLI (``python -m unlight_cli capture
-resume S``): the fault is gone, as after a card swap or a replugged cable.
+How faults reach a CLI process: each faulted run is ``unlight capture run --simulate
+--sim-faults PLAN.json ...``; the plan (sim/fault_plan.py) makes the simulated rig's hooks
+apply the faults at the planned (shot, frame) through the virtual devices' knobs. Resumes are
+the plain CLI (``python -m unlight_cli capture resume S``): the fault is gone, as after a card
+swap or a replugged cable.
 
 Usage: benchmarks/bench_faults.py [--runs N] [--seed S] [--jobs J] [--shots K] [--only I ...]
        [--quick] [--keep DIR] [--json PATH]
@@ -135,80 +133,6 @@ def rig_file(transport: str, workdir: Path) -> Path:
 def run_args(rig: Path, out: Path, seed: int, shots: int) -> list[str]:
     return ["capture", "run", "--rig", str(rig), "--out", str(out), "--simulate",
             "--seed", str(seed), "--quality", "test", "--shots", str(shots), *CLI_OPTS]
-
-
-# -- the faulted process ----------------------------------------------------------------
-
-
-def _apply(sim, f: dict, state: dict) -> None:
-    cam = sim.cameras[f["camera"]]
-    kind = f["kind"]
-    if kind == "busy":
-        cam.faults.busy_burst = f["burst"]
-    elif kind == "slow":
-        cam.faults.slow_response_s = f["response_s"]
-        state.setdefault("slow_until", {})[f["camera"]] = (f["shot"], f["frame"] + f["frames"])
-    elif kind == "disconnect":
-        cam.faults.disconnect_at_byte = f["at_byte"]
-    elif kind == "unplug":
-        sim.unplug(f["camera"])
-        if f["replug_s"] is not None:
-            t = threading.Timer(f["replug_s"], sim.replug, args=(f["camera"],))
-            t.daemon = True
-            t.start()
-    elif kind == "card_full":
-        cam.faults.store_full = True
-    elif kind == "box_mute":
-        if sim.box is None:
-            return
-        sim.box.mute = True
-        if f["unmute_s"] is not None:
-            t = threading.Timer(f["unmute_s"], setattr, args=(sim.box, "mute", False))
-            t.daemon = True
-            t.start()
-    print(f"bench_faults: fault {kind} on {f['camera']} at {f['shot']}/{f['frame']}",
-          file=sys.stderr, flush=True)
-
-
-def _arm(sim, faults: list[dict]) -> None:
-    """Make ``sim.hooks.before_frame`` apply each fault at its (shot, frame), once."""
-    pending = list(faults)
-    state: dict = {}
-    orig = sim.hooks.before_frame
-
-    def before_frame(shot, frame, requested):
-        orig(shot, frame, requested)
-        for cid, (s, until) in list(state.get("slow_until", {}).items()):
-            if (shot, frame) >= (s, until):
-                sim.cameras[cid].faults.slow_response_s = 0.0
-                del state["slow_until"][cid]
-        for f in [f for f in pending if (f["shot"], f["frame"]) == (shot, frame)]:
-            pending.remove(f)
-            _apply(sim, f, state)
-
-    sim.hooks.before_frame = before_frame
-
-
-def child(plan_path: str, argv: list[str]) -> int:
-    """``--inject PLAN -- ARGV``: `unlight ARGV` with the plan's faults armed on the rig."""
-    sys.path.insert(0, str(ROOT))
-    plan = json.loads(Path(plan_path).read_text(encoding="utf-8"))
-    try:
-        from sim.rig import SimulatedRig
-    except ImportError as exc:
-        print(f"bench_faults: error: the fault hook needs sim.rig.SimulatedRig ({exc})",
-              file=sys.stderr)
-        return 3
-    orig_init = SimulatedRig.__init__
-
-    def init(self, *a, **k):
-        orig_init(self, *a, **k)
-        _arm(self, plan["faults"])
-
-    SimulatedRig.__init__ = init
-    import unlight_cli
-
-    return unlight_cli.main(argv)
 
 
 # -- processes ---------------------------------------------------------------------------
@@ -427,8 +351,8 @@ def campaign_run(plan: dict, refs: References, workdir: Path, *, keep: bool = Fa
     plan_path = d / "plan.json"
     plan_path.write_text(json.dumps(plan), encoding="utf-8")
     rig = rig_file(plan["transport"], workdir)
-    procs = [run_process([PY, str(Path(__file__).resolve()), "--inject", str(plan_path), "--",
-                          *run_args(rig, S, plan["seed"], plan["shots"])],
+    procs = [run_process([PY, "-m", "unlight_cli", *run_args(rig, S, plan["seed"], plan["shots"]),
+                          "--sim-faults", str(plan_path)],
                          session=S, kill=plan["kill"])]
     kill_next = plan["kill_resume"]
     for _ in range(6):  # resumes until one ends complete
@@ -449,7 +373,7 @@ def campaign_run(plan: dict, refs: References, workdir: Path, *, keep: bool = Fa
         "complete": False, "lost": len(ref), "duplicated": 0, "corrupted": 0, "parts_left": 0,
         "odd_files": [], "quarantined": [], "details": ["no session.json"]}
     fired = [ln.split("fault ", 1)[1] for p in procs[:1] for ln in p["stderr"].splitlines()
-             if ln.startswith("bench_faults: fault ")]
+             if ln.startswith("sim: fault ")]
     tracebacks = [p["stderr"] for p in procs
                   if "Traceback (most recent call last)" in p["stderr"] or "Exception in thread" in p["stderr"]]
     errors = sorted({ln.strip() for p in procs for ln in p["stderr"].splitlines()
@@ -562,11 +486,6 @@ def runs_file(out: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["--inject"]:
-        if len(argv) < 3 or argv[2] != "--":
-            print("bench_faults: error: usage: --inject PLAN.json -- ARGS...", file=sys.stderr)
-            return 2
-        return child(argv[1], argv[3:])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1000, help="runs in the campaign (default 1000)")
     ap.add_argument("--seed", type=int, default=17, help="campaign seed (plans derive from it)")

@@ -31,6 +31,10 @@ def register(s):
     p.add_argument("--quality", choices=("test", "quick", "default", "reference"), default=None,
                    help="--simulate: the virtual world's quality preset (default: 'default', "
                    "or 'quick' with --quick; 'test' is tiny, for tests)")
+    p.add_argument("--sim-faults", metavar="PLAN.json", default=None,
+                   help="--simulate: a fault plan — which virtual-device fault (busy, slow, "
+                   "disconnect, unplug, card_full, box_mute) strikes at which frame "
+                   "(sim/fault_plan.py; the fault campaign, docs/reliability.md)")
     _common(p)
     p.set_defaults(func=cmd_run)
 
@@ -96,7 +100,7 @@ def _sim_quality(args) -> str:
     return args.quality or os.environ.get("UNLIGHT_SIM_QUALITY") or ("quick" if args.quick else "default")
 
 
-def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir):
+def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, quality, session_dir, faults=None):
     from capture.options import FieldHooks
     from capture.runner import SessionRunner
 
@@ -106,6 +110,10 @@ def _execute(args, rig, rig_toml, plan, shots, header, *, simulate, seed, qualit
         from sim.rig import SimulatedRig  # the only place capture reaches into sim
 
         sim = SimulatedRig(rig, plan=plan, seed=seed, quality=quality, shots=shots)
+        if faults:
+            from sim.fault_plan import arm
+
+            arm(sim, faults)
         connect, open_box, hooks = sim.connect, sim.open_box, sim.hooks
     else:
         connect, open_box = _real_wiring(rig)
@@ -152,11 +160,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SessionError(f"{args.rig}: the rig has virtual cameras: add --simulate")
     header = {"simulate": bool(args.simulate), "quick": bool(args.quick),
               "rig_dir": str(Path(args.rig).resolve().parent)}
+    faults = None
+    if args.sim_faults is not None:
+        if not args.simulate:
+            from rigs.errors import UsageError
+
+            raise UsageError("--sim-faults: only with --simulate (it arms the virtual devices' faults)")
+        from sim.fault_plan import load_fault_plan  # checked before the session folder exists
+
+        faults = load_fault_plan(args.sim_faults, {c.id for c in rig.cameras})
     if args.simulate:
         header["seed"] = args.seed
         header["quality"] = _sim_quality(args)
     return _execute(args, rig, rig_toml, plan, args.shots, header, simulate=args.simulate,
-                    seed=args.seed, quality=header.get("quality"), session_dir=out)
+                    seed=args.seed, quality=header.get("quality"), session_dir=out, faults=faults)
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
