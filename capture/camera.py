@@ -110,7 +110,7 @@ class PtpCamera:
         self.url = url
         self.transport = transport
         self.client = PtpClient(transport, timeout_s=timeout_s)
-        self._events: list[Event] = []
+        self._events = self.client.event_queue()    # bounded: a flood is dropped and counted
         self._closed = False
         try:
             self.device_info = self.client.get_device_info()
@@ -219,8 +219,7 @@ class PtpCamera:
     def drain_events(self) -> list[Event]:
         """Every event received and not yet consumed (call after each bracket)."""
         self._live()
-        out = self._events + list(getattr(self.driver, "drain_pending", lambda: [])())
-        self._events = []
+        out = self._events.drain() + list(getattr(self.driver, "drain_pending", lambda: [])())
         fresh = self.driver.poll_events(0.0)
         if any(e.code == EventCode.DeviceInfoChanged for e in fresh):
             self._refresh_device_info()

@@ -6,30 +6,94 @@ Objects
 -------
 PtpClient      ``transact``; standard operations (``get_device_info`` … ``get_partial_object``);
                ``poll_events``
+EventQueue     a bounded FIFO of events that counts (and reports) what it drops
 DATASET_MAX    the largest dataset accepted (16 MiB): bigger announced lengths are rejected
+
+A hostile or broken camera cannot make the loop run forever or grow without bound: a poll
+returns at most ``max_events_per_poll`` events (the rest wait in the socket or pipe: flow
+control, nothing lost), queues hold at most ``max_queued_events`` (beyond that events are
+dropped, counted in ``events_dropped`` and reported once per queue), and a transaction
+whose bytes trickle in slower than ``min_rate_bps`` after its first ``timeout_s`` ends in
+:class:`TransportTimeout`. An exception from a sink (a full disk) ends the transaction
+cleanly: the rest of its data phase is read and discarded, the session stays usable, and
+the sink's exception is re-raised.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+import warnings
 from collections import deque
-from typing import Any, Callable, Iterable, Protocol, Sequence, Union
+from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence, Union
 
 from capture.errors import (DeviceBusyError, DisconnectedError, PtpLocalError, PtpProtocolError,
-                            PtpRemoteError, TransportError)
+                            PtpRemoteError, TransportError, TransportTimeout)
 from capture.ptp import codec
 from capture.ptp.codes import OperationCode as OC, ResponseCode as RC, op_name
-from capture.ptp.ptpip import PtpIpFraming
+from capture.ptp.ptpip import ProbeRequest, ProbeResponse, PtpIpFraming
 from capture.ptp.codec import Buffer
-from capture.ptp.session import (NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
+from capture.ptp.session import (IDLE, NEED_DATA, Command, DataChunk, DataEnd, DataStart, Event,
                                  Initiator, Response, UsbFraming)
 
 DATASET_MAX = 16 << 20
+#: defaults of :class:`PtpClient`'s flood and trickle limits
+MAX_EVENTS_PER_POLL = 256
+MAX_QUEUED_EVENTS = 1024
+MIN_RATE_BPS = 64 << 10     # 64 KiB/s: WiFi cameras move MB/s; a trickle far below that is hostile
 
 #: where a streamed data phase goes, chunk by chunk (a view valid during the call)
 Sink = Callable[[memoryview], object]
 _WIRE = (Command, DataStart, DataChunk, DataEnd, Response, Event)
+
+
+class EventQueue:
+    """A FIFO of at most ``limit`` events. Beyond it new events are dropped and counted
+    (``dropped``); the first drop of each burst is reported through ``on_drop(message)``
+    (default: :func:`warnings.warn`), never silently.
+
+    ``append``/``extend`` add, ``take(n)`` removes the oldest ``n``, ``drain()`` all."""
+
+    def __init__(self, limit: int, what: str, on_drop: Callable[[int], None] | None = None):
+        if limit < 1:
+            raise PtpLocalError(f"event queue limit must be ≥ 1, got {limit}")
+        self.limit = limit
+        self.what = what
+        self.dropped = 0
+        self._q: deque[Event] = deque()
+        self._on_drop = on_drop
+        self._reported = False
+
+    def append(self, ev: Event) -> None:
+        if len(self._q) < self.limit:
+            self._q.append(ev)
+            return
+        self.dropped += 1
+        if self._on_drop is not None:
+            self._on_drop(1)
+        if not self._reported:
+            self._reported = True
+            warnings.warn(f"{self.what}: event flood: more than {self.limit} events queued; dropping "
+                          f"further events (counted in events_dropped)", RuntimeWarning, stacklevel=3)
+
+    def extend(self, evs: Iterable[Event]) -> None:
+        for ev in evs:
+            self.append(ev)
+
+    def take(self, n: int) -> list[Event]:
+        out = [self._q.popleft() for _ in range(min(n, len(self._q)))]
+        if not self._q:
+            self._reported = False      # the next flood is reported again
+        return out
+
+    def drain(self) -> list[Event]:
+        return self.take(len(self._q))
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def __iter__(self) -> Iterator[Event]:
+        return iter(self._q)
 
 
 class PtpTransport(Protocol):
@@ -56,17 +120,40 @@ class PtpClient:
     busy_deadline_s : float
         How long DeviceBusy (0x2019) answers are retried, with exponential backoff from 10 ms
         to 200 ms, before :class:`DeviceBusyError` is raised.
+    max_events_per_poll : int
+        The most events one :meth:`poll_events` returns (the rest stay on the wire).
+    max_queued_events : int
+        The most events held between polls (events on the command pipe; ``event_queue()``
+        queues); beyond it they are dropped and counted in ``events_dropped``.
+    min_rate_bps : float
+        After the first ``timeout_s`` of a transaction its bytes must have arrived at this
+        average rate (bytes/s) at least, else :class:`TransportTimeout`.
     """
 
-    def __init__(self, transport: PtpTransport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0):
+    def __init__(self, transport: PtpTransport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0,
+                 max_events_per_poll: int = MAX_EVENTS_PER_POLL, max_queued_events: int = MAX_QUEUED_EVENTS,
+                 min_rate_bps: float = MIN_RATE_BPS):
+        if max_events_per_poll < 1 or not min_rate_bps > 0:
+            raise PtpLocalError(f"max_events_per_poll must be ≥ 1 and min_rate_bps > 0, got "
+                                f"{max_events_per_poll}, {min_rate_bps}")
         self.transport = transport
         self.framing = transport.framing
-        self.parser = self.framing.parser(f"{transport.description} command pipe")
-        self.event_parser = self.framing.parser(f"{transport.description} event pipe")
+        # one parser per connection for its whole life: a transport that parsed its
+        # handshake hands its parsers over, with the bytes that came behind the handshake
+        kept = getattr(transport, "parsers", None)
+        if kept is not None:
+            self.parser, self.event_parser = kept
+        else:
+            self.parser = self.framing.parser(f"{transport.description} command pipe")
+            self.event_parser = self.framing.parser(f"{transport.description} event pipe")
         self.initiator = Initiator()
         self.timeout_s = timeout_s
         self.busy_deadline_s = busy_deadline_s
-        self.events: deque[Event] = deque()
+        self.max_events_per_poll = max_events_per_poll
+        self.max_queued_events = max_queued_events
+        self.min_rate_bps = min_rate_bps
+        self.events_dropped = 0
+        self.events = self.event_queue()
         self.busy_retries = 0
         # one transaction at a time: a runner thread may drain events while another downloads
         self.lock = threading.RLock()
@@ -94,12 +181,22 @@ class PtpClient:
                 raise PtpRemoteError.from_response(resp.code, code, resp.params)
             return resp, data
 
+    def event_queue(self) -> EventQueue:
+        """A queue of ``max_queued_events`` whose drops count in :attr:`events_dropped`
+        (the camera layer keeps the events it has not handed out yet in one)."""
+        def count(n: int) -> None:
+            self.events_dropped += n
+        return EventQueue(self.max_queued_events, self.transport.description, count)
+
     def _once(self, code: int, params: Sequence[int], data_out: Buffer | None, sink: Sink | None,
               max_in: int, timeout_s: float) -> tuple[Response, bytes | None, int]:
         init = self.initiator
         tid = init.start(code, params, data_out=data_out is not None, max_data_in=max_in)
         buf = bytearray() if (sink is None and max_in) else None
-        received = 0
+        received = 0                        # data-phase bytes
+        wire = [0]                          # every byte read for this transaction
+        start = time.monotonic()
+        sink_error: BaseException | None = None
         try:
             self.transport.write([self.framing.command(code, tid, params, 2 if data_out is not None else 1)],
                                  timeout_s)
@@ -109,7 +206,7 @@ class PtpClient:
             while True:
                 ev = self.parser.next_event()
                 if ev is NEED_DATA:
-                    self.parser.receive_data(self.transport.read(timeout_s))
+                    self.parser.receive_data(self._read(code, start, wire, timeout_s))
                     continue
                 if not isinstance(ev, _WIRE):     # a PTP/IP handshake packet mid-session
                     raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} "
@@ -117,22 +214,70 @@ class PtpClient:
                 init.receive(ev)
                 if isinstance(ev, DataChunk):
                     received += len(ev.data)
+                    if sink_error is not None:
+                        continue            # the sink failed: read the phase to its end, discard it
                     if sink is not None:
-                        sink(ev.data)
+                        try:
+                            sink(ev.data)
+                        except Exception as exc:  # noqa: BLE001 - any sink failure: finish the transaction, re-raise
+                            sink_error = exc
                     elif buf is not None:
                         buf += ev.data
                 elif isinstance(ev, Event):
                     self.events.append(ev)
                 elif isinstance(ev, Response):
-                    return ev, (bytes(buf) if buf is not None else None), received
+                    resp = ev
+                    break
         except DisconnectedError as exc:
             init.abort()
+            if sink_error is not None:
+                raise sink_error from exc
             raise DisconnectedError(f"{exc} (during {op_name(code)}, {received} of "
                                     f"{init.data_total if init.data_total is not None else '?'} data bytes received)",
                                     received=received, expected=init.data_total) from None
-        except (TransportError, PtpProtocolError):
+        except (TransportError, PtpProtocolError) as exc:
             init.abort()
+            if sink_error is not None:
+                raise sink_error from exc
             raise
+        except BaseException:
+            # anything else escaping mid-transaction (KeyboardInterrupt, a bug) must not leave
+            # a half transaction behind ("a transaction is in progress" for ever)
+            if init.state is not IDLE:
+                init.abort()
+            raise
+        if sink_error is not None:      # the transaction ended cleanly: report the write error
+            sink_error.add_note(f"{self.transport.description}: {op_name(code)} was read to its end and "
+                                f"discarded after the write failed; the session stays usable")
+            raise sink_error
+        return resp, (bytes(buf) if buf is not None else None), received
+
+    def _read(self, code: int, start: float, wire: list[int], timeout_s: float) -> Buffer:
+        """The next bytes of the command pipe, within the transaction's deadline: every
+        read waits ``timeout_s`` at most, and after the first ``timeout_s`` the bytes must
+        keep up ``min_rate_bps`` on average (a camera sending a byte every few seconds never
+        trips a per-read timeout alone)."""
+        if not wire[0]:                     # nothing yet: a silent camera is the per-read timeout's
+            chunk = self.transport.read(timeout_s)
+            wire[0] += len(chunk)
+            return chunk
+        left = timeout_s + wire[0] / self.min_rate_bps - (time.monotonic() - start)
+        if left <= 0:
+            raise self._too_slow(code, start, wire[0], timeout_s)
+        try:
+            chunk = self.transport.read(min(timeout_s, left))
+        except TransportTimeout:
+            if left < timeout_s:
+                raise self._too_slow(code, start, wire[0], timeout_s) from None
+            raise
+        wire[0] += len(chunk)
+        return chunk
+
+    def _too_slow(self, code: int, start: float, n: int, timeout_s: float) -> TransportTimeout:
+        return TransportTimeout(
+            f"{self.transport.description}: {op_name(code)} too slow: {n} bytes in "
+            f"{time.monotonic() - start:.1f} s (at least {self.min_rate_bps:g} B/s required after the "
+            f"first {timeout_s:g} s)")
 
     def _dataset(self, code: int, params: Sequence[int] = ()) -> bytes:
         """The data phase of a dataset-returning operation (at most :data:`DATASET_MAX`)."""
@@ -146,10 +291,10 @@ class PtpClient:
             return self._poll_events(timeout_s)
 
     def _poll_events(self, timeout_s: float) -> list[Event]:
-        out = list(self.events)
-        self.events.clear()
+        cap = self.max_events_per_poll
+        out = self.events.take(cap)
         wait = 0.0 if out else timeout_s
-        while True:
+        while len(out) < cap:               # a flood stops here; the rest waits on the wire
             ev = self.event_parser.next_event()
             if ev is NEED_DATA:
                 chunk = self.transport.read_event(wait)
@@ -160,9 +305,14 @@ class PtpClient:
             if isinstance(ev, Event):
                 out.append(ev)
                 wait = 0.0
-            else:
+            elif isinstance(ev, ProbeRequest):  # PTP/IP keep-alive from the camera: answer it
+                answer = getattr(self.transport, "answer_probe", None)
+                if answer is not None:
+                    answer()
+            elif not isinstance(ev, ProbeResponse):     # the answer to our own probe: nothing to do
                 raise PtpProtocolError(f"{self.transport.description}: unexpected {type(ev).__name__} "
                                        "on the event pipe")
+        return out
 
     # ------------------------------------------------------------------ operations
     def get_device_info(self) -> codec.DeviceInfo:
@@ -242,4 +392,5 @@ class PtpClient:
         self.transact(OC.SetDevicePropValue, (prop,), codec.encode_value(datatype, value))
 
 
-__all__ = ["PtpClient", "PtpTransport", "Sink", "DATASET_MAX"]
+__all__ = ["PtpClient", "PtpTransport", "EventQueue", "Sink", "DATASET_MAX", "MAX_EVENTS_PER_POLL",
+           "MAX_QUEUED_EVENTS", "MIN_RATE_BPS"]

@@ -12,12 +12,26 @@ from __future__ import annotations
 from fractions import Fraction
 from typing import Any, Callable
 
-from capture.errors import PtpLocalError, PtpRemoteError
+from capture.errors import PtpLocalError, PtpProtocolError, PtpRemoteError
 from capture.ptp import exposure as X
 from capture.ptp.client import PtpClient, Sink
 from capture.ptp.codec import DeviceInfo, DevicePropDesc, ObjectInfo
-from capture.ptp.codes import DataType, DevicePropCode as P, OperationCode as OC
+from capture.ptp.codes import DataType, DevicePropCode as P, NikonProp as NP, OperationCode as OC
 from capture.ptp.session import Event
+
+
+_INTEGER_TYPES = frozenset({DataType.INT8, DataType.UINT8, DataType.INT16, DataType.UINT16, DataType.INT32,
+                            DataType.UINT32, DataType.INT64, DataType.UINT64})
+_KNOWN_TYPES = frozenset(int(t) for t in DataType)
+
+
+def prop_name(prop: int) -> str:
+    for table in (P, NP):
+        try:
+            return table(prop).name
+        except ValueError:
+            pass
+    return "property"
 
 
 class GenericDriver:
@@ -44,8 +58,17 @@ class GenericDriver:
                 if desc.get_set and desc.current != value and desc.allowed(value):
                     self.client.set_device_prop_value(prop, desc.datatype, value)
 
+    #: properties this driver reads as numbers: a camera describing one as a string or an
+    #: array is refused in one line (PtpProtocolError) before any arithmetic on its values
+    numeric_props = frozenset({P.ExposureProgramMode, P.StillCaptureMode, P.ExposureTime, P.FNumber,
+                               P.ExposureIndex, NP.ExposureTime})
+
     def desc(self, prop: int) -> DevicePropDesc:
         d = self.client.get_device_prop_desc(prop)
+        if prop in self.numeric_props and d.datatype not in _INTEGER_TYPES:
+            kind = DataType(d.datatype).name if d.datatype in _KNOWN_TYPES else f"0x{d.datatype:04X}"
+            raise PtpProtocolError(f"camera {self.info.model!r}: DevicePropDesc of {prop_name(prop)} "
+                                   f"(0x{prop:04X}) is typed {kind}, expected an integer")
         self._types[prop] = d.datatype
         return d
 

@@ -112,6 +112,11 @@ class PtpIpParser:
         if data:
             self._chunks.append(as_view(data))
 
+    def unread(self, events: Sequence[PtpIpEvent]) -> None:
+        """Put events back, to come out of :meth:`next_event` first, in order (a transport
+        that looked ahead on a connection — a probe — hands on what it saw)."""
+        self._pending.extendleft(reversed(events))
+
     def _consume(self, n: int) -> None:
         mv = self._chunks[0]
         if n >= len(mv):

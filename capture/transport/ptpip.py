@@ -9,6 +9,10 @@
 Framing is :class:`capture.ptp.ptpip.PtpIpFraming` (sans-IO). This module only moves bytes,
 with a timeout on every read and write; ``recv_into`` a reusable 1 MiB buffer keeps large
 downloads copy-light.
+
+Each connection has one parser for its whole life (``parsers``: command, event): the
+handshake is parsed with it, and the client takes both over, so bytes that arrive in the
+same segment as an Init Ack (an event sent right behind it) are never lost.
 """
 
 from __future__ import annotations
@@ -18,8 +22,8 @@ import socket
 import uuid
 
 from capture.errors import DisconnectedError, PtpProtocolError, TransportError, TransportTimeout
-from capture.ptp.ptpip import (NEED_DATA, InitCommandAck, InitEventAck, InitFail, ProbeResponse,
-                               PtpIpFraming, PtpIpParser)
+from capture.ptp.ptpip import (NEED_DATA, InitCommandAck, InitEventAck, InitFail, ProbeRequest,
+                               ProbeResponse, PtpIpFraming, PtpIpParser)
 from capture.transport.base import Transport
 
 RECV_SIZE = 1 << 20
@@ -37,11 +41,13 @@ class PtpIpTransport(Transport):
         self.timeout_s = timeout_s
         self._bufs = [bytearray(RECV_SIZE), bytearray(RECV_SIZE)]
         self._which = 0
+        self.parsers = (PtpIpParser(f"{self.description} command connection"),
+                        PtpIpParser(f"{self.description} event connection"))
         self.cmd = self._connect(host, port, timeout_s)
         self.evt = None
         try:
             self.cmd.sendall(PtpIpFraming.init_command_request(self.guid, name))
-            ack = self._handshake(self.cmd, "Init Command Ack")
+            ack = self._handshake(self.cmd, self.parsers[0], "Init Command Ack")
             if isinstance(ack, InitFail):
                 raise TransportError(f"{self.description}: camera refused the connection: "
                                      f"{INIT_FAIL_REASONS.get(ack.reason, 'reason 0x%X' % ack.reason)}")
@@ -51,7 +57,7 @@ class PtpIpTransport(Transport):
             self.camera_guid, self.camera_name = ack.guid, ack.name
             self.evt = self._connect(host, port, timeout_s)
             self.evt.sendall(PtpIpFraming.init_event_request(self.connection_number))
-            ack = self._handshake(self.evt, "Init Event Ack")
+            ack = self._handshake(self.evt, self.parsers[1], "Init Event Ack")
             if isinstance(ack, InitFail):
                 raise TransportError(f"{self.description}: camera refused the event connection "
                                      f"(reason 0x{ack.reason:X})")
@@ -75,8 +81,9 @@ class PtpIpTransport(Transport):
             pass
         return s
 
-    def _handshake(self, sock, what):
-        parser = PtpIpParser(f"{self.description} {what}")
+    def _handshake(self, sock, parser, what):
+        """The connection's first packet, parsed by its own parser: what came behind it in
+        the same segment stays there for the client."""
         for _ in range(64):     # a handshake packet is < 1 KiB: bounded
             ev = parser.next_event()
             if ev is not NEED_DATA:
@@ -136,18 +143,41 @@ class PtpIpTransport(Transport):
         return self._recv(self.evt, self.timeout_s, 4096)
 
     def probe(self) -> bool:
-        """Probe Request on the event connection; True when a Probe Response came back
-        (events arriving meanwhile are lost to the caller: use between transactions)."""
+        """Probe Request on the event connection; True when a Probe Response came back.
+        Events arriving meanwhile are put back into the connection's parser, in order, for
+        the client's next poll (use between transactions)."""
+        if self.evt is None:
+            raise DisconnectedError(f"{self.description}: transport is closed")
         self.evt.sendall(PtpIpFraming.probe_request())
-        parser = PtpIpParser(f"{self.description} event connection")
-        for _ in range(64):
-            ev = parser.next_event()
-            if ev is NEED_DATA:
-                parser.receive_data(self._recv(self.evt, self.timeout_s, 4096))
-                continue
-            if isinstance(ev, ProbeResponse):
-                return True
-        return False
+        parser = self.parsers[1]
+        seen = []
+        try:
+            for _ in range(64):
+                ev = parser.next_event()
+                if ev is NEED_DATA:
+                    parser.receive_data(self._recv(self.evt, self.timeout_s, 4096))
+                    continue
+                if isinstance(ev, ProbeResponse):
+                    return True
+                if isinstance(ev, ProbeRequest):
+                    self.answer_probe()
+                    continue
+                seen.append(ev)
+            return False
+        finally:
+            parser.unread(seen)
+
+    def answer_probe(self) -> None:
+        """Answer the camera's Probe Request (a keep-alive on the event connection)."""
+        if self.evt is None:
+            raise DisconnectedError(f"{self.description}: transport is closed")
+        try:
+            self.evt.settimeout(self.timeout_s)
+            self.evt.sendall(PtpIpFraming.probe_response())
+        except socket.timeout:
+            raise TransportTimeout(f"{self.description}: Probe Response blocked for {self.timeout_s:g} s") from None
+        except OSError as exc:
+            raise DisconnectedError(f"{self.description}: event connection lost: {exc.strerror or exc}") from None
 
     def cancel(self, transaction_id: int) -> None:
         try:
