@@ -178,6 +178,14 @@ class PtpIpServer:
 
     def _send(self, c: socket.socket, answer: Transfers) -> bool:
         transfers, drop = answer
+        trickle = float(getattr(getattr(self.camera, "faults", None), "trickle_s", 0.0) or 0.0)
+        if trickle:     # fault knob: a camera that sends a byte every trickle_s seconds
+            wire = b"".join(bytes(b) for bufs in transfers for b in bufs)
+            for i in range(len(wire)):
+                if self._stop.wait(trickle):
+                    return False
+                c.sendall(wire[i:i + 1])
+            transfers = []
         for bufs in transfers:
             small = sum(len(b) for b in bufs)
             if small <= 65536:

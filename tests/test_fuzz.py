@@ -104,6 +104,122 @@ def test_ptp_datasets(data):
             pass
 
 
+class _ScriptedPtpIp:
+    """A PTP/IP peer that answers with the given byte pieces (command and event pipe alike),
+    then silence: the client loop itself is the target."""
+
+    from capture.ptp.ptpip import PtpIpFraming as framing
+    description = "fuzz://ptpip"
+
+    def __init__(self, pieces):
+        self.pieces = list(pieces)
+
+    def write(self, buffers, timeout_s):
+        pass
+
+    def read(self, timeout_s):
+        from capture.errors import TransportTimeout
+        if not self.pieces:
+            raise TransportTimeout("fuzz peer: silent")
+        return self.pieces.pop(0)
+
+    def read_event(self, timeout_s):
+        return self.pieces.pop(0) if self.pieces else None
+
+
+def _ptpip_packets():
+    from capture.ptp.ptpip import PtpIpFraming as F
+
+    tid = st.integers(0, 2)
+    return st.one_of(
+        st.binary(max_size=24),
+        st.builds(lambda c, t, n: F.event(c, t, (1,) * n), st.sampled_from([0x4002, 0x4006, 0x400A]), tid,
+                  st.integers(0, 3)),
+        st.builds(lambda c, t: F.response(c, t), st.sampled_from([0x2001, 0x2019, 0x2002]), tid),
+        st.builds(lambda t, b: b"".join(bytes(x) for x in F.data(0x1001, t, b)), tid, st.binary(max_size=40)),
+        st.sampled_from([F.probe_request(), F.probe_response(), F.init_event_ack(), F.cancel(0),
+                         F.init_fail(1), F.init_command_request(bytes(16), "x")]))
+
+
+@FUZZ
+@given(st.lists(_ptpip_packets(), max_size=8).map(b"".join), st.lists(st.integers(0, 600), max_size=6),
+       st.integers(1, 8))
+def test_ptpip_client_loop(data, cuts, cap):
+    """Arbitrary bytes on either PTP/IP connection: a transaction ends in the layer's error
+    or a response, never half (no "a transaction is in progress" after it), and an event poll
+    returns at most ``cap`` events."""
+    from capture.errors import PtpRemoteError, TransportError
+    from capture.ptp.client import PtpClient
+    from capture.ptp.session import TxState
+
+    for target in ("command", "event"):
+        client = PtpClient(_ScriptedPtpIp(_pieces(data, cuts)), timeout_s=0.01, busy_deadline_s=0.02,
+                           max_events_per_poll=cap, max_queued_events=cap)
+        try:
+            if target == "command":
+                client.transact(0x1001, max_in=1 << 16, sink=lambda mv: None, check=False)
+            else:
+                for _ in range(len(data) // 8 + 2):
+                    assert len(client.poll_events(0.0)) <= cap
+        except (PtpRemoteError, TransportError):
+            pass
+        assert client.initiator.state in (TxState.IDLE, TxState.ERROR)
+        assert len(client.events) <= cap
+
+
+def _prop_values(dtype):
+    from capture.ptp.codes import DataType as D
+
+    bits = {D.INT8: 8, D.UINT8: 8, D.INT16: 16, D.UINT16: 16, D.INT32: 32, D.UINT32: 32,
+            D.INT64: 64, D.UINT64: 64}
+    if dtype in bits:
+        b = bits[dtype]
+        return st.integers(-(1 << (b - 1)), (1 << (b - 1)) - 1) if dtype % 2 else st.integers(0, (1 << b) - 1)
+    if dtype == D.STR:
+        return st.text(max_size=8)
+    return st.lists(_prop_values(dtype & 0xFF), max_size=3)
+
+
+@st.composite
+def _prop_desc(draw, code):
+    from capture.ptp.codec import FORM_ENUM, FORM_NONE, FORM_RANGE, DevicePropDesc
+    from capture.ptp.codes import DataType as D
+
+    dtype = draw(st.sampled_from([t for t in D if t not in (D.UNDEF, D.INT128, D.UINT128, D.AINT128,
+                                                             D.AUINT128)]))
+    v = _prop_values(dtype)
+    form = draw(st.sampled_from([FORM_NONE, FORM_RANGE, FORM_ENUM]))
+    rng = tuple(draw(st.lists(v, min_size=3, max_size=3))) if form == FORM_RANGE else ()
+    enum = tuple(draw(st.lists(v, max_size=5))) if form == FORM_ENUM else ()
+    cur = draw(v)
+    return DevicePropDesc(code, dtype, draw(st.sampled_from([0, 1])), cur, cur, form, rng, enum)
+
+
+@settings(FUZZ, max_examples=max(10, N // 3))
+@given(st.data(), st.sampled_from(["generic", "nikon"]))
+def test_exposure_properties_of_any_shape(data, vendor):
+    """DevicePropDescs of any type, form and value for the exposure properties, served by the
+    virtual camera over the real container bytes: setting and reading the exposure raises
+    the capture layer's error or works, never a TypeError."""
+    from fractions import Fraction
+
+    from capture.camera import PtpCamera
+    from capture.ptp.codes import DevicePropCode as P
+    from sim.ptp_camera import VirtualPtpCamera, serve
+
+    cam = VirtualPtpCamera(vendor)
+    for prop in (P.ExposureProgramMode, P.ExposureTime, P.FNumber, P.ExposureIndex, 0xD100):
+        if prop in cam.props and data.draw(st.booleans()):
+            cam.props[prop] = data.draw(_prop_desc(prop))
+    with serve(cam, "memory") as (url, _):
+        try:
+            with PtpCamera.open(url) as c:
+                c.set_exposure(exposure_s=Fraction(1, 60), f_number=8, iso=200)
+                c.get_exposure()
+        except UnlightError:
+            pass
+
+
 # ------------------------------------------------------------------ session journal
 def _write_session(d: Path, records: list) -> None:
     d.mkdir(parents=True, exist_ok=True)

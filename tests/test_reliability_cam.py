@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import socket
 import threading
+import time
 from fractions import Fraction
 from typing import Callable
 
@@ -304,9 +305,7 @@ def test_probe_keeps_events_that_arrive_meanwhile():
     cam = VirtualPtpCamera("generic")
     with serve(cam, "ptpip") as (url, _), PtpCamera.open(url) as c:
         cam.external_release()
-        # the event reaches the socket before the probe's answer
-        import time
-        time.sleep(0.3)
+        time.sleep(0.3)     # the event reaches the socket before the probe's answer (either way: kept)
         assert c.transport.probe() is True
         codes = [e.code for e in c.drain_events()]
         assert EC.ObjectAdded in codes
@@ -377,3 +376,36 @@ def test_remote_error_is_still_a_remote_error():
             client.get_object(0x10001, lambda mv: None, max_size=100)
         assert client.initiator.state is TxState.IDLE
         client.transport.close()
+
+
+# ------------------------------------------------------------------ the virtual camera's knobs
+@pytest.mark.parametrize("transport", ["memory", "usb", "ptpip"])
+def test_event_flood_knob_is_drained_in_bounded_polls(transport):
+    cam = VirtualPtpCamera("generic")
+    with serve(cam, transport) as (url, backend), PtpCamera.open(url, usb_backend=backend) as c:
+        c.client.max_events_per_poll = 64
+        cam.faults.event_flood = 1000
+        c.handles()
+        got, deadline = 0, time.monotonic() + 30
+        while got < 1000 and time.monotonic() < deadline:
+            events = c.drain_events()
+            assert len(events) <= 64
+            got += sum(e.code == EC.DevicePropChanged and e.params == (P.BatteryLevel,) for e in events)
+        assert got == 1000 and c.client.events_dropped == 0    # nothing lost: flow control
+        assert cam.faults.event_flood == 0
+
+
+def test_trickle_knob_trips_the_minimum_throughput():
+    cam = VirtualPtpCamera("generic")
+    with serve(cam, "ptpip") as (url, _):
+        c = PtpCamera.open(url, timeout_s=0.5)
+        c.client.min_rate_bps = 100
+        cam.faults.trickle_s = 0.05   # 20 B/s
+        try:
+            with pytest.raises(TransportTimeout, match=r"GetObjectHandles too slow: \d+ bytes in"):
+                c.handles()
+        finally:
+            cam.faults.trickle_s = 0.0
+            c.close()
+        with PtpCamera.open(url) as c2:        # a fresh connection works
+            assert c2.handles() == []

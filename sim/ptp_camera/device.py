@@ -315,6 +315,11 @@ class VirtualPtpCamera:
         """Answer one operation: the checks every operation shares, then its handler."""
         with self.lock:
             reply = self._handle(conn, cmd, data_out)
+            if self.faults.event_flood:     # a flood on this connection's event pipe
+                n, self.faults.event_flood = self.faults.event_flood, 0
+                with conn.cond:
+                    conn.events.extend(Event(EC.DevicePropChanged, 0, (P.BatteryLevel,)) for _ in range(n))
+                    conn.cond.notify_all()
         self.log.append((hex(cmd.code), reply.code))
         if self.faults.slow_response_s:
             time.sleep(self.faults.slow_response_s)

@@ -27,6 +27,8 @@ class Faults:
     store_full: bool = False            # captures fail with StoreFull (+ StoreFull event)
     corrupt_length: str | None = None   # "huge" | "short": next data phase announces a wrong length (one-shot)
     hostile_filename: str | None = None  # file name new objects get (e.g. "../../x", "/etc/passwd", "a\0b")
+    event_flood: int = 0                # the next operation is followed by N DevicePropChanged events (one-shot)
+    trickle_s: float = 0.0              # PTP/IP: replies go out one byte every trickle_s seconds
     #: object-data bytes sent since ``disconnect_at_byte`` was last armed (all links together)
     object_bytes_sent: int = field(default=0, repr=False)
 
