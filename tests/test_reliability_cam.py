@@ -409,3 +409,27 @@ def test_trickle_knob_trips_the_minimum_throughput():
             c.close()
         with PtpCamera.open(url) as c2:        # a fresh connection works
             assert c2.handles() == []
+
+
+def test_trickle_on_the_event_connection_cannot_stretch_a_poll():
+    packet = F.event(EC.ObjectAdded, 0, (0x10001,))
+
+    def trickle():
+        h.evt_ready.wait(10)
+        for i in range(len(packet)):
+            if h.stop.wait(0.1):
+                return
+            h.evt_sock.sendall(packet[i:i + 1])
+
+    with Hostile() as h:
+        client = _client(h)
+        t = threading.Thread(target=trickle, daemon=True)
+        t.start()
+        first = client.poll_events(0.3)     # the packet is not complete yet: the poll ends anyway
+        events = list(first)
+        deadline = time.monotonic() + 30
+        while not events and time.monotonic() < deadline:
+            events = client.poll_events(0.3)
+        t.join(10)
+        client.transport.close()
+    assert first == [] and [(e.code, e.params) for e in events] == [(EC.ObjectAdded, (0x10001,))]

@@ -126,7 +126,7 @@ class CanonEosDriver(GenericDriver):
         super().__init__(client, info)
         self.props: dict[int, int] = {}
         self.avail: dict[int, tuple[int, ...]] = {}
-        self._pending: list[Event] = []
+        self._pending = client.event_queue()    # bounded, as the client's own queue
 
     def setup(self) -> None:
         # libgphoto2 camera_prepare_canon_eos: SetRemoteMode(1), SetEventMode(1), then GetEvent
@@ -138,7 +138,7 @@ class CanonEosDriver(GenericDriver):
         """One GetEvent round trip: cache properties and allowed values; return the PTP events
         it stands for (ObjectAdded, DevicePropChanged)."""
         _, data = self.client.transact(CO.GetEvent, max_in=DATASET_MAX)
-        events = []
+        events = self.client.event_queue()     # a record flood is cut (counted) here
         for r in parse_eos_events(data or b"\x08\0\0\0\0\0\0\0"):
             if r.type == CE.PropValueChanged:
                 self.props[r.prop] = r.value
@@ -148,7 +148,7 @@ class CanonEosDriver(GenericDriver):
             elif r.type in (CE.ObjectAddedEx, CE.RequestObjectTransfer):
                 self.object_cache[r.handle] = r.info
                 events.append(Event(EventCode.ObjectAdded, 0, (r.handle,)))
-        return events
+        return events.drain()
 
     def poll_events(self, timeout_s: float) -> list[Event]:
         deadline = time.monotonic() + timeout_s
@@ -172,13 +172,13 @@ class CanonEosDriver(GenericDriver):
             self._set_ex(CP.Aperture, float(f_number), X.CANON_APERTURE)
         if iso is not None:
             self._set_ex(CP.ISOSpeed, float(iso), X.CANON_ISO)
-        self._pending += self.get_event()   # the camera reports the values it took
+        self._pending.extend(self.get_event())     # the camera reports the values it took
         return self.get_exposure()
 
     def get_exposure(self) -> X.Exposure:
         missing = [p for p in (CP.ShutterSpeed, CP.Aperture, CP.ISOSpeed) if p not in self.props]
         if missing:
-            self._pending += self.get_event()
+            self._pending.extend(self.get_event())
             missing = [p for p in missing if p not in self.props]
         if missing:
             raise PtpProtocolError("Canon EOS: camera never reported " +
@@ -200,8 +200,7 @@ class CanonEosDriver(GenericDriver):
                                  operation=CO.RemoteRelease)
 
     def drain_pending(self) -> list[Event]:
-        out, self._pending = self._pending, []
-        return out
+        return self._pending.drain()
 
     def get_partial(self, handle: int, offset: int, size: int, sink: Sink) -> int:
         if self.has_op(OC.GetPartialObject):

@@ -293,18 +293,17 @@ class PtpClient:
     def _poll_events(self, timeout_s: float) -> list[Event]:
         cap = self.max_events_per_poll
         out = self.events.take(cap)
-        wait = 0.0 if out else timeout_s
+        deadline = time.monotonic() + timeout_s     # the whole poll: a trickle cannot stretch it
         while len(out) < cap:               # a flood stops here; the rest waits on the wire
             ev = self.event_parser.next_event()
             if ev is NEED_DATA:
-                chunk = self.transport.read_event(wait)
+                chunk = self.transport.read_event(0.0 if out else max(0.0, deadline - time.monotonic()))
                 if chunk is None:
                     return out
                 self.event_parser.receive_data(chunk)
                 continue
             if isinstance(ev, Event):
                 out.append(ev)
-                wait = 0.0
             elif isinstance(ev, ProbeRequest):  # PTP/IP keep-alive from the camera: answer it
                 answer = getattr(self.transport, "answer_probe", None)
                 if answer is not None:
