@@ -17,7 +17,8 @@ device       VirtualPtpCamera: device model, object store, properties, dispatch 
 operations   the standard operations, ``{opcode: handler}``
 vendors      the Canon EOS and Nikon operations
 faults       Faults: DeviceBusy bursts, slow responses, a disconnect at byte N of an object
-             transfer, StoreFull, a corrupt data length field, a hostile object file name
+             transfer, StoreFull, a corrupt data length field, a hostile object file name,
+             an event flood, a byte-by-byte trickle (PTP/IP)
 link         one host link: the responder's transaction table between wire and camera
 usb          UsbEndpoint (generic-container pipes), register
 serve        serve(camera, "memory"|"usb"|"ptpip")
