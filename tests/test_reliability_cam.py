@@ -433,3 +433,27 @@ def test_trickle_on_the_event_connection_cannot_stretch_a_poll():
         t.join(10)
         client.transport.close()
     assert first == [] and [(e.code, e.params) for e in events] == [(EC.ObjectAdded, (0x10001,))]
+
+
+@pytest.mark.parametrize("transport", ["usb", "ptpip"])     # (memory hands the phase over in one piece)
+def test_sink_error_with_too_much_left_cancels_and_reopens(transport):
+    cam = VirtualPtpCamera("generic")
+    size = 3 << 20                                  # several reads of 1 MiB at most
+    h = cam.add_object(bytes(range(256)) * (size // 256))
+
+    def full(mv):
+        raise OSError(28, "No space left on device")
+
+    with serve(cam, transport) as (url, backend):
+        c = PtpCamera.open(url, usb_backend=backend)
+        c.client.max_drain_bytes = 1000
+        with pytest.raises(OSError, match="No space left") as ei:
+            c.client.get_object(h, full, max_size=size)
+        assert any("reopen the camera" in n for n in ei.value.__notes__)
+        assert c.client.initiator.state is TxState.ERROR
+        with pytest.raises(Exception, match="ERROR|reopen"):
+            c.handles()
+        c.close()
+        with PtpCamera.open(url, usb_backend=backend) as c2:     # closed cleanly: reopenable
+            f = io.BytesIO()
+            assert c2.download(h, f) == size and f.getvalue() == cam.objects[h].data

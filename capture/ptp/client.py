@@ -15,8 +15,9 @@ control, nothing lost), queues hold at most ``max_queued_events`` (beyond that e
 dropped, counted in ``events_dropped`` and reported once per queue), and a transaction
 whose bytes trickle in slower than ``min_rate_bps`` after its first ``timeout_s`` ends in
 :class:`TransportTimeout`. An exception from a sink (a full disk) ends the transaction
-cleanly: the rest of its data phase is read and discarded, the session stays usable, and
-the sink's exception is re-raised.
+cleanly: the rest of its data phase is read and discarded (up to ``max_drain_bytes``;
+beyond, the transaction is cancelled and the session is in ERROR), the session stays
+usable, and the sink's exception is re-raised.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import threading
 import time
 import warnings
 from collections import deque
-from typing import Any, Callable, Iterable, Iterator, Protocol, Sequence, Union
+from typing import Any, Callable, Iterable, Iterator, NoReturn, Protocol, Sequence, Union
 
 from capture.errors import (DeviceBusyError, DisconnectedError, PtpLocalError, PtpProtocolError,
                             PtpRemoteError, TransportError, TransportTimeout)
@@ -41,6 +42,7 @@ DATASET_MAX = 16 << 20
 MAX_EVENTS_PER_POLL = 256
 MAX_QUEUED_EVENTS = 1024
 MIN_RATE_BPS = 64 << 10     # 64 KiB/s: WiFi cameras move MB/s; a trickle far below that is hostile
+MAX_DRAIN_BYTES = 64 << 20  # > the 8 MiB GetPartialObject chunks downloads use: those stay usable
 
 #: where a streamed data phase goes, chunk by chunk (a view valid during the call)
 Sink = Callable[[memoryview], object]
@@ -108,6 +110,8 @@ class PtpTransport(Protocol):
 
     def read_event(self, timeout_s: float) -> Buffer | None: ...
 
+    def cancel(self, transaction_id: int) -> None: ...
+
 
 class PtpClient:
     """One PTP session over one transport.
@@ -128,11 +132,15 @@ class PtpClient:
     min_rate_bps : float
         After the first ``timeout_s`` of a transaction its bytes must have arrived at this
         average rate (bytes/s) at least, else :class:`TransportTimeout`.
+    max_drain_bytes : int
+        After a sink failed, at most this much of the data phase is read and discarded to
+        keep the session usable; beyond it the transaction is cancelled and the session is
+        in ERROR (reopen the camera).
     """
 
     def __init__(self, transport: PtpTransport, *, timeout_s: float = 5.0, busy_deadline_s: float = 10.0,
                  max_events_per_poll: int = MAX_EVENTS_PER_POLL, max_queued_events: int = MAX_QUEUED_EVENTS,
-                 min_rate_bps: float = MIN_RATE_BPS):
+                 min_rate_bps: float = MIN_RATE_BPS, max_drain_bytes: int = MAX_DRAIN_BYTES):
         if max_events_per_poll < 1 or not min_rate_bps > 0:
             raise PtpLocalError(f"max_events_per_poll must be ≥ 1 and min_rate_bps > 0, got "
                                 f"{max_events_per_poll}, {min_rate_bps}")
@@ -152,6 +160,7 @@ class PtpClient:
         self.max_events_per_poll = max_events_per_poll
         self.max_queued_events = max_queued_events
         self.min_rate_bps = min_rate_bps
+        self.max_drain_bytes = max_drain_bytes
         self.events_dropped = 0
         self.events = self.event_queue()
         self.busy_retries = 0
@@ -197,6 +206,7 @@ class PtpClient:
         wire = [0]                          # every byte read for this transaction
         start = time.monotonic()
         sink_error: BaseException | None = None
+        drained = 0
         try:
             self.transport.write([self.framing.command(code, tid, params, 2 if data_out is not None else 1)],
                                  timeout_s)
@@ -214,8 +224,11 @@ class PtpClient:
                 init.receive(ev)
                 if isinstance(ev, DataChunk):
                     received += len(ev.data)
-                    if sink_error is not None:
-                        continue            # the sink failed: read the phase to its end, discard it
+                    if sink_error is not None:  # the sink failed: read the phase to its end, discard it
+                        drained += len(ev.data)
+                        if drained > self.max_drain_bytes:
+                            self._give_up(tid, code, sink_error)
+                        continue
                     if sink is not None:
                         try:
                             sink(ev.data)
@@ -251,6 +264,18 @@ class PtpClient:
                                 f"discarded after the write failed; the session stays usable")
             raise sink_error
         return resp, (bytes(buf) if buf is not None else None), received
+
+    def _give_up(self, tid: int, code: int, sink_error: BaseException) -> NoReturn:
+        """Too much left to discard after a sink failed: cancel the transaction, leave the
+        session in ERROR (reopen the camera) and raise the sink's error."""
+        self.initiator.abort()
+        try:
+            self.transport.cancel(tid)
+        except (TransportError, OSError):
+            pass        # the session is being given up anyway
+        sink_error.add_note(f"{self.transport.description}: {op_name(code)} cancelled after the write failed "
+                            f"(more than {self.max_drain_bytes} bytes left to discard): reopen the camera")
+        raise sink_error
 
     def _read(self, code: int, start: float, wire: list[int], timeout_s: float) -> Buffer:
         """The next bytes of the command pipe, within the transaction's deadline: every
@@ -392,4 +417,4 @@ class PtpClient:
 
 
 __all__ = ["PtpClient", "PtpTransport", "EventQueue", "Sink", "DATASET_MAX", "MAX_EVENTS_PER_POLL",
-           "MAX_QUEUED_EVENTS", "MIN_RATE_BPS"]
+           "MAX_QUEUED_EVENTS", "MIN_RATE_BPS", "MAX_DRAIN_BYTES"]
