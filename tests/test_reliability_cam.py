@@ -457,3 +457,34 @@ def test_sink_error_with_too_much_left_cancels_and_reopens(transport):
         with PtpCamera.open(url, usb_backend=backend) as c2:     # closed cleanly: reopenable
             f = io.BytesIO()
             assert c2.download(h, f) == size and f.getvalue() == cam.objects[h].data
+
+
+def test_trickled_init_ack_is_a_timeout():
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    stop = threading.Event()
+
+    def run():
+        c, _ = srv.accept()
+        p = PtpIpParser()
+        while p.next_event() is NEED_DATA:
+            p.receive_data(c.recv(4096))
+        ack = F.init_command_ack(1, b"H" * 16, "slow camera")
+        for i in range(len(ack)):
+            if stop.wait(0.05):
+                break
+            try:
+                c.sendall(ack[i:i + 1])
+            except OSError:
+                break
+        c.close()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(TransportTimeout, match=r"Init Command Ack not complete within 0.5 s \(\d+ bytes"):
+            PtpIpTransport("127.0.0.1", port, timeout_s=0.5)
+    finally:
+        stop.set()
+        t.join(5)
+        srv.close()

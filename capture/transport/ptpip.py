@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import select
 import socket
+import time
 import uuid
 
 from capture.errors import DisconnectedError, PtpProtocolError, TransportError, TransportTimeout
@@ -84,12 +85,23 @@ class PtpIpTransport(Transport):
     def _handshake(self, sock, parser, what):
         """The connection's first packet, parsed by its own parser: what came behind it in
         the same segment stays there for the client."""
-        for _ in range(64):     # a handshake packet is < 1 KiB: bounded
+        deadline = time.monotonic() + self.timeout_s     # the whole packet, not each read: a trickle
+        got = 0
+        while True:             # a handshake packet is < 1 KiB (the parser's cap), the deadline bounds it
             ev = parser.next_event()
             if ev is not NEED_DATA:
                 return ev
-            parser.receive_data(self._recv(sock, self.timeout_s, 4096))
-        raise PtpProtocolError(f"{self.description}: {what} never completed")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                data = self._recv(sock, left, 4096)
+            except TransportTimeout:
+                break
+            got += len(data)
+            parser.receive_data(data)
+        raise TransportTimeout(f"{self.description}: {what} not complete within {self.timeout_s:g} s "
+                               f"({got} bytes received)")
 
     def _recv(self, sock, timeout_s, n=None):
         try:
