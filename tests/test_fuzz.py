@@ -126,6 +126,9 @@ class _ScriptedPtpIp:
     def read_event(self, timeout_s):
         return self.pieces.pop(0) if self.pieces else None
 
+    def cancel(self, transaction_id):
+        pass
+
 
 def _ptpip_packets():
     from capture.ptp.ptpip import PtpIpFraming as F

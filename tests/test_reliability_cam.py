@@ -118,6 +118,7 @@ class Hostile:
 
     def __exit__(self, *exc) -> None:
         self.close()
+        assert not self.errors, self.errors     # the script itself went as planned
 
 
 def _client(h: Hostile, timeout_s: float = 2.0, **kw) -> PtpClient:
