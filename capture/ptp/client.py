@@ -51,8 +51,9 @@ _WIRE = (Command, DataStart, DataChunk, DataEnd, Response, Event)
 
 class EventQueue:
     """A FIFO of at most ``limit`` events. Beyond it new events are dropped and counted
-    (``dropped``); the first drop of each burst is reported through ``on_drop(message)``
-    (default: :func:`warnings.warn`), never silently.
+    (``dropped``, and ``on_drop(n)`` for a shared count); the first drop of each burst (until
+    the queue is next emptied) is reported as one :class:`RuntimeWarning` naming ``what``:
+    never silently.
 
     ``append``/``extend`` add, ``take(n)`` removes the oldest ``n``, ``drain()`` all."""
 
