@@ -15,6 +15,7 @@ Public objects
 - :func:`load_bracket` → (stack, [RawFrame]); :func:`check_bracket`
 - :func:`merge_bracket` → :class:`HdrImage`; :func:`hdr_attributes`
 - :func:`write_hdr`, :func:`hdr_from_files` (one call: files → EXR → summary dict)
+- :func:`ratio_warnings` — what the exposure-ratio check could not verify
 - :func:`flat_field_from_files`, :func:`flat_field_from_mosaic` (vignetting correction)
 """
 
@@ -253,6 +254,31 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     return HdrImage(planes, res.clipped, attrs, res, timings)
 
 
+def ratio_warnings(frames: Sequence[RawFrame], ratios: Any) -> list[str]:
+    """What the exposure-ratio check could not verify, one line each (never silent).
+
+    A frame none of whose links to its neighbours (sorted by scale) could be measured (too few
+    photosites well exposed in both) keeps its metadata exposure unverified; a disagreement
+    between two frames that cannot be attributed to either is reported too.
+    """
+    if ratios is None or len(frames) < 2:
+        return []
+    out: list[str] = []
+    meas = list(ratios.measured)
+    n = len(ratios.order)
+    unverified = []
+    for k, i in enumerate(ratios.order):
+        links = [j for j in (k - 1, k) if 0 <= j < n - 1]
+        if links and not any(np.isfinite(meas[j]) for j in links):
+            unverified.append(f"{Path(frames[i].path).name} ({format_exposure(frames[i].exposure_s)} s)")
+    if unverified:
+        out.append(f"exposure not verified for {len(unverified)} of {n} frames: "
+                   f"{', '.join(unverified)} (too few photosites well exposed in a frame and "
+                   f"its neighbours): their metadata exposure was used unchecked")
+    out += [str(note) for note in ratios.notes if "cannot tell" in str(note)]
+    return out
+
+
 def _phase(cfa: np.ndarray, row0: int) -> np.ndarray:
     """The CFA tile as seen from an even or odd first row."""
     return np.roll(np.asarray(cfa), -(row0 % 2), axis=0)
@@ -342,5 +368,6 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
         "exposure_ratios": r.to_dict() if r is not None else None,
         "noise": hdr.merge.noise.to_dict(),
         "notes": list(hdr.merge.notes),
+        "warnings": ratio_warnings(frames, r),
         "timings": timings,
     }

@@ -146,6 +146,8 @@ def cmd_hdr(args) -> int:
               + (f", exposure corrected for frame(s) {corr}" if corr else ""))
         for note in res["notes"]:
             print(f"  note: {note}", file=sys.stderr)
+        for w in res.get("warnings", []):
+            print(f"  warning: {w}", file=sys.stderr)
     return 0
 
 
@@ -172,6 +174,8 @@ def cmd_session(args) -> int:
               f"{Path(res['output']) / 'calibration.json'}")
         for f in res["failures"]:
             print(f"  failed: shot {f['shot']} {f['camera']}: {f['error']}", file=sys.stderr)
+        for w in res.get("warnings", []):
+            print(f"  warning: shot {w['shot']} {w['camera']}: {w['warning']}", file=sys.stderr)
         for k, v in res["lighting"].items():
             if v.get("skipped"):
                 print(f"  lighting {k}: skipped ({v['skipped']})", file=sys.stderr)

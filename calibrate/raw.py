@@ -149,6 +149,16 @@ def read_exif(path: str | os.PathLike) -> dict[str, Any]:
             tags = exifread.process_file(fh, details=False)
         except Exception:  # noqa: BLE001 - exifread raises assorted errors on garbage
             tags = {}
+    try:
+        return _exif_values(tags)
+    except (IndexError, TypeError, ValueError, AttributeError, KeyError, ZeroDivisionError,
+            OverflowError) as exc:  # a tag of the wrong type or count (exifread passes them on)
+        raise RawError(f"{path}: malformed EXIF/DNG tag ({type(exc).__name__}: {exc})") from None
+
+
+def _exif_values(tags: dict[str, Any]) -> dict[str, Any]:
+    """The values :func:`read_exif` returns, from exifread's tags; a tag without values (count
+    0) counts as absent."""
     out: dict[str, Any] = {}
 
     def first(*names):
@@ -183,17 +193,41 @@ def read_exif(path: str | os.PathLike) -> dict[str, Any]:
             out[key] = str(tags[name]).strip()
     for key, tag in (("color_matrix_1", "Image Tag 0xC621"), ("color_matrix_2", "Image Tag 0xC622"),
                      ("as_shot_neutral", "Image Tag 0xC628")):
-        if tag in tags:
+        if tag in tags and tags[tag].values:
             vals = [_ratio(v) for v in tags[tag].values]
             if all(v is not None for v in vals):
                 out[key] = vals
     for key, tag in (("illuminant_1", "Image Tag 0xC65A"), ("illuminant_2", "Image Tag 0xC65B")):
-        if tag in tags:
+        if tag in tags and tags[tag].values:
             out[key] = int(tags[tag].values[0])
     if "Image StripOffsets" in tags and "Image StripByteCounts" in tags:
         out["strips"] = list(zip([int(v) for v in tags["Image StripOffsets"].values],
                                  [int(v) for v in tags["Image StripByteCounts"].values]))
     return out
+
+
+# Plausible values: anything outside is a damaged tag (ExposureTime 1/4294967295 would make
+# the frame's values ~10^11 in the merge), never a photograph
+EXPOSURE_RANGE_S = (Fraction(1, 1_000_000), Fraction(86_400))  # 1 µs … one day
+F_NUMBER_RANGE = (0.5, 1024.0)
+ISO_RANGE = (1.0, 10_000_000.0)
+
+
+def _check_plausible(p: Path, t: Fraction | None, fnum: float | None, iso: float | None,
+                     src: str) -> None:
+    """RawError for an exposure time, f-number or ISO no camera takes a picture with."""
+    from rigs.exposure import format_exposure
+
+    lo, hi = EXPOSURE_RANGE_S
+    if t is not None and not lo <= t <= hi:
+        raise RawError(f"{p}: exposure time {format_exposure(t)} s ({src}) is outside "
+                       f"{format_exposure(lo)}…{format_exposure(hi)} s: a damaged tag, frame refused")
+    if fnum is not None and not F_NUMBER_RANGE[0] <= fnum <= F_NUMBER_RANGE[1]:
+        raise RawError(f"{p}: f-number {fnum:g} is outside {F_NUMBER_RANGE[0]:g}…{F_NUMBER_RANGE[1]:g}: "
+                       f"a damaged tag, frame refused")
+    if iso is not None and not ISO_RANGE[0] <= iso <= ISO_RANGE[1]:
+        raise RawError(f"{p}: ISO {iso:g} is outside {ISO_RANGE[0]:g}…{ISO_RANGE[1]:g}: "
+                       f"a damaged tag, frame refused")
 
 
 def _check_strips(path: Path, exif: dict) -> None:
@@ -261,10 +295,18 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
         with rawpy.imread(str(p)) as raw:
             if raw.raw_type != rawpy.RawType.Flat or raw.num_colors < 3:
                 raise RawError(f"{p}: not a Bayer RAW (LibRaw raw_type {raw.raw_type.name})")
-            pattern = np.asarray(raw.raw_pattern)
+            try:
+                pattern = raw.raw_pattern
+            except NotImplementedError as exc:  # rawpy: a LibRaw 'filters' code it has no table for
+                raise RawError(f"{p}: unsupported CFA layout (LibRaw {exc}): only 2×2 Bayer RGB "
+                               f"sensors are merged") from None
+            if pattern is None:
+                raise RawError(f"{p}: no colour filter array (LibRaw filters 0): only 2×2 Bayer RGB "
+                               f"sensors are merged")
+            pattern = np.asarray(pattern)
             if pattern.shape != (2, 2):
-                raise RawError(f"{p}: CFA pattern {pattern.shape[0]}×{pattern.shape[1]} "
-                               f"(e.g. X-Trans) is not supported, only 2×2 Bayer")
+                raise RawError(f"{p}: CFA pattern {'×'.join(map(str, pattern.shape))} (e.g. X-Trans, "
+                               f"or a 4×4 repeat) is not supported, only 2×2 Bayer")
             desc = raw.color_desc.decode("ascii", "replace")
             vis = raw.raw_image_visible
             colors_idx = np.asarray(raw.raw_colors_visible[:2, :2])
@@ -287,16 +329,20 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
     except rawpy.LibRawFileUnsupportedError:
         raise RawError(f"{p}: not a RAW file LibRaw can decode (corrupt, truncated or "
                        f"unsupported format)") from None
-    except (rawpy.LibRawError, OSError, ValueError) as exc:
+    except (rawpy.LibRawError, OSError, ValueError, IndexError, TypeError, AttributeError,
+            RuntimeError) as exc:  # LibRaw / rawpy on a damaged file: never a traceback
         name = type(exc).__name__
         raise RawError(f"{p}: corrupt or truncated RAW ({name}: {exc})") from None
-    letters = [desc[i] if i < len(desc) else "?" for i in colors_idx.reshape(-1)]
+    if mosaic.ndim != 2 or mosaic.size == 0 or mosaic.shape[0] < 2 or mosaic.shape[1] < 2 \
+            or colors_idx.shape != (2, 2):
+        raise RawError(f"{p}: empty image")
+    letters = [desc[i] if 0 <= i < len(desc) else "?" for i in colors_idx.reshape(-1)]
     if any(c not in "RGB" for c in letters):
         raise RawError(f"{p}: CFA colours {''.join(letters)} ({desc}) are not Bayer RGB")
     cfa = np.array(["RGB".index(c) for c in letters], np.uint8).reshape(2, 2)
+    if any(not 0 <= i < len(bl_by_color) for i in colors_idx.reshape(-1)):
+        raise RawError(f"{p}: black levels for {len(bl_by_color)} colours, the CFA uses more")
     black = np.array([float(bl_by_color[i]) for i in colors_idx.reshape(-1)]).reshape(2, 2)
-    if mosaic.size == 0 or mosaic.shape[0] < 2 or mosaic.shape[1] < 2:
-        raise RawError(f"{p}: empty image")
     if not white > black.max():
         raise RawError(f"{p}: white level {white} is not above black {black.max()}")
     if color_matrix is not None:
@@ -334,6 +380,7 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
         fnum = float(f_number)
     if iso is not None:
         iso_ = float(iso)
+    _check_plausible(p, t, fnum, iso_, src)
     return RawFrame(path=str(p), mosaic=mosaic, cfa=cfa, black=black, white=white,
                     color_matrix=cm, color_matrix_source=cm_src, as_shot_neutral=neutral,
                     exposure_s=t, f_number=fnum, iso=float(iso_) if iso_ else None,

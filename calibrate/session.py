@@ -33,6 +33,7 @@ Public objects
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -48,7 +49,7 @@ from rigs.errors import SessionError, UnlightError
 from rigs.exposure import parse_exposure
 from rigs.jsonio import read_json, to_jsonable
 from rigs.model import CameraSpec, Rig
-from rigs.session import FrameState, SessionState, load_session
+from rigs.session import FrameState, SessionState, check_camera_id, load_session
 
 
 def _rig_camera(rig: Rig | None, camera_id: str) -> CameraSpec | None:
@@ -72,17 +73,71 @@ def _camera_json(state: SessionState, rig: Rig | None, shot: int, camera_id: str
         p = Path(spec.intrinsics)
         if not p.is_absolute() and not rig.source.startswith("<"):
             p = Path(rig.source).parent / p
-        doc: dict = read_json(p, error=SessionError, what=f"camera JSON of camera {camera_id!r}")
+        doc = read_json(p, error=SessionError, what=f"camera JSON of camera {camera_id!r}")
+        if not isinstance(doc, dict):
+            raise SessionError(f"{p}: camera JSON of camera {camera_id!r}: expected an object")
         return doc
     return None
 
 
+# EXIF and the journal may round differently (1/3 vs 0.3 s, 1/320 vs 1/300); a frame whose
+# file says more than one stop away from what the camera reported (else what was requested)
+# is not the frame the journal describes, or its EXIF is wrong: it is left out
+EXPOSURE_MISMATCH = 2.0
+
+
+def _verify_file(session_dir: Path, fs: FrameState) -> Path:
+    """The frame's file, checked against the journal's size and sha256.
+
+    Raises
+    ------
+    SessionError
+        The file is missing, or differs from what capture saved (a flipped bit, an edit).
+    """
+    assert fs.file is not None
+    path = session_dir / fs.file
+    if not path.is_file():
+        raise SessionError(f"{fs.file}: missing (the journal says it was saved)")
+    h = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+            size += len(chunk)
+    if fs.size is not None and size != fs.size:
+        raise SessionError(f"{fs.file}: {size} bytes, the journal says {fs.size}: not the file "
+                           f"capture saved, left out")
+    if fs.sha256 is not None and h.hexdigest() != fs.sha256:
+        raise SessionError(f"{fs.file}: sha256 differs from the journal (the file changed after "
+                           f"capture): left out")
+    return path
+
+
+def _check_exposure_vs_journal(fs: FrameState, exif: dict) -> None:
+    t = exif.get("exposure_s")
+    if t is None:
+        return
+    for src_name, src in (("reported", fs.reported or {}), ("requested", fs.requested or {})):
+        v = src.get("exposure_s")
+        if v in (None, ""):
+            continue
+        try:
+            j = parse_exposure(v)
+        except (TypeError, ValueError):
+            continue
+        if j > 0 and not 1 / EXPOSURE_MISMATCH <= float(t) / float(j) <= EXPOSURE_MISMATCH:
+            raise RawError(f"{fs.file}: EXIF ExposureTime {t} s disagrees with the journal's "
+                           f"{src_name} {v} s (more than {EXPOSURE_MISMATCH:g}×): left out")
+        return
+
+
 def _frame_overrides(session_dir: Path, fs: FrameState, rig: Rig | None,
                      plan: str | None) -> tuple[Path, dict, list[str]]:
-    path = session_dir / fs.file
+    path = _verify_file(session_dir, fs)
     notes: list[str] = []
     ov: dict[str, Any] = {}
-    exif = read_exif(path) if path.is_file() else {}
+    exif = read_exif(path)
+    _check_exposure_vs_journal(fs, exif)
     meta = fs.reported or {}
     req = fs.requested or {}
     for key, conv in (("exposure_s", parse_exposure), ("f_number", float), ("iso", float)):
@@ -137,7 +192,7 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     if not groups:
         raise SessionError(f"{s}: no saved frames to calibrate")
     summary: dict[str, Any] = {"session": str(s), "output": str(out), "shots": {},
-                               "failures": [], "lighting": {}}
+                               "failures": [], "warnings": [], "lighting": {}}
     total = len(groups)
     done = 0
     t_all = time.perf_counter()
@@ -150,11 +205,19 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
                 p, ov, n = _frame_overrides(s, fs, rig, plan)
             except UnlightError as exc:
                 entry["skipped_frames"].append({"file": fs.file, "error": str(exc)})
+                summary["failures"].append({"shot": shot, "camera": cam, "frame": fs.frame,
+                                            "error": str(exc)})
                 continue
             paths.append(p)
             ovs.append(ov)
             notes += n
-        target = out / "hdr" / cam / f"{shot:04d}.exr"
+        target = out / "hdr" / check_camera_id(cam) / f"{shot:04d}.exr"
+        try:
+            _inside(out, target)
+        except SessionError as exc:
+            entry.update({"ok": False, "error": str(exc)})
+            summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
+            paths = []
         try:
             cam_json = _camera_json(state, rig, shot, cam)
         except UnlightError as exc:
@@ -162,8 +225,12 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             notes.append(f"{exc} (merged without undistortion)")
             summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
         camera_obj = None
-        if cam_json and any(cam_json.get("dist") or []):
-            camera_obj = camera_from_dict(cam_json)
+        try:
+            if cam_json and any(cam_json.get("dist") or []):
+                camera_obj = camera_from_dict(cam_json, source=f"shot {shot} camera {cam!r}")
+        except (UnlightError, TypeError) as exc:  # TypeError: "dist" that is not a list
+            notes.append(f"{exc} (merged without undistortion)")
+            summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
         while paths:
             try:
                 res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
@@ -173,6 +240,8 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
                                         "width", "height")}})
                 entry["frames"] = res["frames"]
                 entry["notes"] = notes + res["notes"]
+                for w in res.get("warnings", []):
+                    summary["warnings"].append({"shot": shot, "camera": cam, "warning": w})
                 break
             except RawError as exc:
                 # drop the bad frame, keep the rest of the bracket
@@ -221,7 +290,8 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         if e.get("file") and any(cam_json.get("dist") or []):
             cam_json = {k: v for k, v in cam_json.items() if k != "dist"}  # HDR is undistorted
         try:
-            res = _call_lighting(out / e["file"], rig, cam_json, out / "lighting" / shot_key,
+            res = _call_lighting(out / e["file"], rig, cam_json,
+                                 _inside(out, out / "lighting" / shot_key),
                                  state.shots.get(shot) or {})
             summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
                                              "sun": to_jsonable(res.sun),
@@ -233,6 +303,16 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "calibration.json", to_jsonable(summary))
     return summary
+
+
+def _inside(out: Path, path: Path) -> Path:
+    """``path`` if it resolves (symbolic links followed) inside ``out``, else SessionError:
+    calibrate writes nothing outside its output folder."""
+    root = out.resolve()
+    real = path.resolve()
+    if real != root and root not in real.parents:
+        raise SessionError(f"{path}: resolves to {real}, outside the output folder {root}: refused")
+    return path
 
 
 def _rig_of_snapshot(session_dir: Path, snapshot: dict) -> Rig | None:

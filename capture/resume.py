@@ -52,13 +52,23 @@ def sweep_partials(session_dir: str | os.PathLike) -> list[str]:
     """Remove the temporary files of interrupted atomic writes (``.<name>.*.part``)."""
     d = Path(session_dir)
     removed = []
-    for p in sorted((d / "raw").rglob(".*.part")) if (d / "raw").is_dir() else []:
-        p.unlink()
-        removed.append(str(p.relative_to(d)))
-    for p in sorted(d.glob(".*.part")):
-        p.unlink()
-        removed.append(str(p.relative_to(d)))
+    try:
+        for p in sorted((d / "raw").rglob(".*.part")) if (d / "raw").is_dir() else []:
+            p.unlink()
+            removed.append(str(p.relative_to(d)))
+        for p in sorted(d.glob(".*.part")):
+            p.unlink()
+            removed.append(str(p.relative_to(d)))
+    except OSError as exc:  # a read-only folder: nothing of value was touched
+        raise SessionError(_write_error(d, exc, "remove an unfinished download")) from None
     return removed
+
+
+def _write_error(d: Path, exc: OSError, doing: str) -> str:
+    """One line for a session folder that cannot be written (read-only, full disk)."""
+    name = f"{exc.filename}: " if exc.filename else ""
+    return (f"{d}: cannot {doing}: {name}{exc.strerror or exc}; nothing was lost: make the "
+            f"folder writable (or free space), then resume again")
 
 
 def _referenced(state: SessionState) -> dict[str, tuple[int, int, str]]:
@@ -123,8 +133,11 @@ def quarantine_orphans(session_dir: str | os.PathLike, state: SessionState) -> l
             rel = p.relative_to(d).as_posix()
             if rel not in ref:
                 dest = d / "quarantine" / rel
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(str(p), str(dest))
+                try:
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(str(p), str(dest))
+                except OSError as exc:  # the file stays where it was
+                    raise SessionError(_write_error(d, exc, f"move {rel} into quarantine/")) from None
                 moved.append(rel)
     return moved
 

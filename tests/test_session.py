@@ -81,7 +81,7 @@ def test_corrupt_middle_is_an_error(tmp_path):
 def test_transitions_checked():
     with pytest.raises(SessionError, match=r"cannot go from None to saved"):
         rebuild([{"type": "session"}, {"type": "saved", "shot": 0, "frame": 0, "camera": "a",
-                                       "file": "x", "sha256": "y"}])
+                                       "file": "raw/a/0000_00.dng", "sha256": "ab" * 32}])
     with pytest.raises(SessionError, match="first record must be the 'session' header"):
         rebuild([{"type": "camera", "camera": "a"}])
 
