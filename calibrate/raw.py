@@ -305,7 +305,7 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
                                f"sensors are merged")
             pattern = np.asarray(pattern)
             if pattern.shape != (2, 2):
-                raise RawError(f"{p}: CFA pattern {'×'.join(map(str, pattern.shape))} (e.g. X-Trans, "
+                raise RawError(f"{p}: CFA pattern {'×'.join(map(str, pattern.shape))} (e.g. X-Trans 6×6, Leaf 16×16, "
                                f"or a 4×4 repeat) is not supported, only 2×2 Bayer")
             desc = raw.color_desc.decode("ascii", "replace")
             vis = raw.raw_image_visible

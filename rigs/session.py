@@ -351,11 +351,12 @@ def _check_file(file: Any, camera: str, shot: int, frame: int, ext: Any, where: 
     if not isinstance(file, str):
         raise SessionError(f"{where}: 'file' must be a string, got {_short(file)}")
     if ext is None:
-        ext = file.rpartition(".")[2] if "." in file else ""
+        name = file.rpartition("/")[2]
+        ext = name.rpartition(".")[2] if "." in name else ""
     try:
         expected = raw_path(camera, shot, frame, ext)
-    except SessionError as exc:
-        raise SessionError(f"{where}: 'file' {_short(file)}: {exc}") from None
+    except SessionError:  # the extension is not one capture writes
+        expected = raw_path(camera, shot, frame, "EXT").replace(".ext", ".<ext>")
     if file != expected:
         raise SessionError(f"{where}: 'file' must be {expected!r} (the path capture gives this "
                            f"frame), got {_short(file)}")
