@@ -10,12 +10,16 @@ truth) and, for every shot and camera, merges the frames that reached ``saved`` 
 - the ND transmittance is ``10^-nd`` with ``nd`` from the frame's ``requested`` record, else
   from the rig snapshot's bracket plan; the camera gain from the rig snapshot.
 
-A RAW that cannot be decoded (corrupt, truncated, unsupported) is reported and left out of
-its bracket; the rest of the bracket and every other bracket are still processed. Then, for
-every shot, the probe camera's HDR goes through the lighting recovery
+Before decoding, each frame's file must have the journal's size and sha256, and its EXIF
+exposure time must agree with the journal's (within :data:`EXPOSURE_MISMATCH`); a frame that
+fails, and a RAW that cannot be decoded (corrupt, truncated, unsupported, implausible
+exposure), is reported and left out of its bracket; the rest of the bracket and every other
+bracket are still processed. Then, for every shot, the probe camera's HDR goes through the lighting recovery
 (:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``.
 ``DIR/calibration.json`` summarises everything: per-shot files, exposure ratios, clipped
-fractions, failures.
+fractions, failures, warnings (exposures the ratio check could not verify). Nothing is
+written outside DIR: camera ids are checked by :func:`rigs.session.check_camera_id` and each
+output path must resolve inside DIR.
 
 The rig is the session header's snapshot, read back with :meth:`rigs.model.Rig.from_dict`
 (an invalid snapshot stops the run with one line); the probe board and site come from it.

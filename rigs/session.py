@@ -23,7 +23,8 @@ Public objects
 - :class:`Journal` — append records (fsync), read them back
 - :func:`read_journal`, :func:`rebuild`, :func:`apply_frame_record`, :class:`SessionState`,
   :class:`FrameState`, :class:`FrameStatus` (the frame states)
-- :func:`raw_path`, :func:`write_session_json`, :func:`load_session`
+- :func:`raw_path`, :func:`check_camera_id`, :func:`write_session_json`, :func:`load_session`
+- :func:`validate_record` — the record schema of docs/session.md, checked on every record read
 """
 
 from __future__ import annotations
