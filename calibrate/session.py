@@ -14,8 +14,8 @@ Before decoding, each frame's file must have the journal's size and sha256, and 
 exposure time must agree with the journal's (within :data:`EXPOSURE_MISMATCH`); a frame that
 fails, and a RAW that cannot be decoded (corrupt, truncated, unsupported, implausible
 exposure), is reported and left out of its bracket; the rest of the bracket and every other
-bracket are still processed. Then, for every shot, the probe camera's HDR goes through the lighting recovery
-(:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``.
+bracket are still processed. Then, for every shot, the probe camera's HDR goes through the
+lighting recovery (:func:`calibrate.lighting.recover_lighting`) into ``DIR/lighting/<shot:04d>/``.
 ``DIR/calibration.json`` summarises everything: per-shot files, exposure ratios, clipped
 fractions, failures, warnings (exposures the ratio check could not verify). Nothing is
 written outside DIR: camera ids are checked by :func:`rigs.session.check_camera_id` and each

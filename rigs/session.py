@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import stat
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -204,7 +205,12 @@ class Journal:
 
 def _scan(path: Path) -> tuple[list[dict[str, Any]], int, bool]:
     """Records, the byte length of the whole-record prefix, and whether a tail was torn."""
-    data = path.read_bytes()
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO would block, a device never end
+            raise SessionError(f"{path}: not a regular file")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise SessionError(f"{path}: cannot read the journal: {exc.strerror or exc}") from None
     records: list[dict[str, Any]] = []
     pos = 0
     lineno = 0
@@ -218,7 +224,7 @@ def _scan(path: Path) -> tuple[list[dict[str, Any]], int, bool]:
             rec = json.loads(line.decode("utf-8"))
             if not isinstance(rec, dict) or "type" not in rec:
                 raise ValueError("not a record")
-        except (ValueError, UnicodeDecodeError):
+        except (ValueError, UnicodeDecodeError, RecursionError):  # RecursionError: [[[[…]]]]
             if data.find(b"\n", nl + 1) < 0 and not data[nl + 1:].strip():
                 # the last line is garbage (torn write of a fragment then newline): drop it
                 return records, pos, True

@@ -321,6 +321,24 @@ def test_session_json_alone_with_a_hostile_file_refused(session, capsys, tmp_pat
     one_line_error(err, "session.json: shots[0].frames[0]", "'file' must be")
 
 
+@pytest.mark.parametrize("line", ["[" * 100_000 + "]" * 100_000, '{"type": "note", "n": ' + "9" * 5000 + "}"])
+def test_deeply_nested_or_huge_number_line_is_corrupt(session, capsys, tmp_path, line):
+    j = session / "journal.jsonl"
+    lines = j.read_text().splitlines(True)
+    j.write_text("".join(lines[:5]) + line + "\n" + "".join(lines[5:]))
+    code, _, err = cli(capsys, "calibrate", "session", session, "-o", tmp_path / "OUT")
+    assert code == 1
+    one_line_error(err, "journal.jsonl: line 6: corrupt journal record")
+
+
+def test_journal_fifo_refused_not_hung(session, capsys, tmp_path):
+    (session / "journal.jsonl").unlink()
+    os.mkfifo(session / "journal.jsonl")
+    code, _, err = cli(capsys, "calibrate", "session", session, "-o", tmp_path / "OUT")
+    assert code == 1
+    one_line_error(err, "journal.jsonl: not a regular file")
+
+
 # ------------------------------------------------------------------ disks that refuse writes
 def _partial(session: Path, keep_lines: int = 40) -> None:
     """Cut the journal as a kill -9 would have (whole records only)."""
