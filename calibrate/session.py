@@ -104,10 +104,13 @@ def _verify_file(session_dir: Path, fs: FrameState) -> Path:
         raise SessionError(f"{fs.file}: missing (the journal says it was saved)")
     h = hashlib.sha256()
     size = 0
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-            size += len(chunk)
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+                size += len(chunk)
+    except OSError as exc:
+        raise SessionError(f"{fs.file}: cannot be read: {exc.strerror or exc}") from None
     if fs.size is not None and size != fs.size:
         raise SessionError(f"{fs.file}: {size} bytes, the journal says {fs.size}: not the file "
                            f"capture saved, left out")
@@ -237,8 +240,11 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             summary["failures"].append({"shot": shot, "camera": cam, "error": str(exc)})
         while paths:
             try:
-                res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
-                                     **merge_kw)
+                try:
+                    res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
+                                         **merge_kw)
+                except OSError as exc:  # the output folder: read-only, full disk
+                    raise SessionError(_write_error(target, exc)) from None
                 entry.update({"file": str(target.relative_to(out)), "ok": True, **{
                     k: res[k] for k in ("clipped_fraction", "exposure_ratios", "noise", "timings",
                                         "width", "height")}})
@@ -304,9 +310,17 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
             summary["failures"].append({"shot": shot, "camera": probe_id, "error": str(exc)})
     summary["seconds"] = time.perf_counter() - t_all
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "calibration.json", to_jsonable(summary))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "calibration.json", to_jsonable(summary))
+    except OSError as exc:
+        raise SessionError(_write_error(out / "calibration.json", exc)) from None
     return summary
+
+
+def _write_error(path: Path, exc: OSError) -> str:
+    return (f"{path}: cannot write: {exc.strerror or exc} (the session is only read, nothing "
+            f"in it changed)")
 
 
 def _inside(out: Path, path: Path) -> Path:

@@ -104,7 +104,11 @@ def verify_session(session_dir: str | os.PathLike, state: SessionState | None = 
             problems.append(f"frame {fs.key}: {fs.file} is missing")
             continue
         if check_hashes:
-            digest, size = sha256_file(p)
+            try:
+                digest, size = sha256_file(p)
+            except OSError as exc:
+                problems.append(f"frame {fs.key}: {fs.file} cannot be read: {exc.strerror or exc}")
+                continue
             if size != fs.size:
                 problems.append(f"frame {fs.key}: {fs.file} has {size} bytes, journal says {fs.size}")
             elif digest != fs.sha256:
