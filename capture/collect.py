@@ -20,7 +20,7 @@ from rigs.errors import SessionError
 from rigs.jsonio import to_jsonable
 from rigs.session import FrameStatus, raw_path
 
-from capture.download import download_object, object_ext
+from capture.download import DiskFullError, download_object, object_ext
 from capture.errors import CameraLostError, CardFullError, is_link_error
 from capture.hashing import sha256_file
 from capture.links import CameraLink, Connections
@@ -80,9 +80,16 @@ class Collector:
         def say(message: str, level: str) -> None:
             self.rec.note(f"camera {cid}: {message}", level, camera=cid)
 
-        d = download_object(lambda attempt: self.conn.camera(link), handle, info, dest,
-                            attempts=self.opt.download_attempts, progress=progress, lost=lost,
-                            say=say)
+        try:
+            d = download_object(lambda attempt: self.conn.camera(link), handle, info, dest,
+                                attempts=self.opt.download_attempts, progress=progress, lost=lost,
+                                say=say, max_bytes=self.opt.max_object_bytes,
+                                min_free_bytes=self.opt.min_free_bytes)
+        except DiskFullError as exc:  # the frame stays matched: resume downloads it
+            self.rec.note(f"camera {cid}: shot {shot} frame {frame} not downloaded: {exc}",
+                          "warning", camera=cid)
+            raise DiskFullError(f"{exc}; the session is safe: free space, then `unlight capture "
+                                f"resume {self.rec.dir}`") from None
         self.metrics.add("download", d.download_s)
         if not d.ok:
             self.rec.frame(FrameStatus.FAILED, key, error=d.reason, reshoot=True)
@@ -155,7 +162,7 @@ class Collector:
                       f"camera: downloading it instead of shooting again", camera=key[2])
         try:
             return self.save(link, key, handle, info)
-        except (CameraLostError, CardFullError, SessionError):
+        except (CameraLostError, CardFullError, DiskFullError, SessionError):
             raise
         except Exception as exc:  # noqa: BLE001 - the camera refused: shoot the frame again
             if self.rec.status(key) is FrameStatus.MATCHED:

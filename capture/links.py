@@ -30,6 +30,12 @@ from capture.recorder import Key, Recorder
 from capture.shutterbox import ShutterBox, ShutterBoxError
 
 
+class CameraFailedError(CameraLostError):
+    """Opening a camera failed with an error that is no link or camera error of ours (a
+    hostile or broken camera broke the protocol code): the run stops, naming the camera and
+    the exception type; the session stays resumable."""
+
+
 @dataclass
 class CameraLink:
     """One camera of the rig at run time."""
@@ -109,6 +115,15 @@ class Connections:
                     err = str(exc)
                 except OSError as exc:
                     err = f"{type(exc).__name__}: {exc}"
+                except Exception as exc:  # noqa: BLE001 - any failure of a camera: one line, not retried
+                    err = f"{type(exc).__name__}: {exc}"
+                    link.state, link.message = "error", err
+                    self.display.camera_state(cid, "error", err)
+                    self.rec.note(f"camera {cid}: opening it failed: {err}", "warning", camera=cid)
+                    raise CameraFailedError(
+                        f"camera {cid} ({url}): opening it failed: {err} (the camera sent "
+                        f"something unlight cannot handle); the session is safe: fix the camera, "
+                        f"then `unlight capture resume {self.dir}`") from exc
                 if first_error is None:
                     first_error = err
                     self.rec.note(f"camera {cid} is not answering ({err}); waiting for it",

@@ -25,6 +25,8 @@ class RunOptions:
     max_attempts: shots of one frame before the run gives up on it (a reshoot is an attempt).
     download_attempts: downloads of one object before the frame is shot again.
     analyze: decode every saved frame for the display's clipped/black fractions.
+    max_object_bytes: the largest object downloaded (a hostile camera cannot fill the disk).
+    min_free_bytes: free disk space to keep beyond each object being downloaded.
     """
 
     hold_ms: int = 100
@@ -34,6 +36,8 @@ class RunOptions:
     max_attempts: int = 4
     download_attempts: int = 3
     analyze: bool = True
+    max_object_bytes: int = 2 << 30
+    min_free_bytes: int = 64 << 20
 
 
 class Hooks:

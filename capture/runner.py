@@ -36,6 +36,7 @@ from rigs.session import FrameStatus, SessionState
 from capture import release
 from capture.collect import Collector
 from capture.display import QuietDisplay
+from capture.download import DiskFullError
 from capture.errors import BracketError, CameraLostError, CardFullError
 from capture.links import CameraLink, Connections
 from capture.metrics import Metrics, RunSummary
@@ -251,7 +252,7 @@ class SessionRunner:
         for cid in fired:
             r = results.get(cid)
             if isinstance(r, BaseException):
-                if isinstance(r, (CardFullError, CameraLostError)) or not isinstance(r, Exception):
+                if isinstance(r, (CardFullError, CameraLostError, DiskFullError)) or not isinstance(r, Exception):
                     fatal = fatal or r
                     continue
                 self.conn.failed(self.links[cid], (shot, frame, cid), r, "collecting the frame")

@@ -52,16 +52,33 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a camera's new object after a release")
     p.add_argument("--reconnect-timeout", type=float, default=300.0, metavar="S",
                    help="seconds to wait for a camera or box that went away (default 300)")
+    p.add_argument("--max-object-mb", type=float, default=2048.0, metavar="MB",
+                   help="refuse camera objects larger than this (default 2048; a RAW is tens of MB)")
+    p.add_argument("--min-free-mb", type=float, default=64.0, metavar="MB",
+                   help="free disk space to keep beyond each download (default 64)")
     p.add_argument("--no-prompt", action="store_true",
                    help="do not stop to ask for ND filter changes (filters handled otherwise); "
                    "also the default when stdin is not a terminal")
+
+
+def megabytes(name: str, value: float, *, positive: bool) -> int:
+    """An ``--…-mb`` option's value in bytes (UsageError unless finite and > 0, or ≥ 0)."""
+    import math
+
+    from rigs.errors import UsageError
+
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        raise UsageError(f"--{name}: must be a finite number {'>' if positive else '>='} 0, got {value}")
+    return int(value * (1 << 20))
 
 
 def _options(args):
     from capture.options import RunOptions
 
     return RunOptions(hold_ms=args.hold_ms, object_timeout_s=args.object_timeout,
-                      reconnect_timeout_s=args.reconnect_timeout)
+                      reconnect_timeout_s=args.reconnect_timeout,
+                      max_object_bytes=megabytes("max-object-mb", args.max_object_mb, positive=True),
+                      min_free_bytes=megabytes("min-free-mb", args.min_free_mb, positive=False))
 
 
 def _display(args):

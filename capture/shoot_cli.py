@@ -27,7 +27,7 @@ from rigs.errors import CaptureError, UsageError
 from rigs.exposure import format_exposure, parse_exposure
 
 from capture.camera import PtpCamera
-from capture.download import download_object, object_ext
+from capture.download import MAX_OBJECT_BYTES, MIN_FREE_BYTES, download_object, object_ext
 from capture.errors import TransportError
 from capture.ptp.codes import format_name
 from capture.shutterbox import find_shutterboxes
@@ -91,7 +91,8 @@ def _progress(enabled: bool) -> Any:
 
 
 def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: float = 30.0,
-          delete: bool = False, usb_backend=None, progress: bool = False, log=None) -> dict:
+          delete: bool = False, usb_backend=None, progress: bool = False, log=None,
+          max_object_bytes: int = MAX_OBJECT_BYTES, min_free_bytes: int = MIN_FREE_BYTES) -> dict:
     """Shoot one bracket; returns a summary dict (the ``--json`` output).
 
     Every frame: set exposure → trigger → wait ObjectAdded (by handle) → download with
@@ -101,7 +102,13 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
     say = log or (lambda s: None)
 
     def connect() -> PtpCamera:
-        return PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
+        try:
+            return PtpCamera.open(url, usb_backend=usb_backend, timeout_s=min(timeout_s, 10.0))
+        except (CaptureError, OSError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure of a camera: one line naming it
+            raise ShootError(f"{url}: opening the camera failed: {type(exc).__name__}: {exc} "
+                             f"(the camera sent something unlight cannot handle)") from exc
 
     # open the camera before touching the output folder: a failed connection leaves nothing
     cam = connect()
@@ -146,7 +153,8 @@ def shoot(url: str, out_dir, exposures, *, f_number=None, iso=None, timeout_s: f
                     bar.update(task, completed=n)
 
                 got = download_object(reopen, obj.handle, obj.info, out / name, progress=done,
-                                      attempts=MAX_RECONNECTS + 1, lost=lost, say=note)
+                                      attempts=MAX_RECONNECTS + 1, lost=lost, say=note,
+                                      max_bytes=max_object_bytes, min_free_bytes=min_free_bytes)
                 if not got.ok:
                     if got.error is not None:
                         raise got.error
@@ -182,9 +190,14 @@ def cmd_shoot(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ShootError(f"-o {out}: exists and is not a directory")
+    from capture.session_cli import megabytes
+
+    max_bytes = megabytes("max-object-mb", args.max_object_mb, positive=True)
+    min_free = megabytes("min-free-mb", args.min_free_mb, positive=False)
     log = (lambda s: print(s, file=sys.stderr)) if args.json else print
     summary = shoot(args.camera, out, exposures, f_number=args.f_number, iso=args.iso,
-                    timeout_s=args.timeout, delete=args.delete, progress=not args.json, log=log)
+                    timeout_s=args.timeout, delete=args.delete, progress=not args.json, log=log,
+                    max_object_bytes=max_bytes, min_free_bytes=min_free)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -213,5 +226,9 @@ def register(s: Any) -> None:
     p.add_argument("--iso", type=int, default=None, help="ISO, e.g. 100")
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each new object")
     p.add_argument("--delete", action="store_true", help="delete each frame from the camera after download")
+    p.add_argument("--max-object-mb", type=float, default=2048.0, metavar="MB",
+                   help="refuse camera objects larger than this (default 2048; a RAW is tens of MB)")
+    p.add_argument("--min-free-mb", type=float, default=64.0, metavar="MB",
+                   help="free disk space to keep beyond each download (default 64)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=cmd_shoot)

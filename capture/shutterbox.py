@@ -83,6 +83,10 @@ class ShutterBox:
         self._buf = bytearray()
         self.info: BoxInfo | None = None
         self._closed = False
+        # a command timed out: its reply may still come, so the next command first resyncs
+        # (STATUS; the box answers in order, so every line before its reply is stale)
+        self._stale = False
+        self.discarded: list[str] = []   # late replies skipped (for diagnostics and tests)
 
     # -- opening --------------------------------------------------------------------
     @classmethod
@@ -173,7 +177,7 @@ class ShutterBox:
                 f"shutter box on {self.name}: mask {mask:#x} names channels the box does not "
                 f"have (it has 0..{self.info.channels - 1})")
         t0 = time.time_ns()
-        r = self._transact(encode_command(verb, mask, ms), verb)
+        r = self._transact(encode_command(verb, mask, ms), verb, args=(mask, int(ms)))
         t1 = time.time_ns()
         box_us: dict[int, int] = {}
         for bit in range(32):
@@ -182,14 +186,37 @@ class ShutterBox:
         return FireResult(mask, int(ms), box_us, t0, t1)
 
     # -- I/O --------------------------------------------------------------------------
-    def _transact(self, data: bytes, verb: str, *, timeout_s: float | None = None) -> Reply:
+    def _transact(self, data: bytes, verb: str, *, timeout_s: float | None = None,
+                  args: tuple[int, ...] | None = None) -> Reply:
         """Write one command and read lines until its reply (skipping ``#`` lines and late
-        ``OK`` replies to earlier commands)."""
-        import serial
-
+        replies to earlier commands). ``args``: the numbers a reply must echo (FIRE and BULB
+        echo their mask and time): a late ``OK FIRE`` of an earlier FIRE is never taken for
+        this one's answer. After a timeout the next command first resyncs (:meth:`_resync`).
+        """
         if self._closed:
             raise ShutterBoxError(f"shutter box on {self.name}: closed")
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        if self._stale and verb != "HELLO":
+            self._resync(timeout_s)
+        try:
+            reply = self._exchange(data, verb, timeout_s, args)
+        except ShutterBoxTimeout:
+            self._stale = True
+            raise
+        if verb == "HELLO":
+            self._stale = False   # HELLO is answered after every stale line (in order)
+        return reply
+
+    def _resync(self, timeout_s: float) -> None:
+        """Skip the replies of commands that timed out: send ``STATUS`` and drop every line
+        up to its answer (the box answers in order, docs/shutterbox.md)."""
+        self._exchange(encode_command("STATUS"), "STATUS", timeout_s, None)
+        self._stale = False
+
+    def _exchange(self, data: bytes, verb: str, timeout_s: float,
+                  args: tuple[int, ...] | None) -> Reply:
+        import serial
+
         try:
             self._port.write(data)
             self._port.flush()
@@ -201,8 +228,12 @@ class ShutterBox:
             if line.startswith(b"#") or not line.strip():
                 continue
             reply = parse_reply(line)
-            if reply.ok and reply.verb != verb:
-                continue  # a late answer to an earlier command that timed out
+            if reply.ok and (reply.verb != verb or not _echoes(reply, args)):
+                self.discarded.append(reply.line)  # a late answer to an earlier command
+                continue
+            if not reply.ok and self._stale:
+                self.discarded.append(reply.line)  # an earlier command's refusal (in order)
+                continue
             if not reply.ok:
                 what = ERROR_CODES.get(reply.code, "error")
                 raise ShutterBoxRemoteError(
@@ -247,6 +278,18 @@ class ShutterBox:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _echoes(reply: Reply, args: tuple[int, ...] | None) -> bool:
+    """Whether the reply's leading arguments are the request's numbers (``args`` None: any)."""
+    if args is None:
+        return True
+    if len(reply.args) < len(args):
+        return False
+    try:
+        return all(int(a, 16 if a[:2].lower() == "0x" else 10) == b for a, b in zip(reply.args, args))
+    except ValueError:
+        return False
 
 
 def find_shutterboxes(ports: Iterable[str] | None = None, *, baud: int = 115200,

@@ -11,7 +11,9 @@ real box's opto-coupler would press every camera's remote at once.
 Public objects
 --------------
 - :class:`VirtualShutterBox` — ``start()``, ``path``, ``wire(channel, camera)``, ``stop()``;
-  fault knobs ``mute`` (stop answering, still fire nothing) and ``reply_delay_s``
+  fault knobs ``mute`` (stop answering, still fire nothing), ``reply_delay_s`` (every reply
+  late) and ``late_reply_s`` (one-shot: the next reply late, as a USB-serial adapter that
+  stalls once; the box still fires at once)
 - :class:`BoxResponder` — the sans-IO protocol responder (shared by nothing else: the
   client in ``capture/shutterbox.py`` and the firmware in ``rigs/shutterbox/`` are
   independent implementations of the same spec)
@@ -196,6 +198,7 @@ class VirtualShutterBox:
         self.release_errors: list[str] = []
         self.mute = False            # fault knob: read commands, answer nothing, fire nothing
         self.reply_delay_s = 0.0     # fault knob: a slow box
+        self.late_reply_s = 0.0      # fault knob (one-shot): the next reply comes this late
         self._banner = boot_banner
         self._lock = threading.Lock()
 
@@ -243,15 +246,21 @@ class VirtualShutterBox:
                 continue
             with self._lock:
                 out, fires = self.responder.receive(data)
+            self.fired.extend(fires)   # recorded before the reply: a client reading it sees them
             if self.reply_delay_s:
                 time.sleep(self.reply_delay_s)
+            if out and self.late_reply_s:   # the contacts close now, the reply comes late
+                late, self.late_reply_s = self.late_reply_s, 0.0
+                for f in fires:
+                    self._release(f)
+                fires = []
+                time.sleep(late)
             if out:
                 try:
                     os.write(self._master, out)
                 except OSError:
                     pass
             for f in fires:
-                self.fired.append(f)
                 self._release(f)
 
     def _release(self, f: Fired) -> None:

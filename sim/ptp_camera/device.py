@@ -280,7 +280,7 @@ class VirtualPtpCamera:
         info = ObjectInfo(storage_id=STORAGE_ID, format=fmt, compressed_size=len(data),
                           parent_object=0, filename=name, capture_date=self.now_str(),
                           modification_date=self.now_str(), image_bit_depth=14)
-        self.objects[handle] = StoredObject(info, bytes(data))
+        self.objects[handle] = StoredObject(*self.faults.bend_object(info, bytes(data)))
         self.broadcast(Event(EC.ObjectAdded, 0, (handle,)))
         self.broadcast_eos(EosRecord(CE.ObjectAddedEx, handle=handle, info=info))
         return RC.OK, handle

@@ -8,6 +8,8 @@ Faults    the knobs (all off by default; one-shot knobs clear when they fire) an
 
 from __future__ import annotations
 
+import dataclasses
+import mmap
 import struct
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -27,8 +29,20 @@ class Faults:
     store_full: bool = False            # captures fail with StoreFull (+ StoreFull event)
     corrupt_length: str | None = None   # "huge" | "short": next data phase announces a wrong length (one-shot)
     hostile_filename: str | None = None  # file name new objects get (e.g. "../../x", "/etc/passwd", "a\0b")
+    object_size: int | None = None      # the ObjectCompressedSize new objects announce (0xFFFFFFFF: "unknown")
+    object_bytes: int | None = None     # new objects hold this many zero bytes instead of the frame (0: empty)
     #: object-data bytes sent since ``disconnect_at_byte`` was last armed (all links together)
     object_bytes_sent: int = field(default=0, repr=False)
+
+    def bend_object(self, info: Any, data: Any) -> tuple[Any, Any]:
+        """A new object's (ObjectInfo, data) as the knobs ``object_bytes``/``object_size``
+        make them (a large zero object is an anonymous mmap: no memory until read)."""
+        if self.object_bytes is not None:
+            data = mmap.mmap(-1, self.object_bytes) if self.object_bytes else b""
+            info = dataclasses.replace(info, compressed_size=min(self.object_bytes, 0xFFFFFFFF))
+        if self.object_size is not None:
+            info = dataclasses.replace(info, compressed_size=self.object_size)
+        return info, data
 
     def bend_data(self, framing: _Framing, bufs: list[Any], n: int,
                   object_data: bool) -> tuple[list[Any], bool]:
