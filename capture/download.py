@@ -241,7 +241,7 @@ def download_object(open_camera: Callable[[int], Any], handle: int, info: Any,
         if exc.errno not in _DISK_FULL:
             raise
         at = sink.written if sink is not None else 0
-        raise DiskFullError(f"{dest}: {exc.strerror or exc} after {at} bytes of object {handle} "
-                            f"(errno {errno.errorcode.get(exc.errno or 0, exc.errno)}); the "
-                            f"partial download was removed") from None
+        raise DiskFullError(f"{dest}: {exc.strerror or exc} (errno "
+                            f"{errno.errorcode.get(exc.errno or 0, exc.errno)}) with {at} bytes of "
+                            f"object {handle} received; the partial download was removed") from None
     return Download(True, sink.written, sink.sink.hexdigest(), wire_s, time.perf_counter() - t_done)

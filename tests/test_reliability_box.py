@@ -160,10 +160,10 @@ def test_shoot_file_size_limit_is_one_line_and_leaves_nothing(tmp_path):
 
 
 def test_run_hitting_a_file_size_limit_stops_resumable(tmp_path, reference):
-    # 11000 bytes: the journal and the structure camera's frames (6880 B) fit, the probe's
+    # 14000 bytes: the journal (~8 kB here) and the structure camera's frames (6880 B) fit, the probe's
     # frames (14560 B) do not — a disk that fills in the middle of a frame
     S = tmp_path / "S"
-    r = unlight(*run_args(reference[0], S), limit_bytes=11000)
+    r = unlight(*run_args(reference[0], S), limit_bytes=14000)
     assert r.returncode == 1
     line = one_error_line(r.stderr)
     assert "raw/probe/0000_00.dng: File too large" in line and "capture resume" in line
