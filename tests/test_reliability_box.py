@@ -362,3 +362,44 @@ def test_fire_reply_with_another_mask_or_hold_is_not_the_answer():
         t.join(timeout=2)
         os.close(master)
         os.close(slave)
+
+
+class LateBoxOnce(SimHooks):
+    """Before shot 0 frame 1 (first time): the box's next reply comes after the client's
+    1 s timeout (the contacts close at once)."""
+
+    def __init__(self, sim):
+        super().__init__(sim)
+        self.done = False
+
+    def before_frame(self, shot, frame, requested):
+        super().before_frame(shot, frame, requested)
+        if (shot, frame) == (0, 1) and not self.done:
+            self.done = True
+            self.sim.box.late_reply_s = 1.6
+
+
+def test_runner_journals_the_box_times_of_the_fire_that_took_the_frame(tmp_path):
+    text = _rig_text()
+    rig = parse_rig(tomllib.loads(text), source="rig.toml")
+    sim = SimulatedRig(rig, seed=3, quality="test")
+    try:
+        runner = SessionRunner(tmp_path / "S", rig, rig_toml=text, plan=None, shots=1,
+                               connect=sim.connect, open_box=sim.open_box, hooks=LateBoxOnce(sim),
+                               options=RunOptions(hold_ms=5, object_timeout_s=5.0,
+                                                  reconnect_timeout_s=10.0, reconnect_poll_s=0.1),
+                               header_extra={"simulate": True, "seed": 3, "quality": "test"})
+        summary = runner.run()
+        fired = list(sim.box.fired)
+    finally:
+        sim.close()
+    assert summary.complete and summary.reshoots >= 1
+    st = load_session(tmp_path / "S")
+    late = fired[1]   # frame 0 was fired first; frame 1's first FIRE was answered late
+    for fs in st.saved():
+        t = fs.trigger
+        assert t["method"] == "shutterbox"
+        # the frame's times are those of a FIRE the box executed, never the late one's
+        assert any(f.box_us.get(t["channel"]) == t["box_us"] for f in fired)
+        assert t["box_us"] != late.box_us.get(t["channel"])
+    assert verify_session(tmp_path / "S", st) == []
