@@ -228,11 +228,10 @@ class ShutterBox:
             if line.startswith(b"#") or not line.strip():
                 continue
             reply = parse_reply(line)
-            if reply.ok and (reply.verb != verb or not _echoes(reply, args)):
-                self.discarded.append(reply.line)  # a late answer to an earlier command
-                continue
-            if not reply.ok and self._stale:
-                self.discarded.append(reply.line)  # an earlier command's refusal (in order)
+            if (reply.ok and (reply.verb != verb or not _echoes(reply, args))) or (
+                    not reply.ok and self._stale):
+                # a late answer (or refusal, in order) of an earlier command that timed out
+                self.discarded = [*self.discarded[-15:], reply.line]
                 continue
             if not reply.ok:
                 what = ERROR_CODES.get(reply.code, "error")
