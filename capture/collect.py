@@ -93,6 +93,8 @@ class Collector:
         self.metrics.add("download", d.download_s)
         if not d.ok:
             self.rec.frame(FrameStatus.FAILED, key, error=d.reason, reshoot=True)
+            if d.aborted:  # its GetPartialObject was left half-read: start a clean session
+                self.conn.drop(link, d.reason)
             return False
         self.metrics.add("fsync", d.fsync_s)
         self.rec.frame(FrameStatus.SAVED, key, file=rel, sha256=d.sha256, size=d.size, ext=ext)

@@ -121,7 +121,8 @@ class Download:
 
     ok: the file is complete under its final name; size and sha256 describe it.
     reason: why not (``ok`` false); error: the last link error when the attempts ran out on
-    lost links. download_s and fsync_s: time on the wire and making the file durable.
+    lost links; aborted: the transfer was cut off by us mid-transaction (reopen the camera).
+    download_s and fsync_s: time on the wire and making the file durable.
     """
 
     ok: bool
@@ -131,6 +132,7 @@ class Download:
     fsync_s: float = 0.0
     reason: str = ""
     error: BaseException | None = None
+    aborted: bool = False   # stopped mid-transfer: the camera's transaction is unfinished (reopen it)
 
 
 class _GiveUp(Exception):
@@ -236,7 +238,7 @@ def download_object(open_camera: Callable[[int], Any], handle: int, info: Any,
     except _TooBig:
         return Download(False, download_s=wire_s, reason=f"object {handle} "
                         f"{'of unknown size ' if unknown else ''}sent more than the {max_bytes} "
-                        f"bytes accepted (--max-object-mb): refused")
+                        f"bytes accepted (--max-object-mb): refused", aborted=True)
     except OSError as exc:
         if exc.errno not in _DISK_FULL:
             raise

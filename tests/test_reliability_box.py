@@ -403,3 +403,40 @@ def test_runner_journals_the_box_times_of_the_fire_that_took_the_frame(tmp_path)
         assert any(f.box_us.get(t["channel"]) == t["box_us"] for f in fired)
         assert t["box_us"] != late.box_us.get(t["channel"])
     assert verify_session(tmp_path / "S", st) == []
+
+
+class HugeOnce(SimHooks):
+    """The probe's first object of shot 0 frame 2 says "size unknown" and sends 64 MiB."""
+
+    def __init__(self, sim):
+        super().__init__(sim)
+        self.calls = 0
+
+    def before_frame(self, shot, frame, requested):
+        super().before_frame(shot, frame, requested)
+        if (shot, frame) == (0, 2):
+            self.calls += 1
+            f = self.sim.cameras["probe"].faults
+            f.object_size, f.object_bytes = (0xFFFFFFFF, 64 * MiB) if self.calls == 1 else (None, None)
+
+
+def test_runner_refuses_an_endless_object_and_reshoots_on_a_fresh_session(tmp_path):
+    text = _rig_text()
+    rig = parse_rig(tomllib.loads(text), source="rig.toml")
+    sim = SimulatedRig(rig, seed=3, quality="test")
+    try:
+        runner = SessionRunner(tmp_path / "S", rig, rig_toml=text, plan=None, shots=1,
+                               connect=sim.connect, open_box=sim.open_box, hooks=HugeOnce(sim),
+                               options=RunOptions(hold_ms=5, object_timeout_s=5.0,
+                                                  reconnect_timeout_s=5.0, reconnect_poll_s=0.1,
+                                                  max_object_bytes=4 * MiB),
+                               header_extra={"simulate": True, "seed": 3, "quality": "test"})
+        summary = runner.run()
+    finally:
+        sim.close()
+    assert summary.complete and summary.reshoots == 1
+    st = load_session(tmp_path / "S")
+    fs = st.frames[(0, 2, "probe")]
+    assert fs.state is FrameStatus.SAVED and fs.size < MiB
+    assert any("of unknown size sent more than the 4194304 bytes" in e for e in fs.errors)
+    assert verify_session(tmp_path / "S", st) == []
