@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from rich.console import Console
 from rich.table import Table
 
 from rigs.exposure import format_exposure
-from rigs.model import load_rig
+from rigs.model import load_rig, missing_intrinsics
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -26,6 +27,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def cmd_check(args: argparse.Namespace) -> int:
     rig = load_rig(args.rig)
+    for cam_id, p in missing_intrinsics(rig):
+        print(f"note: {rig.source}: camera {cam_id!r}: intrinsics file {p} does not exist yet", file=sys.stderr)
     if args.json:
         print(json.dumps(rig.to_dict(), indent=2))
         return 0

@@ -12,7 +12,8 @@ reads that snapshot back, through the same validator.
 
 Public objects
 --------------
-- :func:`load_rig` (file), :func:`parse_rig` (already-parsed TOML dict), :func:`preset_path`
+- :func:`load_rig` (file), :func:`parse_rig` (already-parsed TOML dict), :func:`preset_path`,
+  :func:`missing_intrinsics`
 - :class:`Rig` (:meth:`Rig.to_dict`, :meth:`Rig.from_dict`), :class:`CameraSpec`,
   :class:`VirtualSpec`, :class:`ShutterBoxSpec`, :class:`ProbeBoard`, :class:`Sphere`,
   :class:`Fresnel`, :class:`BracketPlan`, :class:`Site`
@@ -34,6 +35,7 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+from rigs.camera import CameraError, load_camera
 from rigs.errors import RigError
 from rigs.jsonio import to_jsonable
 from rigs.validate import TRIGGER, read_rig_toml, validate_rig
@@ -312,9 +314,37 @@ def load_rig(path: str | os.PathLike[str]) -> Rig:
     ------
     RigError
         On a missing or unreadable file, bad TOML, or any invalid key or value; the message
-        names the file, the key and the reason.
+        names the file, the key and the reason. A camera's ``intrinsics`` file (relative to
+        the rig file's folder) must be a valid camera JSON (:func:`rigs.camera.load_camera`:
+        a regular file below the JSON size cap) when it exists; one not written yet (the
+        field team measures intrinsics later) is accepted here and refused by its users.
     """
-    return parse_rig(read_rig_toml(path), source=os.fspath(path))
+    rig = parse_rig(read_rig_toml(path), source=os.fspath(path))
+    for i, cam in enumerate(rig.cameras):
+        if cam.intrinsics:
+            p = Path(cam.intrinsics)
+            if not p.is_absolute():
+                p = Path(path).parent / p
+            if not os.path.lexists(p):
+                continue
+            try:
+                load_camera(p)
+            except CameraError as exc:
+                raise RigError(f"{rig.source}: camera[{i}].intrinsics: {exc}") from None
+    return rig
+
+
+def missing_intrinsics(rig: Rig) -> list[tuple[str, Path]]:
+    """(camera id, path) of each camera whose ``intrinsics`` file does not exist (yet)."""
+    out = []
+    for cam in rig.cameras:
+        if cam.intrinsics:
+            p = Path(cam.intrinsics)
+            if not p.is_absolute() and not rig.source.startswith("<"):
+                p = Path(rig.source).parent / p
+            if not os.path.lexists(p):
+                out.append((cam.id, p))
+    return out
 
 
 def preset_path(name: str) -> Path:

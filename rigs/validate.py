@@ -26,11 +26,11 @@ import os
 import re
 import tomllib
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 from rigs.errors import RigError
 from rigs.exposure import parse_exposure
+from rigs.files import MAX_RIG_BYTES, read_input_bytes
 
 ROLES = ("structure", "probe")
 CONNECTIONS = ("ptp-usb", "ptp-ip", "virtual")
@@ -57,23 +57,23 @@ def read_rig_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
     Raises
     ------
     RigError
-        A missing, unreadable or non-UTF-8 file, or bad TOML (the message names the file).
+        A missing or unreadable file, not a regular file (``/dev/zero``, a FIFO), larger than
+        :data:`rigs.files.MAX_RIG_BYTES`, not UTF-8, bad TOML or TOML nested too deeply (the
+        message names the file).
     """
     source = os.fspath(path)
+    data = read_input_bytes(path, error=RigError, what="rig file", max_bytes=MAX_RIG_BYTES)
     try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise RigError(f"{source}: no such rig file") from None
-    except IsADirectoryError:
-        raise RigError(f"{source}: is a directory, expected a rig file (TOML)") from None
-    except OSError as exc:
-        raise RigError(f"{source}: cannot read: {exc.strerror}") from None
-    try:
-        return tomllib.loads(data.decode("utf-8"))
+        doc: dict[str, Any] = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise RigError(f"{source}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{source}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise RigError(f"{source}: invalid TOML: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer longer than Python's digit limit
+        raise RigError(f"{source}: invalid TOML: {exc}") from None
+    return doc
 
 
 class _Ctx:
@@ -315,6 +315,8 @@ def _camera(c: _Ctx, t: dict[str, Any], key: str, ids: set[str]) -> dict[str, An
         raise c.fail(f"{key}.host", f"only for connection 'ptp-ip', not {conn!r}")
     if "intrinsics" in t:
         out["intrinsics"] = c.string(t["intrinsics"], f"{key}.intrinsics")
+        if not out["intrinsics"] or "\0" in out["intrinsics"]:
+            raise c.fail(f"{key}.intrinsics", f"expected a camera JSON path, got {out['intrinsics']!r}")
     if "delete_after_download" in t:
         out["delete_after_download"] = c.boolean(t["delete_after_download"],
                                                  f"{key}.delete_after_download")
