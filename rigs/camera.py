@@ -25,6 +25,10 @@ from rigs.errors import UnlightError
 from rigs.jsonio import read_json
 
 
+#: the largest image side a camera JSON may give (a 1-gigapixel frame is 32768 × 32768)
+MAX_IMAGE_SIDE = 65536
+
+
 class CameraError(UnlightError):
     """A camera JSON is invalid (file, key, reason)."""
 
@@ -168,11 +172,11 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
             raise fail(k, "missing required key")
     w, h = d["width"], d["height"]
     for k, v in (("width", w), ("height", h)):
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise fail(k, f"expected a positive integer, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 < v <= MAX_IMAGE_SIDE:
+            raise fail(k, f"expected a positive integer <= {MAX_IMAGE_SIDE}, got {v!r}")
     try:
         K = np.array(d["K"], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise fail("K", "expected a 3x3 array of numbers") from None
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise fail("K", f"expected a finite 3x3 array, got shape {K.shape}")
@@ -182,7 +186,7 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
         raise fail("K", "expected [[fx,s,cx],[0,fy,cy],[0,0,1]]")
     try:
         M = np.array(d["world_from_camera"], dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise fail("world_from_camera", "expected a 4x4 array of numbers") from None
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise fail("world_from_camera", f"expected a finite 4x4 array, got shape {M.shape}")
@@ -194,7 +198,7 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
     if d.get("dist") is not None:
         try:
             dv = np.array(d["dist"], dtype=np.float64).ravel()
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise fail("dist", "expected [k1, k2, p1, p2, k3]") from None
         if dv.size not in (4, 5) or not np.all(np.isfinite(dv)):
             raise fail("dist", f"expected 4 or 5 finite numbers, got {dv.size}")

@@ -31,6 +31,8 @@ from rigs.errors import UnlightError
 from rigs.jsonio import read_json
 
 SUN_ANGULAR_DIAMETER_DEG = 0.53
+#: the largest angular diameter a sun.json may give (a disk light larger than this is not a sun)
+MAX_SUN_ANGULAR_DIAMETER_DEG = 20.0
 
 
 class LightingError(UnlightError):
@@ -114,6 +116,10 @@ class Sun:
         if len(irr) != 3 or not all(math.isfinite(x) and x >= 0 for x in irr):
             raise LightingError(f"sun: irradiance must be 3 finite values >= 0, got {self.irradiance}")
         object.__setattr__(self, "irradiance", irr)
+        a = float(self.angular_diameter_deg)
+        if not (math.isfinite(a) and 0 < a <= MAX_SUN_ANGULAR_DIAMETER_DEG):
+            raise LightingError(f"sun: angular_diameter_deg must be in (0, {MAX_SUN_ANGULAR_DIAMETER_DEG:g}], "
+                                f"got {self.angular_diameter_deg!r}")
 
     @property
     def direction(self) -> np.ndarray:
@@ -145,12 +151,23 @@ def load_sun(path: str | os.PathLike[str]) -> Sun:
     for k in ("to_sun", "irradiance"):
         if k not in doc:
             raise LightingError(f"{src}: {k}: missing required key")
-        if not isinstance(doc[k], list) or len(doc[k]) != 3:
-            raise LightingError(f"{src}: {k}: expected [x, y, z] / [r, g, b], got {doc[k]!r}")
+        v = doc[k]
+        if not isinstance(v, list) or len(v) != 3:
+            raise LightingError(f"{src}: {k}: expected [x, y, z] / [r, g, b], got {v!r}")
+        for i, x in enumerate(v):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise LightingError(f"{src}: {k}[{i}]: expected a number, got {x!r}")
+            if not math.isfinite(float(x)):
+                raise LightingError(f"{src}: {k}[{i}]: expected a finite number, got {x!r}")
+    ang = doc.get("angular_diameter_deg", SUN_ANGULAR_DIAMETER_DEG)
+    if isinstance(ang, bool) or not isinstance(ang, (int, float)) or not math.isfinite(float(ang)) \
+            or not 0 < float(ang) <= MAX_SUN_ANGULAR_DIAMETER_DEG:
+        raise LightingError(f"{src}: angular_diameter_deg: expected a number in "
+                            f"(0, {MAX_SUN_ANGULAR_DIAMETER_DEG:g}] degrees, got {ang!r}")
     try:
-        return Sun(tuple(doc["to_sun"]), tuple(doc["irradiance"]),
-                   float(doc.get("angular_diameter_deg", SUN_ANGULAR_DIAMETER_DEG)))
-    except (TypeError, ValueError) as exc:
+        return Sun(tuple(float(x) for x in doc["to_sun"]), tuple(float(x) for x in doc["irradiance"]),
+                   float(ang))
+    except (TypeError, ValueError, OverflowError) as exc:
         raise LightingError(f"{src}: {exc}") from None
     except LightingError as exc:
         raise LightingError(f"{src}: {str(exc).removeprefix('sun: ')}") from None

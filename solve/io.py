@@ -18,6 +18,7 @@ Public objects
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,11 +28,14 @@ import numpy as np
 
 from calibrate.exr import ExrError, read_exr
 from rigs.camera import Camera, CameraError, camera_from_dict, load_camera
-from rigs.jsonio import read_json
+from rigs.files import MAX_EXR_BYTES, MAX_MESH_BYTES, check_input_file, size_limit
+from rigs.jsonio import MAX_JSON_BYTES, read_json
 from rigs.lighting import LightingError, Sun, load_sun
 from solve.scene import SceneError
 
 MAX_TEXTURE = 16384
+#: the most pixels an EXR input without a known size (env map, mask) may have: 16384 × 8192
+MAX_EXR_PIXELS = 16384 * 8192
 TOP_KEYS = {"mesh", "texture", "bsdf", "photos"}
 OPTIONAL_TOP_KEYS = {"name", "description", "version", "units", "ground_truth", "notes"}
 PHOTO_KEYS = {"image", "mask", "camera", "lighting", "name"}
@@ -110,15 +114,46 @@ def _fail(src: str, key: str, reason: str) -> SceneError:
     return SceneError(f"{src}: {key}: {reason}" if key else f"{src}: {reason}")
 
 
-def _path(base: Path, value: Any, src: str, key: str, *, must_exist: bool = True) -> Path:
-    if not isinstance(value, str) or not value:
+def _path(base: Path, value: Any, src: str, key: str, *, must_exist: bool = True,
+          max_bytes: int = MAX_JSON_BYTES) -> Path:
+    """``value`` resolved against ``base``: a regular file of at most ``max_bytes``."""
+    if not isinstance(value, str) or not value or "\0" in value:
         raise _fail(src, key, f"expected a file path (string), got {value!r}")
     p = Path(value)
     if not p.is_absolute():
         p = base / p
-    if must_exist and not p.is_file():
-        raise _fail(src, key, f"no such file {value!r}")
+    if must_exist:
+        if not os.path.lexists(p):
+            raise _fail(src, key, f"no such file {value!r}")
+        try:
+            check_input_file(p, error=SceneError, what="file", max_bytes=max_bytes)
+        except SceneError as exc:
+            raise _fail(src, key, str(exc)) from None
     return p
+
+
+def _reject_non_finite(doc: Any, src: str) -> None:
+    """Refuse NaN and ±Infinity anywhere in a parsed JSON document (Python's json reads the
+    non-standard literals ``NaN``, ``Infinity``); the message names the key."""
+    stack: list[tuple[str, Any]] = [("", doc)]
+    while stack:
+        key, v = stack.pop()
+        if isinstance(v, float) and not math.isfinite(v):
+            raise _fail(src, key or "<top>", f"expected a finite number, got {v!r}")
+        if isinstance(v, dict):
+            stack.extend((f"{key}.{k}" if key else str(k), x) for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((f"{key}[{i}]", x) for i, x in enumerate(v))
+
+
+def mesh_size_limit() -> int:
+    """The mesh size cap: ``UNLIGHT_MAX_MESH_BYTES`` (e.g. ``8G``) or 2 GiB."""
+    return size_limit("UNLIGHT_MAX_MESH_BYTES", MAX_MESH_BYTES, error=SceneError)
+
+
+def exr_size_limit() -> int:
+    """The EXR input size cap: ``UNLIGHT_MAX_EXR_BYTES`` or 2 GiB."""
+    return size_limit("UNLIGHT_MAX_EXR_BYTES", MAX_EXR_BYTES, error=SceneError)
 
 
 def check_mesh(path: Path, src: str = "mesh", key: str = "mesh") -> None:
@@ -130,6 +165,11 @@ def check_mesh(path: Path, src: str = "mesh", key: str = "mesh") -> None:
         Unknown extension, unreadable or malformed header, no faces, no UVs.
     """
     ext = path.suffix.lower()
+    if ext in (".ply", ".obj"):
+        try:
+            check_input_file(path, error=SceneError, what="mesh file", max_bytes=mesh_size_limit())
+        except SceneError as exc:
+            raise _fail(src, key, str(exc)) from None
     if ext == ".ply":
         try:
             with open(path, "rb") as fh:
@@ -143,18 +183,27 @@ def check_mesh(path: Path, src: str = "mesh", key: str = "mesh") -> None:
             raise _fail(src, key, f"{path.name}: PLY header has no end_header")
         lines = head[:end].decode("ascii", "replace").splitlines()
         element, counts, vprops = None, {}, []
+        elements: list[tuple[str, int, list[list[str]]]] = []
+        fmt = ""
         for ln in lines:
             parts = ln.split()
             if not parts:
                 continue
+            if parts[0] == "format" and len(parts) >= 2:
+                fmt = parts[1]
             if parts[0] == "element" and len(parts) == 3:
                 element = parts[1]
                 try:
                     counts[element] = int(parts[2])
                 except ValueError:
                     raise _fail(src, key, f"{path.name}: bad PLY element line {ln!r}") from None
-            elif parts[0] == "property" and element == "vertex":
-                vprops.append(parts[-1])
+                if counts[element] < 0:
+                    raise _fail(src, key, f"{path.name}: bad PLY element line {ln!r}")
+                elements.append((element, counts[element], []))
+            elif parts[0] == "property" and elements:
+                elements[-1][2].append(parts[1:])
+                if element == "vertex":
+                    vprops.append(parts[-1])
         if counts.get("vertex", 0) <= 0 or counts.get("face", 0) <= 0:
             raise _fail(src, key, f"{path.name}: PLY needs vertices and faces "
                                   f"(has vertex={counts.get('vertex', 0)}, face={counts.get('face', 0)})")
@@ -162,19 +211,41 @@ def check_mesh(path: Path, src: str = "mesh", key: str = "mesh") -> None:
         if not any(n <= set(vprops) for n in uv_names):
             raise _fail(src, key, f"{path.name}: PLY vertices have no UVs "
                                   f"(properties: {', '.join(vprops)}; need u, v)")
+        nl = head.find(b"\n", end)
+        if nl < 0:
+            raise _fail(src, key, f"{path.name}: PLY header has no end_header line")
+        try:
+            _check_ply_faces(path, nl + 1, fmt, elements)
+        except SceneError as exc:
+            raise _fail(src, key, f"{path.name}: {exc}") from None
     elif ext == ".obj":
         has_vt = has_face = False
         face_uv = True
+        nv = nvt = 0
         try:
             with open(path, encoding="utf-8", errors="replace") as fh:
-                for ln in fh:
-                    if ln.startswith("vt "):
+                for lineno, ln in enumerate(fh, 1):
+                    if ln.startswith("v "):
+                        nv += 1
+                    elif ln.startswith("vt "):
                         has_vt = True
+                        nvt += 1
                     elif ln.startswith("f "):
                         has_face = True
                         toks = ln.split()[1:]
                         if any(t.count("/") == 0 or t.split("/")[1] == "" for t in toks):
                             face_uv = False
+                        for t in toks:
+                            for idx, n, what in zip(t.split("/")[:2], (nv, nvt), ("vertex", "texture")):
+                                if not idx:
+                                    continue
+                                try:
+                                    i = int(idx)
+                                except ValueError:
+                                    raise _fail(src, key, f"{path.name}:{lineno}: bad face index {idx!r}") from None
+                                if i == 0 or not -n <= i <= n:
+                                    raise _fail(src, key, f"{path.name}:{lineno}: face {what} index {i} is "
+                                                          f"out of range (1..{n} defined so far)")
         except OSError as exc:
             raise _fail(src, key, f"cannot read {path}: {exc}") from None
         if not has_face:
@@ -185,7 +256,142 @@ def check_mesh(path: Path, src: str = "mesh", key: str = "mesh") -> None:
         raise _fail(src, key, f"mesh must be .ply or .obj, got {path.name!r}")
 
 
-def _load_rgb(path: Path, src: str, key: str) -> tuple[np.ndarray, dict]:
+def exr_dimensions(path: Path, src: str = "exr", key: str = "exr") -> tuple[int, int]:
+    """(width, height) of an EXR from its header alone (no pixel is decoded)."""
+    import OpenEXR
+
+    check = _path(path.parent, str(path), src, key, max_bytes=exr_size_limit())
+    try:
+        dw = OpenEXR.File(str(check), header_only=True).header()["dataWindow"]
+        lo, hi = (int(v) for v in dw[0]), (int(v) for v in dw[1])
+        (x0, y0), (x1, y1) = tuple(lo), tuple(hi)
+    except Exception as exc:  # noqa: BLE001 - the OpenEXR binding raises bare RuntimeError/TypeError/KeyError
+        raise _fail(src, key, f"{path}: not a readable EXR file ({exc})") from None
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+    if w <= 0 or h <= 0:
+        raise _fail(src, key, f"{path}: EXR data window is empty ({w}x{h})")
+    return w, h
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+_PLY_CHUNK = 1 << 20
+
+
+def _check_ply_faces(path: Path, data_start: int, fmt: str, elements: list) -> None:
+    """Every face of a PLY has >= 3 corners, each a vertex index in [0, vertex count).
+
+    Reads the file element by element (fixed-size elements are skipped, faces read in
+    chunks): memory stays bounded whatever the file. Raises SceneError (no file prefix).
+    """
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise SceneError(f"unknown PLY format {fmt!r}")
+    nverts = next((n for name, n, _ in elements if name == "vertex"), 0)
+    order = "<" if fmt == "binary_little_endian" else ">"
+    layouts = []
+    for name, n, props in elements:
+        lay = []
+        for pr in props:
+            if pr and pr[0] == "list" and len(pr) == 4 and pr[1] in _PLY_TYPES and pr[2] in _PLY_TYPES:
+                lay.append(("list", pr[1], pr[2], pr[3]))
+            elif len(pr) == 2 and pr[0] in _PLY_TYPES:
+                lay.append(("scalar", pr[0], None, pr[1]))
+            else:
+                raise SceneError(f"element {name}: bad PLY property {' '.join(pr)!r}")
+        layouts.append((name, n, lay))
+    with open(path, "rb") as fh:
+        fh.seek(data_start)
+        if fmt == "ascii":
+            _ply_ascii_faces(fh, layouts, nverts)
+            return
+        for name, n, lay in layouts:
+            if all(k == "scalar" for k, *_ in lay):
+                stride = sum(np.dtype(_PLY_TYPES[t]).itemsize for _, t, _, _ in lay)
+                fh.seek(n * stride, os.SEEK_CUR)
+                continue
+            if name != "face" or len(lay) != 1:
+                return  # an unusual layout after the faces' position: Mitsuba's reader decides
+            _, ct, it, _ = lay[0]
+            _ply_binary_faces(fh, n, np.dtype(order + _PLY_TYPES[ct]), np.dtype(order + _PLY_TYPES[it]), nverts)
+            return
+
+
+def _check_indices(idx: np.ndarray, nverts: int, first_face: int) -> None:
+    if idx.size and (idx.min() < 0 or idx.max() >= nverts):
+        bad = int(np.flatnonzero((idx < 0) | (idx >= nverts))[0])
+        face = first_face + bad // idx.shape[1] if idx.ndim == 2 else first_face
+        v = int(idx.ravel()[bad])
+        raise SceneError(f"face {face} has vertex index {v}, outside 0..{nverts - 1} ({nverts} vertices)")
+
+
+def _ply_binary_faces(fh, n: int, ct: np.dtype, it: np.dtype, nverts: int) -> None:
+    done, chunk = 0, _PLY_CHUNK
+    while done < n:
+        head = fh.read(ct.itemsize)
+        if len(head) < ct.itemsize:
+            raise SceneError(f"PLY is truncated: {done} of {n} faces")
+        k = int(np.frombuffer(head, ct)[0])
+        if k < 3:
+            raise SceneError(f"face {done} has {k} vertices (need >= 3)")
+        fh.seek(-ct.itemsize, os.SEEK_CUR)
+        # fast path: a run of faces with k corners each, read as one structured block
+        rec = np.dtype([("n", ct), ("i", it, (k,))])
+        m = min(n - done, chunk)
+        buf = fh.read(m * rec.itemsize)
+        got = len(buf) // rec.itemsize
+        arr = np.frombuffer(buf[:got * rec.itemsize], rec)
+        same = arr["n"] == k
+        run = got if bool(same.all()) else int(np.argmin(same))
+        _check_indices(arr["i"][:run].astype(np.int64), nverts, done)
+        done += run
+        fh.seek(-(len(buf) - run * rec.itemsize), os.SEEK_CUR)
+        if run == 0:
+            raise SceneError(f"PLY is truncated: {done} of {n} faces")
+        # mixed corner counts (triangles and quads): read smaller blocks, linear either way
+        chunk = _PLY_CHUNK if run == m else max(16, 2 * run)
+
+
+def _ply_ascii_faces(fh, layouts: list, nverts: int) -> None:
+    for name, n, lay in layouts:
+        for j in range(n):
+            ln = fh.readline()
+            if not ln:
+                raise SceneError(f"PLY is truncated in element {name} ({j} of {n})")
+            if name != "face":
+                continue
+            toks = ln.split()
+            pos = 0
+            for kind, _, _, pname in lay:
+                if kind == "scalar":
+                    pos += 1
+                    continue
+                try:
+                    k = int(toks[pos])
+                    vals = [int(float(t)) for t in toks[pos + 1:pos + 1 + k]]
+                except (IndexError, ValueError):
+                    raise SceneError(f"face {j}: bad PLY face line {ln[:80]!r}") from None
+                if len(vals) != k:
+                    raise SceneError(f"face {j}: bad PLY face line {ln[:80]!r}")
+                pos += 1 + k
+                if pname in ("vertex_indices", "vertex_index"):
+                    if k < 3:
+                        raise SceneError(f"face {j} has {k} vertices (need >= 3)")
+                    _check_indices(np.asarray([vals], dtype=np.int64), nverts, j)
+        if name == "face":
+            return
+
+
+def _load_rgb(path: Path, src: str, key: str, *, expect: tuple[int, int] | None = None,
+              max_pixels: int = MAX_EXR_PIXELS) -> tuple[np.ndarray, dict]:
+    """Read an EXR after checking its header: ``expect`` (width, height), or at most
+    ``max_pixels`` pixels — a small file whose header claims a huge image is refused before
+    it is decoded."""
+    w, h = exr_dimensions(path, src, key)
+    if expect is not None and (w, h) != expect:
+        raise _fail(src, key, f"image is {w}x{h}, expected {expect[0]}x{expect[1]}")
+    if w * h > max_pixels:
+        raise _fail(src, key, f"image is {w}x{h} = {w * h} pixels, more than the {max_pixels}-pixel limit")
     try:
         return read_exr(path)
     except ExrError as exc:
@@ -194,7 +400,10 @@ def _load_rgb(path: Path, src: str, key: str) -> tuple[np.ndarray, dict]:
 
 def _load_mask(path: Path, shape: tuple[int, int], src: str, key: str) -> np.ndarray:
     if path.suffix.lower() == ".exr":
-        rgb, _ = _load_rgb(path, src, key)
+        w, h = exr_dimensions(path, src, key)
+        if (h, w) != shape:
+            raise _fail(src, key, f"mask is {w}x{h}, photo is {shape[1]}x{shape[0]}")
+        rgb, _ = _load_rgb(path, src, key, expect=(w, h))
         m = np.any(rgb != 0, axis=-1)
     else:
         import cv2
@@ -264,6 +473,7 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
     p = Path(path)
     src = os.fspath(path)
     doc = read_json(p, error=SceneError, what="scene file")
+    _reject_non_finite(doc, src)
     base = p.resolve().parent
     for k in ("mesh", "texture", "photos"):
         if k not in doc:
@@ -272,7 +482,7 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
         if k not in TOP_KEYS | OPTIONAL_TOP_KEYS:
             raise _fail(src, k, f"unknown key (expected: {', '.join(sorted(TOP_KEYS))})")
 
-    mesh = _path(base, doc["mesh"], src, "mesh")
+    mesh = _path(base, doc["mesh"], src, "mesh", max_bytes=mesh_size_limit())
     check_mesh(mesh, src, "mesh")
 
     tex = doc["texture"]
@@ -308,13 +518,13 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
         for k in ("image", "camera", "lighting"):
             if k not in ph:
                 raise _fail(src, f"{key}.{k}", "missing required key")
-        img_path = _path(base, ph["image"], src, f"{key}.image")
+        img_path = _path(base, ph["image"], src, f"{key}.image", max_bytes=exr_size_limit())
         if img_path.suffix.lower() != ".exr":
             raise _fail(src, f"{key}.image", f"expected a linear HDR .exr, got {img_path.name!r}")
         cam = _camera(base, ph["camera"], src, f"{key}.camera")
         mask_path = None
         if ph.get("mask") is not None:
-            mask_path = _path(base, ph["mask"], src, f"{key}.mask")
+            mask_path = _path(base, ph["mask"], src, f"{key}.mask", max_bytes=exr_size_limit())
         light = ph["lighting"]
         if not isinstance(light, dict):
             raise _fail(src, f"{key}.lighting", f"expected {{\"env\": ..., \"sun\": ...}}, got {light!r}")
@@ -323,7 +533,7 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
                 raise _fail(src, f"{key}.lighting.{k}", "unknown key (expected env, sun)")
         env_path = sun_path = None
         if light.get("env") is not None:
-            env_path = _path(base, light["env"], src, f"{key}.lighting.env")
+            env_path = _path(base, light["env"], src, f"{key}.lighting.env", max_bytes=exr_size_limit())
         if light.get("sun") is not None:
             sun_path = _path(base, light["sun"], src, f"{key}.lighting.sun")
         if env_path is None and sun_path is None:
@@ -342,7 +552,10 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
                 if env_path not in env_cache:
                     env_cache[env_path] = load_env(env_path, src, f"{key}.lighting.env")
                 env = env_cache[env_path]
-            image, meta = _load_rgb(img_path, src, f"{key}.image")
+            w, h = exr_dimensions(img_path, src, f"{key}.image")
+            if (w, h) != (cam.width, cam.height):
+                raise _fail(src, f"{key}.image", f"photo is {w}x{h}, camera is {cam.width}x{cam.height}")
+            image, meta = _load_rgb(img_path, src, f"{key}.image", expect=(w, h), max_pixels=w * h)
             if image.shape[:2] != (cam.height, cam.width):
                 raise _fail(src, f"{key}.image", f"photo is {image.shape[1]}x{image.shape[0]}, "
                                                  f"camera is {cam.width}x{cam.height}")
