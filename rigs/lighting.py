@@ -165,8 +165,8 @@ def load_sun(path: str | os.PathLike[str]) -> Sun:
         raise LightingError(f"{src}: angular_diameter_deg: expected a number in "
                             f"(0, {MAX_SUN_ANGULAR_DIAMETER_DEG:g}] degrees, got {ang!r}")
     try:
-        return Sun(tuple(float(x) for x in doc["to_sun"]), tuple(float(x) for x in doc["irradiance"]),
-                   float(ang))
+        t, e = [float(x) for x in doc["to_sun"]], [float(x) for x in doc["irradiance"]]
+        return Sun((t[0], t[1], t[2]), (e[0], e[1], e[2]), float(ang))
     except (TypeError, ValueError, OverflowError) as exc:
         raise LightingError(f"{src}: {exc}") from None
     except LightingError as exc:
