@@ -57,6 +57,9 @@ def register(sub) -> None:
     p.add_argument("--variant", default=None,
                    help="Mitsuba variant: llvm_ad_rgb, scalar_rgb, cuda_ad_rgb (default: auto)")
     p.add_argument("--json", action="store_true", help="print the solve summary as JSON on stdout")
+    p.add_argument("--max-memory", metavar="SIZE", default=None,
+                   help="refuse a solve whose memory estimate exceeds SIZE, e.g. 64G (default: "
+                   "$UNLIGHT_MAX_MEMORY, else the memory available now; docs/solve.md, \"Memory\")")
     p.set_defaults(func=_solve)
 
     r = sub.add_parser("relight", help="render the recovered building under new light")
@@ -73,6 +76,9 @@ def register(sub) -> None:
                    help="albedo texture lookup (default nearest: a texel covers its uv square)")
     r.add_argument("--variant", default=None, help="Mitsuba variant (default: auto)")
     r.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    r.add_argument("--max-memory", metavar="SIZE", default=None,
+                   help="refuse a render whose memory estimate exceeds SIZE (default: "
+                   "$UNLIGHT_MAX_MEMORY, else the memory available now)")
     r.set_defaults(func=_relight)
 
 
@@ -83,15 +89,45 @@ def _quiet_mitsuba() -> None:
     mi.set_log_level(mi.LogLevel.Error)
 
 
+def _check_max_depth(cmd: str, v: int) -> None:
+    if not (v >= 2 or v == -1):
+        raise UsageError(f"{cmd}: --max-depth: expected an integer >= 2 (or -1), got {v}")
+
+
+def check_memory(estimate, option: str | None, what: str) -> None:
+    """Refuse (SolveError, one line) when ``estimate`` exceeds the memory limit."""
+    from rigs.errors import SolveError
+    from solve.memory import format_bytes, memory_limit
+
+    limit, source = memory_limit(option)
+    if limit is not None and estimate.total > limit:
+        raise SolveError(f"{what} needs about {format_bytes(estimate.total)} of memory "
+                         f"({estimate.describe()}), more than {format_bytes(limit)} ({source}); "
+                         f"reduce the {estimate.largest()} term or raise --max-memory")
+
+
 def _solve(args) -> int:
+    import math
+
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from solve.io import load_scene_json
     from solve.iterate import SolveSettings
-    from solve.outputs import solve_summary, write_outputs
+    from solve.memory import estimate_solve_memory, memory_limit
+    from solve.outputs import check_output_dir, scene_inputs, solve_summary, write_outputs
     from solve.variant import use_variant
 
+    # every option value first: a bad one costs no Mitsuba start and no scene load
+    _check_max_depth("solve", args.max_depth)
+    if not (math.isfinite(args.smoothing) and args.smoothing >= 0):
+        raise UsageError(f"solve: --smoothing: expected a finite number >= 0, got {args.smoothing}")
+    memory_limit(args.max_memory)  # a malformed --max-memory / UNLIGHT_MAX_MEMORY is a usage error
+    # the scene's structure and the output folder before the photos are read and the work starts
+    shallow = load_scene_json(args.scene, load_images=False)
+    check_output_dir(args.out, scene_inputs(shallow))
+    check_memory(estimate_solve_memory(shallow, rays_per_axis=args.rays_per_pixel, spp=args.spp),
+                 args.max_memory, f"solve {args.scene}")
     variant = use_variant(args.variant)
     if args.json:
         _quiet_mitsuba()
@@ -154,6 +190,32 @@ def _solve(args) -> int:
     return 0
 
 
+def _check_relight_files(args) -> None:
+    """Before the render: the output is writable and no input; the memory estimate fits."""
+    from pathlib import Path
+
+    from rigs.camera import CameraError, load_camera
+    from solve.io import exr_dimensions
+    from solve.memory import PER_LANE, PER_PIXEL, PER_TEXEL, MemoryEstimate
+    from solve.memory import BASE as MEM_BASE
+    from solve.outputs import check_output_file
+    from solve.scene import SceneError
+
+    inputs = [Path(p) for p in (args.scene, args.albedo, args.env, args.sun, args.camera) if p]
+    check_output_file(args.out, inputs)
+    try:
+        cam = load_camera(args.camera)
+    except CameraError as exc:
+        raise SceneError(str(exc)) from None
+    if not Path(args.albedo).is_file():
+        return  # relight names the missing albedo
+    tw, th = exr_dimensions(Path(args.albedo), "relight", "--albedo")
+    px = cam.width * cam.height
+    terms = {"base": MEM_BASE, "texture": PER_TEXEL * tw * th, "pixels": PER_PIXEL * px,
+             "render": PER_LANE * px * min(args.spp, 64)}
+    check_memory(MemoryEstimate(sum(terms.values()), terms), args.max_memory, f"relight {args.camera}")
+
+
 def _relight(args) -> int:
     from solve.api import relight
 
@@ -161,8 +223,11 @@ def _relight(args) -> int:
         raise UsageError("relight: give --env, --sun, or both")
     if not str(args.out).lower().endswith(".exr"):
         raise UsageError(f"relight: -o must name an .exr file, got {args.out!r}")
-    if not (args.max_depth >= 2 or args.max_depth == -1):
-        raise UsageError(f"relight: --max-depth: expected an integer >= 2 (or -1), got {args.max_depth}")
+    _check_max_depth("relight", args.max_depth)
+    from solve.memory import memory_limit
+
+    memory_limit(args.max_memory)
+    _check_relight_files(args)
     if args.json:
         from solve.variant import use_variant
 

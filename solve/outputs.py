@@ -13,11 +13,14 @@
 Public objects
 --------------
 - :func:`write_outputs`, :func:`solve_summary`
+- :func:`check_output_dir`, :func:`check_output_file` (before the work), :func:`scene_inputs`,
+  :class:`OutputError`
 """
 
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +29,7 @@ from calibrate.color import REC709_LUMINANCE
 from calibrate.exr import write_exr
 from calibrate.preview import false_colour, srgb_encode, write_png
 from rigs.atomic import atomic_write_json
+from rigs.errors import SolveError, UsageError
 from rigs.jsonio import to_jsonable
 from solve.io import SolveInput
 from solve.iterate import SolveResult
@@ -96,3 +100,82 @@ def write_outputs(result: SolveResult, inp: SolveInput, out: str | os.PathLike) 
     atomic_write_json(o / "solve.json", doc)
     paths["solve_json"] = o / "solve.json"
     return paths
+
+
+class OutputError(SolveError):
+    """The output folder or file cannot be written (checked before the work starts)."""
+
+
+OUTPUT_FILES = ("albedo.exr", "albedo.png", "confidence.exr", "confidence.png", "solve.json")
+OUTPUT_DIRS = ("residuals", "renders")
+
+
+def scene_inputs(inp: SolveInput) -> list[Path]:
+    """Every file a solve reads: scene.json, the mesh, each photo, mask, env map and sun."""
+    files = [inp.path, inp.mesh_path]
+    for p in inp.photos:
+        files += [p.image_path, p.lighting.env_path, p.lighting.sun_path]
+    return [Path(f) for f in files if f is not None]
+
+
+def _writable_dir(o: Path, option: str) -> None:
+    """Create ``o`` (and parents) and prove it writable with a probe file, or OutputError."""
+    if o.exists() and not o.is_dir():
+        raise UsageError(f"{option} {o}: exists and is not a folder")
+    try:
+        o.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=o, prefix=".unlight-write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{option} {o}: cannot write there: {exc.strerror or exc}") from None
+
+
+def check_output_dir(out: str | os.PathLike, inputs: list[Path], option: str = "-o") -> Path:
+    """Check, before the solve, that ``out`` can take every output of :func:`write_outputs`.
+
+    ``out`` must be a folder (created if missing) that can be written; no output path may be
+    one of ``inputs`` (a photo named ``OUT/albedo.exr`` or kept in ``OUT/renders/``) and the
+    sub-folders must not exist as files.
+
+    Raises
+    ------
+    UsageError
+        ``out`` (or one of its sub-folders) exists as a file, or an output would overwrite an input.
+    OutputError
+        ``out`` cannot be created or written.
+    """
+    o = Path(out)
+    if o.exists() and not o.is_dir():
+        raise UsageError(f"{option} {o}: exists and is not a folder")
+    for sub in OUTPUT_DIRS:
+        if (o / sub).exists() and not (o / sub).is_dir():
+            raise UsageError(f"{option} {o}: {sub} exists and is not a folder")
+    ro = o.resolve()
+    outs = {(ro / f) for f in OUTPUT_FILES}
+    for f in inputs:
+        rf = Path(f).resolve()
+        if rf in outs or any(rf.is_relative_to(ro / d) for d in OUTPUT_DIRS):
+            raise UsageError(f"{option} {o}: the solve would overwrite its input {f} "
+                             f"(choose another output folder)")
+    _writable_dir(o, option)
+    return o
+
+
+def check_output_file(out: str | os.PathLike, inputs: list[Path], option: str = "-o",
+                      companions: tuple[str, ...] = (".png",)) -> Path:
+    """Check an output file (and the ``companions`` written beside it, same stem) before the
+    work: not a folder, not one of ``inputs``, its folder writable (created if missing)."""
+    o = Path(out)
+    targets = [o] + [o.with_suffix(c) for c in companions]
+    for t in targets:
+        if t.is_dir():
+            raise UsageError(f"{option} {o}: {t} is a folder")
+        if t.exists() and not t.is_file():
+            raise UsageError(f"{option} {o}: {t} exists and is not a regular file")
+    rins = {Path(f).resolve() for f in inputs}
+    for t in targets:
+        if t.resolve() in rins:
+            raise UsageError(f"{option} {o}: would overwrite the input {t}")
+    _writable_dir(o.parent if str(o.parent) else Path("."), option)
+    return o

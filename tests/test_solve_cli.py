@@ -85,13 +85,19 @@ def test_relight_cli_under_new_light(solved, capsys):
      "give --env, --sun, or both"),
     (["solve", "{tmp}/missing.json", "-o", "{tmp}/o2"], "missing.json: no such scene file"),
     (["solve", "{scene}", "-o", "{tmp}/o3", "--variant", "nonsense_rgb"], "Mitsuba variant"),
-    (["solve", "{scene}", "-o", "{tmp}/o4", "--smoothing", "-1"], "ls_smoothing: expected a finite number >= 0"),
-    (["solve", "{scene}", "-o", "{tmp}/o5", "--smoothing", "nan"], "ls_smoothing: expected a finite number >= 0"),
+    (["solve", "{scene}", "-o", "{tmp}/o4", "--smoothing", "-1"], "--smoothing: expected a finite number >= 0"),
+    (["solve", "{scene}", "-o", "{tmp}/o5", "--smoothing", "nan"], "--smoothing: expected a finite number >= 0"),
+    (["solve", "{scene}", "-o", "{tmp}/o6", "--smoothing", "inf"], "--smoothing: expected a finite number >= 0"),
+    (["solve", "{scene}", "-o", "{tmp}/o7", "--max-depth", "-5"], "--max-depth: expected an integer >= 2"),
+    (["solve", "{scene}", "-o", "{tmp}/o8", "--max-memory", "lots"], "--max-memory: expected a size"),
+    (["relight", "{scene}", "--albedo", "{out}/albedo.exr", "--env", "{tmp}/new_env.exr",
+      "--camera", "{tmp}/cam.json", "-o", "{tmp}/x.exr", "--max-depth", "0"], "--max-depth: expected an integer >= 2"),
 ])
 def test_cli_errors_are_one_line(solved, capsys, argv, message):
     tmp, corner, scene, out, lights, cams, main = solved
     args = [a.format(scene=scene, tmp=tmp, out=out) for a in argv]
     rc = main(args)
     err = capsys.readouterr().err.strip()
-    assert rc == (2 if message.startswith("give --") else 1)   # a missing option is a usage error
+    # a missing option or a bad option value is a usage error (exit 2)
+    assert rc == (2 if message.startswith(("give --", "--")) else 1)
     assert err.startswith("unlight: error:") and message in err and "\n" not in err, err

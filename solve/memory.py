@@ -1,0 +1,125 @@
+"""How much memory a solve will need, estimated before it starts (docs/solve.md, "Memory").
+
+``unlight solve`` refuses a scene whose estimate exceeds the limit (``--max-memory``, else
+``UNLIGHT_MAX_MEMORY``, else the memory the system reports available) with the estimate and
+its largest term, instead of starting a solve that the kernel kills an hour later.
+
+The estimate is linear in four quantities, with coefficients fitted to the peak RSS of small
+solves (benchmarks/bench_solve_memory.py, a CPU ``llvm_ad_rgb`` run) and rounded up::
+
+    bytes = BASE
+          + PER_TEXEL     · texture width · height
+          + PER_RAY       · Σ_photos width · height · S²       (S = --rays-per-pixel)
+          + PER_PIXEL     · Σ_photos width · height
+          + PER_LANE      · max_photos width · height · spp    (one render in flight)
+
+- texels: the albedo (float64 and float32 copies), confidence, the least-squares normal
+  equations and the Mitsuba bitmap;
+- rays: the geometry pass's hits (uv, normal, position, distance, cosine, flags: kept for
+  every photo) and two sparse footprints (pixel, texel, weight per entry), plus the AOV film
+  while it is rendered;
+- pixels: the photo, its validity and weight maps, the render and residual of each photo;
+- lanes: Mitsuba renders all ``width · height · spp`` samples of a view at once.
+
+Public objects
+--------------
+- :func:`estimate_solve_memory` → :class:`MemoryEstimate`
+- :func:`memory_limit` (``--max-memory`` / ``UNLIGHT_MAX_MEMORY`` / available), :func:`parse_size`
+- :func:`format_bytes`
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+from rigs.errors import UsageError
+
+BASE = 600 * 2**20
+PER_TEXEL = 300
+PER_RAY = 400
+PER_PIXEL = 400
+PER_LANE = 60
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The estimate in bytes: ``total`` and its ``terms`` (base, texture, rays, pixels, render)."""
+
+    total: int
+    terms: dict[str, int] = field(default_factory=dict)
+
+    def largest(self) -> str:
+        """The name of the largest term other than the fixed base."""
+        rest = {k: v for k, v in self.terms.items() if k != "base"}
+        return max(rest, key=lambda k: rest[k]) if rest else "base"
+
+    def describe(self) -> str:
+        """``texture 3.0 GiB + rays 1.2 GiB + …`` (largest first)."""
+        items = sorted(self.terms.items(), key=lambda kv: -kv[1])
+        return " + ".join(f"{k} {format_bytes(v)}" for k, v in items)
+
+
+def estimate_solve_memory(inp, *, rays_per_axis: int, spp: int) -> MemoryEstimate:
+    """The peak memory of solving ``inp`` (a :class:`solve.io.SolveInput`, images need not be
+    loaded: the sizes come from the cameras) with ``rays_per_axis`` and ``spp``."""
+    tw, th = inp.texture_size
+    pixels = [int(p.camera.width) * int(p.camera.height) for p in inp.photos]
+    s2 = int(rays_per_axis) ** 2
+    terms = {
+        "base": BASE,
+        "texture": PER_TEXEL * tw * th,
+        "rays": PER_RAY * sum(pixels) * s2,
+        "pixels": PER_PIXEL * sum(pixels),
+        "render": PER_LANE * max(pixels, default=0) * int(spp),
+    }
+    return MemoryEstimate(sum(terms.values()), terms)
+
+
+def format_bytes(n: float) -> str:
+    """``1.5 GiB``, ``640 MiB``."""
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{int(n)} B"
+
+
+def parse_size(text: str, what: str = "--max-memory") -> int:
+    """Bytes of ``"16G"``, ``"512M"``, ``"1.5T"``, ``"2000000000"``; UsageError otherwise."""
+    raw = str(text).strip()
+    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+    body = raw.upper().removesuffix("IB").removesuffix("B")
+    unit = body[-1:] if body[-1:] in mult else ""
+    num = body[:-1] if unit else body
+    try:
+        value = float(num) * mult.get(unit, 1)
+    except ValueError:
+        raise UsageError(f"{what}: expected a size such as 16G or 512M, got {raw!r}") from None
+    if not (value > 0 and value < float(2**62)):
+        raise UsageError(f"{what}: expected a positive size such as 16G, got {raw!r}")
+    return int(value)
+
+
+def _available_bytes() -> int | None:
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for ln in f:
+                if ln.startswith("MemAvailable:"):
+                    return int(ln.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def memory_limit(option: str | None) -> tuple[int | None, str]:
+    """The limit in bytes and where it came from: ``--max-memory``, ``UNLIGHT_MAX_MEMORY``, or
+    the memory available now (None when the system does not say)."""
+    if option is not None:
+        return parse_size(option, "--max-memory"), "--max-memory"
+    env = os.environ.get("UNLIGHT_MAX_MEMORY", "").strip()
+    if env:
+        return parse_size(env, "UNLIGHT_MAX_MEMORY"), "UNLIGHT_MAX_MEMORY"
+    return _available_bytes(), "the available memory"
