@@ -115,7 +115,7 @@ def _fail(src: str, key: str, reason: str) -> SceneError:
 
 
 def _path(base: Path, value: Any, src: str, key: str, *, must_exist: bool = True,
-          max_bytes: int = MAX_JSON_BYTES) -> Path:
+          max_bytes: int = MAX_JSON_BYTES, what: str = "file") -> Path:
     """``value`` resolved against ``base``: a regular file of at most ``max_bytes``."""
     if not isinstance(value, str) or not value or "\0" in value:
         raise _fail(src, key, f"expected a file path (string), got {value!r}")
@@ -126,7 +126,7 @@ def _path(base: Path, value: Any, src: str, key: str, *, must_exist: bool = True
         if not os.path.lexists(p):
             raise _fail(src, key, f"no such file {value!r}")
         try:
-            check_input_file(p, error=SceneError, what="file", max_bytes=max_bytes)
+            check_input_file(p, error=SceneError, what=what, max_bytes=max_bytes)
         except SceneError as exc:
             raise _fail(src, key, str(exc)) from None
     return p
@@ -140,10 +140,11 @@ def _reject_non_finite(doc: Any, src: str) -> None:
         key, v = stack.pop()
         if isinstance(v, float) and not math.isfinite(v):
             raise _fail(src, key or "<top>", f"expected a finite number, got {v!r}")
+        # pushed in reverse: the first offending value in document order is named
         if isinstance(v, dict):
-            stack.extend((f"{key}.{k}" if key else str(k), x) for k, x in v.items())
+            stack.extend(reversed([(f"{key}.{k}" if key else str(k), x) for k, x in v.items()]))
         elif isinstance(v, list):
-            stack.extend((f"{key}[{i}]", x) for i, x in enumerate(v))
+            stack.extend(reversed([(f"{key}[{i}]", x) for i, x in enumerate(v)]))
 
 
 def mesh_size_limit() -> int:
@@ -260,7 +261,7 @@ def exr_dimensions(path: Path, src: str = "exr", key: str = "exr") -> tuple[int,
     """(width, height) of an EXR from its header alone (no pixel is decoded)."""
     import OpenEXR
 
-    check = _path(path.parent, str(path), src, key, max_bytes=exr_size_limit())
+    check = _path(path.parent, str(path), src, key, max_bytes=exr_size_limit(), what="EXR file")
     try:
         dw = OpenEXR.File(str(check), header_only=True).header()["dataWindow"]
         lo, hi = (int(v) for v in dw[0]), (int(v) for v in dw[1])
@@ -383,10 +384,11 @@ def _ply_ascii_faces(fh, layouts: list, nverts: int) -> None:
 
 
 def _load_rgb(path: Path, src: str, key: str, *, expect: tuple[int, int] | None = None,
-              max_pixels: int = MAX_EXR_PIXELS) -> tuple[np.ndarray, dict]:
+              max_pixels: int | None = None) -> tuple[np.ndarray, dict]:
     """Read an EXR after checking its header: ``expect`` (width, height), or at most
     ``max_pixels`` pixels — a small file whose header claims a huge image is refused before
     it is decoded."""
+    max_pixels = MAX_EXR_PIXELS if max_pixels is None else max_pixels
     w, h = exr_dimensions(path, src, key)
     if expect is not None and (w, h) != expect:
         raise _fail(src, key, f"image is {w}x{h}, expected {expect[0]}x{expect[1]}")
@@ -482,7 +484,7 @@ def load_scene_json(path: str | os.PathLike, *, load_images: bool = True) -> Sol
         if k not in TOP_KEYS | OPTIONAL_TOP_KEYS:
             raise _fail(src, k, f"unknown key (expected: {', '.join(sorted(TOP_KEYS))})")
 
-    mesh = _path(base, doc["mesh"], src, "mesh", max_bytes=mesh_size_limit())
+    mesh = _path(base, doc["mesh"], src, "mesh", max_bytes=mesh_size_limit(), what="mesh file")
     check_mesh(mesh, src, "mesh")
 
     tex = doc["texture"]
