@@ -77,6 +77,13 @@ def solve(scene: SolveInput | str | os.PathLike, *, out: str | os.PathLike | Non
 
 def load_albedo(path: str | os.PathLike) -> np.ndarray:
     """Read an albedo texture EXR: (H, W, 3) float32 in [0, 1] (SceneError otherwise)."""
+    from solve.io import MAX_TEXTURE, exr_dimensions
+
+    if not os.path.lexists(path):
+        raise SceneError(f"{path}: no such EXR file")
+    w, h = exr_dimensions(Path(path), str(path), "albedo")
+    if not (2 <= w <= MAX_TEXTURE and 2 <= h <= MAX_TEXTURE):
+        raise SceneError(f"{path}: albedo is {w}x{h}, expected 2..{MAX_TEXTURE} texels a side")
     try:
         a, _ = read_exr(path)
     except ExrError as exc:
@@ -106,7 +113,7 @@ def _env_of(env) -> np.ndarray | None:
     if env is None or isinstance(env, np.ndarray):
         return env
     p = Path(env)
-    if not p.is_file():
+    if not os.path.lexists(p):
         raise SceneError(f"{p}: no such env map")
     return load_env(p, str(p), "env")
 

@@ -450,3 +450,21 @@ def test_memory_estimate_formula():
     for bad in ("nan", "-1G", "0", "", "inf"):
         with pytest.raises(UnlightError):
             memory.parse_size(bad)
+
+
+@needs_fifo
+@pytest.mark.parametrize("which", ["--albedo", "--env", "--sun", "--camera"])
+def test_relight_fifo_inputs_do_not_hang(tmp_path, which):
+    doc = _scene_dir(tmp_path)
+    p = _write_scene(tmp_path, doc)
+    (tmp_path / "cam.json").write_text(json.dumps(doc["photos"][0]["camera"]))
+    from calibrate.exr import write_exr
+
+    write_exr(tmp_path / "albedo.exr", np.full((8, 16, 3), 0.5, np.float32))
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    opts = {"--albedo": str(tmp_path / "albedo.exr"), "--env": str(tmp_path / "env.exr"),
+            "--sun": str(tmp_path / "sun.json"), "--camera": str(tmp_path / "cam.json"), which: str(fifo)}
+    argv = ["relight", str(p), *[x for kv in opts.items() for x in kv], "-o", str(tmp_path / "x.exr")]
+    r = _cli(*argv, timeout=120)
+    _one_line(r, 1, "fifo")
