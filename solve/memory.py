@@ -5,7 +5,8 @@
 its largest term, instead of starting a solve that the kernel kills an hour later.
 
 The estimate is linear in four quantities, with coefficients fitted to the peak RSS of small
-solves (benchmarks/bench_solve_memory.py, a CPU ``llvm_ad_rgb`` run) and rounded up::
+solves (benchmarks/bench_solve_memory.py, a CPU ``llvm_ad_rgb`` run) and rounded up by about
+15 %, so that every measured solve stays below its estimate::
 
     bytes = BASE
           + PER_TEXEL     · texture width · height
@@ -35,11 +36,20 @@ from dataclasses import dataclass, field
 
 from rigs.errors import UsageError
 
-BASE = 600 * 2**20
-PER_TEXEL = 300
-PER_RAY = 400
-PER_PIXEL = 400
-PER_LANE = 60
+#: Python, numpy, Mitsuba's LLVM JIT and a tiny scene: 217 MiB measured
+BASE = 256 * 2**20
+#: 311 B per texel measured from 64² to 2048² (albedo float64 + float32 + bitmap, confidence,
+#: the least-squares system)
+PER_TEXEL = 360
+#: 210 B per geometry ray measured from S = 2 to S = 6 on two 320×240 photos (hits kept for
+#: every photo, two footprints, the AOV film)
+PER_RAY = 240
+#: not separable from the rays in the measurements: counted from the arrays kept per pixel
+#: (photo float32, values float64, render, residual, validity and weight maps)
+PER_PIXEL = 150
+#: no growth measured from 16 to 256 spp on llvm_ad_rgb (Mitsuba loops over samples); one
+#: byte per sample keeps absurd requests (65536 spp on a 100-megapixel view) visible
+PER_LANE = 1
 
 
 @dataclass(frozen=True)
