@@ -67,6 +67,10 @@ def solve(scene: SolveInput | str | os.PathLike, *, out: str | os.PathLike | Non
             s = replace(s, **overrides)
         except TypeError as exc:
             raise SceneError(f"solve: {exc}") from None
+    if out is not None:
+        from solve.outputs import check_output_dir, scene_inputs
+
+        check_output_dir(out, scene_inputs(inp))  # before the work, not after it
     result = solve_albedo(inp, s, progress=progress)
     if out is not None:
         from solve.outputs import write_outputs

@@ -370,6 +370,14 @@ def test_solve_out_not_writable(tmp_path, capsys):
         ro.chmod(0o700)
 
 
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="no /proc")
+def test_solve_out_cannot_be_created(tmp_path, capsys):
+    # /proc takes no new folders, not even from root
+    p = _write_scene(tmp_path, _scene_dir(tmp_path))
+    rc, err = _main(capsys, "solve", str(p), "-o", "/proc/unlight-out")
+    assert rc == 1 and "/proc/unlight-out: cannot write there" in err
+
+
 def test_solve_out_would_overwrite_an_input(tmp_path, capsys):
     doc = _scene_dir(tmp_path)
     shutil.copy(tmp_path / "photos" / "a.exr", tmp_path / "photos" / "albedo.exr")
