@@ -144,6 +144,14 @@ class Sun:
                 "irradiance": list(self.irradiance)}
 
 
+def _finite(x: float) -> bool:
+    """``x`` is a finite float (an integer too large for a float is not)."""
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
 def load_sun(path: str | os.PathLike[str]) -> Sun:
     """Read sun.json; :class:`LightingError` names the file and the key."""
     src = os.fspath(path)
@@ -157,10 +165,10 @@ def load_sun(path: str | os.PathLike[str]) -> Sun:
         for i, x in enumerate(v):
             if isinstance(x, bool) or not isinstance(x, (int, float)):
                 raise LightingError(f"{src}: {k}[{i}]: expected a number, got {x!r}")
-            if not math.isfinite(float(x)):
+            if not _finite(x):
                 raise LightingError(f"{src}: {k}[{i}]: expected a finite number, got {x!r}")
     ang = doc.get("angular_diameter_deg", SUN_ANGULAR_DIAMETER_DEG)
-    if isinstance(ang, bool) or not isinstance(ang, (int, float)) or not math.isfinite(float(ang)) \
+    if isinstance(ang, bool) or not isinstance(ang, (int, float)) or not _finite(ang) \
             or not 0 < float(ang) <= MAX_SUN_ANGULAR_DIAMETER_DEG:
         raise LightingError(f"{src}: angular_diameter_deg: expected a number in "
                             f"(0, {MAX_SUN_ANGULAR_DIAMETER_DEG:g}] degrees, got {ang!r}")

@@ -39,6 +39,9 @@ VIRTUAL_VENDORS = ("generic", "canon", "nikon")
 VIRTUAL_TRANSPORTS = ("memory", "usb", "ptpip")
 #: a camera's ``trigger``: ``ptp`` or ``shutterbox:<channel>`` (group 2: the channel)
 TRIGGER = re.compile(r"^(ptp|shutterbox:(\d+))$")
+#: the exposure times a bracket may ask for (a camera's shortest is 1/32000 s; bulb up to an hour)
+MIN_EXPOSURE_S = Fraction(1, 1_000_000)
+MAX_EXPOSURE_S = Fraction(3600)
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 
 _TOP_KEYS = {"name", "description", "camera", "shutterbox", "probe", "bracket", "site"}
@@ -110,7 +113,10 @@ class _Ctx:
                lo_open: bool = False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(key, f"expected a number, got {_tname(value)}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond float range
+            v = math.inf
         if not math.isfinite(v):
             raise self.fail(key, f"expected a finite number, got {value!r}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
@@ -146,7 +152,7 @@ class _Ctx:
             raise self.fail(key, f"expected [r, g, b], got {value!r}")
         out = []
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
                 raise self.fail(f"{key}[{i}]", f"expected a number, got {v!r}")
             if v < lo:
                 raise self.fail(key, f"must be >= {lo:g} in every channel, got {value!r}")
@@ -168,6 +174,13 @@ class _Ctx:
         if not 0 <= v <= 0xFFFF:
             raise self.fail(key, f"USB ids are 16-bit, got {value!r}")
         return v
+
+
+def _finite(v: float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer beyond float range
+        return False
 
 
 def _tname(v: Any) -> str:
@@ -402,9 +415,13 @@ def _bracket(c: _Ctx, t: dict[str, Any], key: str, ids: set[str]) -> dict[str, A
             raise c.fail(f"{key}.exposures_s[{i}]",
                          f"expected a string like \"1/125\" (exact), got {_tname(e)}")
         try:
-            exposures.append(parse_exposure(e))
+            t_s = parse_exposure(e)
         except ValueError as exc:
             raise c.fail(f"{key}.exposures_s[{i}]", str(exc)) from None
+        if not MIN_EXPOSURE_S <= t_s <= MAX_EXPOSURE_S:
+            raise c.fail(f"{key}.exposures_s[{i}]", f"must lie in 1/{1 / MIN_EXPOSURE_S} … "
+                                                    f"{MAX_EXPOSURE_S} s, got {e[:40]!r}")
+        exposures.append(t_s)
     f_number = c.number(t["f_number"], f"{key}.f_number", lo=0.5, hi=256)
     iso = c.integer(t["iso"], f"{key}.iso", lo=1, hi=1_000_000)
     nd_raw = t.get("nd", 0.0)

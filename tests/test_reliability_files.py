@@ -277,6 +277,8 @@ def test_huge_integer_and_deep_nesting_in_scene_json_via_cli(tmp_path, capsys):
     ({"to_sun": [True, 1, 0], "irradiance": [1, 1, 1]}, r"to_sun\[0\]"),
     ({"to_sun": [0, 1, 0], "irradiance": [1, float("inf"), 1]}, r"irradiance\[1\]"),
     ({"to_sun": [0, 1, 0], "irradiance": [1, -1, 1]}, "irradiance must be"),
+    ({"to_sun": [0, 10 ** 400, 0], "irradiance": [1, 1, 1]}, r"to_sun\[1\]: expected a finite number"),
+    ({"to_sun": [0, 1, 0], "irradiance": [1, 1, 1], "angular_diameter_deg": 10 ** 400}, "angular_diameter_deg"),
     ({"to_sun": [0, 0, 0], "irradiance": [1, 1, 1]}, "to_sun must be"),
 ])
 def test_sun_json_values(tmp_path, sun, message):
@@ -476,3 +478,26 @@ def test_relight_fifo_inputs_do_not_hang(tmp_path, which):
     argv = ["relight", str(p), *[x for kv in opts.items() for x in kv], "-o", str(tmp_path / "x.exr")]
     r = _cli(*argv, timeout=120)
     _one_line(r, 1, "fifo")
+
+
+@pytest.mark.parametrize("path, value, message", [
+    (("camera", 0, "gain"), 10 ** 400, r"camera\[0\]\.gain: expected a finite number"),
+    (("probe", "spheres", 0, "reflectance"), [10 ** 400, 0, 0], r"reflectance\[0\]: expected a number"),
+    (("bracket", 0, "f_number"), 10 ** 400, r"f_number: expected a finite number"),
+    (("bracket", 0, "exposures_s"), ["1/" + "9" * 400], r"exposures_s\[0\]: must lie in 1/1000000 … 3600 s"),
+    (("bracket", 0, "exposures_s"), ["7200"], r"exposures_s\[0\]: must lie in"),
+])
+def test_rig_values_beyond_float_range_and_exposure_limits(tmp_path, path, value, message):
+    import tomllib
+
+    from rigs.model import parse_rig
+
+    doc = tomllib.loads(preset_path("virtual").read_text())
+    t = doc
+    for k in path[:-1]:
+        t = t[k]
+    t[path[-1]] = value
+    if path[-1] == "exposures_s":
+        t.pop("nd", None)
+    with pytest.raises(RigError, match=message):
+        parse_rig(doc, source="hostile.toml")
