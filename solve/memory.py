@@ -36,9 +36,9 @@ from dataclasses import dataclass, field
 
 from rigs.errors import UsageError
 
-#: Python, numpy, Mitsuba's LLVM JIT and a tiny scene: 217 MiB measured
+#: Python, numpy, Mitsuba's LLVM JIT and a tiny scene: 196–217 MiB measured
 BASE = 256 * 2**20
-#: 311 B per texel measured from 64² to 2048² (albedo float64 + float32 + bitmap, confidence,
+#: 290–311 B per texel measured from 64² to 2048² (albedo float64 + float32 + bitmap, confidence,
 #: the least-squares system)
 PER_TEXEL = 360
 #: 210 B per geometry ray measured from S = 2 to S = 6 on two 320×240 photos (hits kept for
