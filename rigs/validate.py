@@ -26,11 +26,11 @@ import os
 import re
 import tomllib
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 from rigs.errors import RigError
 from rigs.exposure import parse_exposure
+from rigs.files import MAX_RIG_BYTES, read_input_bytes
 
 ROLES = ("structure", "probe")
 CONNECTIONS = ("ptp-usb", "ptp-ip", "virtual")
@@ -39,6 +39,9 @@ VIRTUAL_VENDORS = ("generic", "canon", "nikon")
 VIRTUAL_TRANSPORTS = ("memory", "usb", "ptpip")
 #: a camera's ``trigger``: ``ptp`` or ``shutterbox:<channel>`` (group 2: the channel)
 TRIGGER = re.compile(r"^(ptp|shutterbox:(\d+))$")
+#: the exposure times a bracket may ask for (a camera's shortest is 1/32000 s; bulb up to an hour)
+MIN_EXPOSURE_S = Fraction(1, 1_000_000)
+MAX_EXPOSURE_S = Fraction(3600)
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 
 _TOP_KEYS = {"name", "description", "camera", "shutterbox", "probe", "bracket", "site"}
@@ -57,23 +60,23 @@ def read_rig_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
     Raises
     ------
     RigError
-        A missing, unreadable or non-UTF-8 file, or bad TOML (the message names the file).
+        A missing or unreadable file, not a regular file (``/dev/zero``, a FIFO), larger than
+        :data:`rigs.files.MAX_RIG_BYTES`, not UTF-8, bad TOML or TOML nested too deeply (the
+        message names the file).
     """
     source = os.fspath(path)
+    data = read_input_bytes(path, error=RigError, what="rig file", max_bytes=MAX_RIG_BYTES)
     try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise RigError(f"{source}: no such rig file") from None
-    except IsADirectoryError:
-        raise RigError(f"{source}: is a directory, expected a rig file (TOML)") from None
-    except OSError as exc:
-        raise RigError(f"{source}: cannot read: {exc.strerror}") from None
-    try:
-        return tomllib.loads(data.decode("utf-8"))
+        doc: dict[str, Any] = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise RigError(f"{source}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise RigError(f"{source}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise RigError(f"{source}: invalid TOML: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer longer than Python's digit limit
+        raise RigError(f"{source}: invalid TOML: {exc}") from None
+    return doc
 
 
 class _Ctx:
@@ -110,7 +113,10 @@ class _Ctx:
                lo_open: bool = False) -> float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.fail(key, f"expected a number, got {_tname(value)}")
-        v = float(value)
+        try:
+            v = float(value)
+        except OverflowError:  # an integer beyond float range
+            v = math.inf
         if not math.isfinite(v):
             raise self.fail(key, f"expected a finite number, got {value!r}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
@@ -146,7 +152,7 @@ class _Ctx:
             raise self.fail(key, f"expected [r, g, b], got {value!r}")
         out = []
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
                 raise self.fail(f"{key}[{i}]", f"expected a number, got {v!r}")
             if v < lo:
                 raise self.fail(key, f"must be >= {lo:g} in every channel, got {value!r}")
@@ -168,6 +174,13 @@ class _Ctx:
         if not 0 <= v <= 0xFFFF:
             raise self.fail(key, f"USB ids are 16-bit, got {value!r}")
         return v
+
+
+def _finite(v: float) -> bool:
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer beyond float range
+        return False
 
 
 def _tname(v: Any) -> str:
@@ -315,6 +328,8 @@ def _camera(c: _Ctx, t: dict[str, Any], key: str, ids: set[str]) -> dict[str, An
         raise c.fail(f"{key}.host", f"only for connection 'ptp-ip', not {conn!r}")
     if "intrinsics" in t:
         out["intrinsics"] = c.string(t["intrinsics"], f"{key}.intrinsics")
+        if not out["intrinsics"] or "\0" in out["intrinsics"]:
+            raise c.fail(f"{key}.intrinsics", f"expected a camera JSON path, got {out['intrinsics']!r}")
     if "delete_after_download" in t:
         out["delete_after_download"] = c.boolean(t["delete_after_download"],
                                                  f"{key}.delete_after_download")
@@ -400,9 +415,13 @@ def _bracket(c: _Ctx, t: dict[str, Any], key: str, ids: set[str]) -> dict[str, A
             raise c.fail(f"{key}.exposures_s[{i}]",
                          f"expected a string like \"1/125\" (exact), got {_tname(e)}")
         try:
-            exposures.append(parse_exposure(e))
+            t_s = parse_exposure(e)
         except ValueError as exc:
             raise c.fail(f"{key}.exposures_s[{i}]", str(exc)) from None
+        if not MIN_EXPOSURE_S <= t_s <= MAX_EXPOSURE_S:
+            raise c.fail(f"{key}.exposures_s[{i}]", f"must lie in 1/{1 / MIN_EXPOSURE_S} … "
+                                                    f"{MAX_EXPOSURE_S} s, got {e[:40]!r}")
+        exposures.append(t_s)
     f_number = c.number(t["f_number"], f"{key}.f_number", lo=0.5, hi=256)
     iso = c.integer(t["iso"], f"{key}.iso", lo=1, hi=1_000_000)
     nd_raw = t.get("nd", 0.0)
