@@ -5,9 +5,9 @@
   exposure :class:`~fractions.Fraction` to its photographer's string (``"1/125"``),
   :class:`~pathlib.Path` to ``str``, bytes to hex, dates to ISO 8601.
 - :func:`read_json` — read a JSON file a user handed us: only a regular file below a size
-  cap (never ``/dev/zero`` or a FIFO), and every failure — missing, unreadable, not UTF-8,
-  not JSON, nested too deep, an integer too long to parse, the wrong top-level type — is one
-  line naming the file, raised as the caller's error class.
+  cap (never ``/dev/zero`` or a FIFO; :mod:`rigs.files` holds that rule), and every failure
+  — missing, unreadable, not UTF-8, not JSON, nested too deep, an integer too long to parse,
+  the wrong top-level type — is one line naming the file, raised as the caller's error class.
 
 Writes go through :func:`rigs.atomic.atomic_write_json`, which refuses NaN: pass values
 through :func:`to_jsonable` first.
@@ -19,7 +19,6 @@ import dataclasses
 import json
 import math
 import os
-import stat
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -88,24 +87,10 @@ def read_json(path: str | os.PathLike[str], *, error: type[UnlightError] = Unlig
     error
         One line: ``<path>: <what>: <reason>``.
     """
+    from rigs.files import read_input_bytes  # the one rule for files a user hands us
+
     src = os.fspath(path)
-    try:
-        st = os.stat(src)
-    except FileNotFoundError:
-        raise error(f"{src}: no such {what}") from None
-    except OSError as exc:
-        raise error(f"{src}: cannot read {what}: {exc.strerror or exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise error(f"{src}: {what} is not a regular file")
-    if st.st_size > max_bytes:
-        raise error(f"{src}: {what} is {st.st_size} bytes, more than the {max_bytes}-byte limit")
-    try:
-        with open(src, "rb") as f:
-            data = f.read(max_bytes + 1)
-    except OSError as exc:
-        raise error(f"{src}: cannot read {what}: {exc.strerror or exc}") from None
-    if len(data) > max_bytes:
-        raise error(f"{src}: {what} is more than the {max_bytes}-byte limit")
+    data = read_input_bytes(path, error=error, what=what, max_bytes=max_bytes)
     try:
         doc = json.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:
