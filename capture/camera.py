@@ -213,8 +213,28 @@ class PtpCamera:
             pending = []
             left = deadline - time.monotonic()
             if left <= 0:
+                # Not every camera says StoreFull: a Canon EOS in event mode just takes no
+                # picture. Ask the storage before blaming the link, so a full card stops the
+                # run with the right message instead of four object timeouts.
+                full = self._full_storage()
+                if full:
+                    raise StoreFullError(f"{self.url}: no new object within {timeout_s:g} s and the "
+                                         f"camera reports no free space ({full})", code=0x200C)
                 raise TransportTimeout(f"{self.url}: no new object (ObjectAdded) within {timeout_s:g} s")
             pending = self.driver.poll_events(min(left, 0.5))
+
+    def _full_storage(self) -> str | None:
+        """The description of a storage with no room left, or None (also when the camera
+        cannot tell: StorageInfo is advice here, the timeout stands on its own)."""
+        try:
+            ids = self.client.get_storage_ids()
+            for sid in ids:
+                info = self.client.get_storage_info(sid)
+                if info.free_space_images == 0 or (info.max_capacity and info.free_space_bytes == 0):
+                    return f"storage 0x{sid:08X} {info.description!r}".rstrip()
+        except (PtpRemoteError, TransportError):
+            return None
+        return None
 
     def drain_events(self) -> list[Event]:
         """Every event received and not yet consumed (call after each bracket)."""
