@@ -102,7 +102,7 @@ class PtpCamera:
     """A PTP camera with an open session. Use :meth:`open`; close it (or use ``with``).
 
     After a :class:`TransportError` or :class:`PtpProtocolError` the camera object is
-    unusable (STYLE.md: reopen a wedged camera, never limp on): open the URL again, and
+    unusable (as h11 refuses use after an error: reopen a wedged camera, never limp on): open the URL again, and
     resume an interrupted download with ``download(handle, f, offset=bytes_already_written)``.
     """
 

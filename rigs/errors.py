@@ -3,7 +3,7 @@
 Every error a user can cause (a bad rig, a corrupt RAW, a camera that stops answering)
 derives from :class:`UnlightError`; the command line catches it and prints its message as
 one line, exiting non-zero. Each layer adds its own subclass naming who is at fault
-(STYLE.md, "Errors"):
+(as h11's ``LocalProtocolError`` / ``RemoteProtocolError`` do):
 
 - :class:`RigError` — a rig file is wrong (file, key and reason in the message).
 - :class:`SessionError` — a session directory or journal is wrong.

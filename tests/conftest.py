@@ -1,6 +1,6 @@
 """Shared pytest fixtures.
 
-- ``rng``: a seeded numpy Generator (STYLE.md: no hidden globals, seeds explicit).
+- ``rng``: a seeded numpy Generator (no hidden globals: seeds are explicit).
 - ``mitsuba_variant``: sets Mitsuba's variant once per session through solve.variant.
 - ``slow`` tests (marker) are deselected by configuration (pyproject's ``-m 'not slow'``);
   ``-m slow`` runs only them, ``UNLIGHT_SLOW=1`` runs everything.

@@ -1,6 +1,6 @@
 """Fuzzing: every parser of outside bytes either parses or raises its one-line error.
 
-h11's fuzz invariant (STYLE.md, "Tests"): arbitrary input, whole or byte by byte, parses or
+h11's fuzz invariant (h11 ``fuzz/afl-server.py``): arbitrary input, whole or byte by byte, parses or
 raises the layer's error, nothing else — no TypeError, KeyError, IndexError, RecursionError,
 no hang. Targets: the PTP/IP and USB container stream parsers (events come from the same
 parsers), the PTP datasets, the session journal and its rebuild, the DNG/RAW reader on

@@ -256,7 +256,7 @@ _ANY = (IDLE, TxState.SENT, TxState.SENT_DATA_OUT, TxState.DATA_OUT, TxState.DAT
         TxState.AWAIT_RESPONSE)
 
 #: (role that sends, state) → {event class: next state}. The one place transitions live
-#: (STYLE.md, h11 ``_state.py``); events (the responder's) interleave in every live state.
+#: (as h11 ``_state.py`` keys its table); events (the responder's) interleave in every live state.
 TRANSITIONS: dict[tuple[Role, TxState], dict[type, TxState]] = {
     (INITIATOR, IDLE): {Command: TxState.SENT, CommandWithDataOut: TxState.SENT_DATA_OUT},
     (INITIATOR, TxState.SENT_DATA_OUT): {DataStart: TxState.DATA_OUT},
