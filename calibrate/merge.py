@@ -30,8 +30,8 @@ the metadata, chained from the first frame and re-centred on its median (so the 
 of frames is trusted), says which frame is mislabelled; frames off by more than the
 tolerance get the measured scale.
 
-Everything is a pure function over arrays (as colour-hdri's ``image_stack_to_HDRI``; files are opened only in
-:mod:`calibrate.hdr`): float32 pixels, float64 accumulation of sums, row chunks so that no
+Everything is a pure function over arrays (as colour-hdri's ``image_stack_to_HDRI``; files
+are opened only in :mod:`calibrate.hdr`): float32 pixels, float64 accumulation of sums, row chunks so that no
 full-bracket float temporary is ever made.
 
 Public objects
