@@ -5,6 +5,7 @@ prints it as JSON)."""
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 
@@ -47,6 +48,11 @@ def run(args) -> int:
     else:
         print(f"virtual {args.vendor} camera serving PTP/IP at {url} "
               f"(gphoto2 --port ptpip:{host}:{port}:{port}); Ctrl-C stops", flush=True)
+    # Ctrl-C stops the server even when it was started from a shell or CI job that ignores
+    # SIGINT for its children (a background job inherits SIG_IGN, and Python then never
+    # raises KeyboardInterrupt); SIGTERM stops it the same way
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         deadline = time.monotonic() + args.for_s if args.for_s else None
         while deadline is None or time.monotonic() < deadline:

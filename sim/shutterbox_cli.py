@@ -31,6 +31,9 @@ def cmd_shutterbox(args: argparse.Namespace) -> int:
     box = VirtualShutterBox(channels=args.channels).start()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    # Ctrl-C stops the box even when the shell or CI job that started it ignores SIGINT for
+    # its children (inherited SIG_IGN: Python would never raise KeyboardInterrupt)
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
     if args.json:
         print(json.dumps({"path": box.path, "channels": args.channels}), flush=True)
     else:

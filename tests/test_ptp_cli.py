@@ -37,7 +37,9 @@ def test_devices_text_says_none_cleanly():
 @pytest.mark.parametrize("vendor", ["generic", "nikon"])
 def test_shoot_against_sim_camera_over_ptpip(tmp_path, vendor):
     sim = subprocess.Popen([*UNLIGHT, "sim", "camera", "--ptpip", "127.0.0.1:0", "--vendor", vendor,
-                            "--json", "--for-s", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            "--json", "--for-s", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           # started as a background job is: SIGINT ignored — Ctrl-C must still stop it
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         info = json.loads(sim.stdout.readline())
         r = run("capture", "shoot", info["url"], "-o", str(tmp_path / "out"), "--exposure", "1/125",

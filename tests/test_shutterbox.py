@@ -437,7 +437,9 @@ def test_cli_sim_shutterbox_serves_until_terminated():
 
     proc = subprocess.Popen([sys.executable, "-m", "unlight_cli", "sim", "shutterbox", "--json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=Path(__file__).resolve().parents[1])
+                            cwd=Path(__file__).resolve().parents[1],
+                            # as a background job: SIGINT ignored — Ctrl-C must still stop it
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         path = json.loads(proc.stdout.readline())["path"]
         assert path.startswith("/dev/")
