@@ -20,7 +20,6 @@ import json
 import math
 import os
 from fractions import Fraction
-from pathlib import Path
 from typing import Any
 
 from rigs.errors import UnlightError
@@ -107,8 +106,3 @@ def read_json(path: str | os.PathLike[str], *, error: type[UnlightError] = Unlig
         want = {"dict": "a JSON object", "list": "a JSON array"}.get(names, names)
         raise error(f"{src}: {what}: expected {want} at the top level, got {type(doc).__name__}")
     return doc
-
-
-def read_json_if_exists(path: str | os.PathLike[str], **kw: Any) -> Any:
-    """:func:`read_json`, or ``None`` when ``path`` does not exist."""
-    return read_json(path, **kw) if Path(path).exists() else None

@@ -205,18 +205,24 @@ def _rig_text():
     return (ROOT / "rigs" / "virtual.toml").read_text().replace('transport = "usb"', 'transport = "memory"')
 
 
-class EmptyOnce(SimHooks):
-    """The probe's first object of shot 0 frame 1 is empty; its reshoot is a real frame."""
+class FaultOnce(SimHooks):
+    """Before the first attempt at ``(shot, frame)`` call ``arm(faults, True)`` on the probe's
+    fault knobs; before every later attempt (the reshoot) ``arm(faults, False)``."""
 
-    def __init__(self, sim):
+    def __init__(self, sim, at, arm):
         super().__init__(sim)
-        self.calls = 0
+        self.at, self.arm, self.calls = at, arm, 0
 
     def before_frame(self, shot, frame, requested):
         super().before_frame(shot, frame, requested)
-        if (shot, frame) == (0, 1):
+        if (shot, frame) == self.at:
             self.calls += 1
-            self.sim.cameras["probe"].faults.object_bytes = 0 if self.calls == 1 else None
+            self.arm(self.sim.cameras["probe"].faults, self.calls == 1)
+
+
+def _empty_once(sim):
+    """The probe's first object of shot 0 frame 1 is empty; its reshoot is a real frame."""
+    return FaultOnce(sim, (0, 1), lambda f, first: setattr(f, "object_bytes", 0 if first else None))
 
 
 def test_runner_reshoots_an_empty_object(tmp_path):
@@ -225,7 +231,7 @@ def test_runner_reshoots_an_empty_object(tmp_path):
     sim = SimulatedRig(rig, seed=3, quality="test")
     try:
         runner = SessionRunner(tmp_path / "S", rig, rig_toml=text, plan=None, shots=1,
-                               connect=sim.connect, open_box=sim.open_box, hooks=EmptyOnce(sim),
+                               connect=sim.connect, open_box=sim.open_box, hooks=_empty_once(sim),
                                options=RunOptions(hold_ms=5, object_timeout_s=5.0,
                                                   reconnect_timeout_s=5.0, reconnect_poll_s=0.1),
                                header_extra={"simulate": True, "seed": 3, "quality": "test"})
@@ -405,19 +411,12 @@ def test_runner_journals_the_box_times_of_the_fire_that_took_the_frame(tmp_path)
     assert verify_session(tmp_path / "S", st) == []
 
 
-class HugeOnce(SimHooks):
+def _huge_once(sim):
     """The probe's first object of shot 0 frame 2 says "size unknown" and sends 64 MiB."""
 
-    def __init__(self, sim):
-        super().__init__(sim)
-        self.calls = 0
-
-    def before_frame(self, shot, frame, requested):
-        super().before_frame(shot, frame, requested)
-        if (shot, frame) == (0, 2):
-            self.calls += 1
-            f = self.sim.cameras["probe"].faults
-            f.object_size, f.object_bytes = (0xFFFFFFFF, 64 * MiB) if self.calls == 1 else (None, None)
+    def arm(f, first):
+        f.object_size, f.object_bytes = (0xFFFFFFFF, 64 * MiB) if first else (None, None)
+    return FaultOnce(sim, (0, 2), arm)
 
 
 def test_runner_refuses_an_endless_object_and_reshoots_on_a_fresh_session(tmp_path):
@@ -426,7 +425,7 @@ def test_runner_refuses_an_endless_object_and_reshoots_on_a_fresh_session(tmp_pa
     sim = SimulatedRig(rig, seed=3, quality="test")
     try:
         runner = SessionRunner(tmp_path / "S", rig, rig_toml=text, plan=None, shots=1,
-                               connect=sim.connect, open_box=sim.open_box, hooks=HugeOnce(sim),
+                               connect=sim.connect, open_box=sim.open_box, hooks=_huge_once(sim),
                                options=RunOptions(hold_ms=5, object_timeout_s=5.0,
                                                   reconnect_timeout_s=5.0, reconnect_poll_s=0.1,
                                                   max_object_bytes=4 * MiB),
