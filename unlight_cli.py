@@ -24,6 +24,7 @@ STAGES = (
     "rigs.cli",
     "capture.cli",
     "calibrate.cli",
+    "scene.cli",
     "solve.cli",
     "sim.cli",
     "demo.cli",
@@ -33,7 +34,8 @@ STAGES = (
 # top-level modules of the optional extras (pyproject.toml) → the extra that installs them
 OPTIONAL_MODULES = {
     "scipy": "calibrate", "exifread": "calibrate", "cv2": "calibrate", "OpenEXR": "calibrate",
-    "matplotlib": "calibrate", "mitsuba": "solve", "drjit": "solve",
+    "matplotlib": "calibrate", "colour": "calibrate", "mitsuba": "solve", "drjit": "solve",
+    "trimesh": "scene", "xatlas": "scene", "pycolmap": "scene",
 }
 
 

@@ -27,6 +27,11 @@ from rigs.jsonio import read_json
 
 #: the largest image side a camera JSON may give (a 1-gigapixel frame is 32768 × 32768)
 MAX_IMAGE_SIDE = 65536
+#: informational keys a camera JSON may carry beside the model (written by ``calibrate
+#: intrinsics``, ``scene poses`` and ``scene import``: how the camera was measured); they are
+#: accepted and ignored on reading — any other unknown key is refused
+INFO_KEYS = frozenset({"rms_px", "views", "rejected", "board", "reprojection_px", "source", "image",
+                       "model", "notes", "points"})
 
 
 class CameraError(UnlightError):
@@ -165,7 +170,7 @@ def camera_from_dict(d: Any, source: str = "<camera>") -> Camera:
         raise CameraError(f"{source}: expected a JSON object, got {type(d).__name__}")
     allowed = {"width", "height", "K", "dist", "world_from_camera"}
     for k in d:
-        if k not in allowed:
+        if k not in allowed and k not in INFO_KEYS:
             raise fail(k, f"unknown key (expected one of: {', '.join(sorted(allowed))})")
     for k in ("width", "height", "K", "world_from_camera"):
         if k not in d:

@@ -12,18 +12,19 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("rigs", "capture", "calibrate", "solve", "sim", "demo")
+PACKAGES = ("rigs", "capture", "calibrate", "scene", "solve", "sim", "demo")
 
 # who may import whom (docs/conventions.md, "Layout"): rigs ← capture; rigs ← calibrate ←
-# solve; sim uses any stage; demo uses all and sim. capture reaches sim only to wire
+# scene ← solve; sim uses any stage; demo uses all and sim. capture reaches sim only to wire
 # `--simulate`, in the one module named here.
 ALLOWED = {
     "rigs": {"rigs"},
     "capture": {"rigs", "capture"},
     "calibrate": {"rigs", "calibrate"},
-    "solve": {"rigs", "calibrate", "solve"},
-    "sim": {"rigs", "capture", "calibrate", "solve", "sim"},
-    "demo": {"rigs", "capture", "calibrate", "solve", "sim", "demo"},
+    "scene": {"rigs", "calibrate", "scene"},
+    "solve": {"rigs", "calibrate", "scene", "solve"},
+    "sim": {"rigs", "capture", "calibrate", "scene", "solve", "sim"},
+    "demo": {"rigs", "capture", "calibrate", "scene", "solve", "sim", "demo"},
 }
 SIMULATE_WIRING = {"capture.session_cli"}
 
