@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-OWNERS = ("calibrate.hdr_cli", "calibrate.lighting_cli")
+OWNERS = ("calibrate.hdr_cli", "calibrate.lighting_cli", "calibrate.colour_cli")
 
 
 def register(sub):

@@ -351,7 +351,9 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     frames = [f.with_(mosaic=np.broadcast_to(np.uint16(0), f.shape)) for f in frames]
     holder = [stack]
     del stack
+    colour = merge_kw.pop("colour", None)  # a calibrate.colour.ColourCorrection, applied after the merge
     hdr = merge_bracket(holder, frames, timings=timings, **merge_kw)
+    colour_notes = colour.apply_hdr(hdr) if colour is not None else []
     if out is not None:
         t0 = time.perf_counter()
         write_hdr(out, hdr, half=half)
@@ -368,6 +370,7 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
         "exposure_ratios": r.to_dict() if r is not None else None,
         "noise": hdr.merge.noise.to_dict(),
         "notes": list(hdr.merge.notes),
-        "warnings": ratio_warnings(frames, r),
+        "warnings": ratio_warnings(frames, r) + colour_notes,
+        **({"colour": colour.summary()} if colour is not None else {}),
         "timings": timings,
     }

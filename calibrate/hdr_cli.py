@@ -59,6 +59,8 @@ def register(s):
                    help="RAW frames of a flat field (vignetting correction; repeat the option or "
                    "list the files)")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON with 'dist': remove lens distortion")
+    p.add_argument("--colour", metavar="colour.json", help="apply this ColorChecker colour correction "
+                   "(from `unlight calibrate colour`, docs/colour.md); recorded in the EXR header")
     p.set_defaults(func=cmd_hdr)
 
     q = s.add_parser("session", help="every shot of a session → HDR + lighting",
@@ -73,6 +75,8 @@ def register(s):
     q.add_argument("--ratio-tolerance", type=float, default=0.02, metavar="R",
                    help="replace a frame's exposure by the measured one when they differ by more "
                    "than this relative amount (>= 0, default 0.02)")
+    q.add_argument("--colour", metavar="colour.json", help="colour correction for the camera it was "
+                   "fitted for (default: S/colour.json when present; docs/colour.md)")
     q.set_defaults(func=cmd_session)
 
 
@@ -131,6 +135,10 @@ def cmd_hdr(args) -> int:
         from rigs.camera import load_camera
 
         kw["camera"] = load_camera(args.camera)
+    if args.colour:
+        from calibrate.colour import load_correction
+
+        kw["colour"] = load_correction(args.colour)
     with _progress() as prog:
         task = prog.add_task("decoding", total=n)
         res = hdr_from_files(args.raw, args.out, overrides=overrides, half=args.half,
@@ -163,7 +171,7 @@ def cmd_session(args) -> int:
 
         res = calibrate_session(args.session, args.out, half=args.half,
                                 lighting=not args.no_lighting, progress=cb,
-                                ratio_tolerance=args.ratio_tolerance)
+                                ratio_tolerance=args.ratio_tolerance, colour=args.colour)
     if args.json:
         print(json.dumps(res, indent=2, default=str))
     else:

@@ -200,6 +200,11 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
         raise SessionError(f"{s}: no saved frames to calibrate")
     summary: dict[str, Any] = {"session": str(s), "output": str(out), "shots": {},
                                "failures": [], "warnings": [], "lighting": {}}
+    from calibrate.colour import session_correction
+
+    colour = session_correction(s, merge_kw.pop("colour", None))  # --colour F, else S/colour.json
+    if colour is not None:
+        summary["colour"] = colour.summary()
     total = len(groups)
     done = 0
     t_all = time.perf_counter()
@@ -242,12 +247,13 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             try:
                 try:
                     res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
-                                         **merge_kw)
+                                         colour=colour if colour and colour.applies_to_frames(paths)
+                                         else None, **merge_kw)
                 except OSError as exc:  # the output folder: read-only, full disk
                     raise SessionError(_write_error(target, exc)) from None
                 entry.update({"file": str(target.relative_to(out)), "ok": True, **{
                     k: res[k] for k in ("clipped_fraction", "exposure_ratios", "noise", "timings",
-                                        "width", "height")}})
+                                        "width", "height")}, "colour": "colour" in res})
                 entry["frames"] = res["frames"]
                 entry["notes"] = notes + res["notes"]
                 for w in res.get("warnings", []):

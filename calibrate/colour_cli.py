@@ -1,0 +1,69 @@
+"""``unlight calibrate colour``: a ColorChecker photograph → colour.json (+ a PNG of the chart).
+
+Prints one line per result (ΔE2000 before/after, mean and max) or the whole result with
+``--json``; a bad input (no chart, a clipped chart, an unreadable file) is one line and exit 1,
+with nothing written; a bad option value is exit 2. See docs/colour.md.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rigs.errors import UsageError
+
+
+class ColourCliError(UsageError):
+    """A bad command-line value for ``calibrate colour`` (exit status 2)."""
+
+
+def register(s):
+    from calibrate.colour import DEFAULT_REFERENCE, REFERENCES
+
+    p = s.add_parser("colour", help="colour correction from a ColorChecker photo (ΔE2000)",
+                     description="Find a ColorChecker Classic 24 in a linear HDR EXR, a RAW/DNG (one "
+                     "frame, or the RAW files of one bracket, merged first) or an sRGB JPEG/PNG, "
+                     "sample its patches in the linear data and fit camera RGB → linear Rec.709 "
+                     "with colour-science; write colour.json and a PNG of the chart with each "
+                     "patch's ΔE2000 (docs/colour.md).")
+    p.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="the chart photo: one EXR, one JPEG/PNG/TIFF, or the RAW files of one bracket")
+    p.add_argument("-o", "--out", required=True, metavar="colour.json",
+                   help="output colour.json (the PNG is written beside it, same stem)")
+    p.add_argument("--reference", default=DEFAULT_REFERENCE, choices=REFERENCES, metavar="NAME",
+                   help=f"the chart's reference values (colour-science): {' | '.join(REFERENCES)} "
+                   f"(default {DEFAULT_REFERENCE!r})")
+    p.add_argument("--method", default="cheung", choices=("cheung", "finlayson"),
+                   help="cheung: 3×3 least squares (Cheung 2004, default); finlayson: "
+                   "root-polynomial (Finlayson 2015)")
+    p.add_argument("--degree", type=int, default=2, choices=(1, 2, 3),
+                   help="root-polynomial degree for --method finlayson (default 2)")
+    p.add_argument("--absolute", action="store_true",
+                   help="let the grey patches fix the exposure scale from their known reflectance "
+                   "(a white diffuser lit like the chart then reads 1; scale recorded)")
+    p.add_argument("--white-balance", action="store_true",
+                   help="map the scene white to D65 (a white-balanced rendering) instead of keeping "
+                   "the light's colour (colorimetric, the project's convention)")
+    p.add_argument("--no-png", action="store_true", help="do not write the chart PNG")
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    p.set_defaults(func=cmd_colour)
+
+
+def cmd_colour(args) -> int:
+    from calibrate.colour import calibrate_colour, dumps
+
+    if args.degree != 2 and args.method != "finlayson":
+        raise ColourCliError("--degree: only with --method finlayson")
+    res = calibrate_colour(args.images, args.out, reference=args.reference, method=args.method,
+                           degree=args.degree, absolute=args.absolute,
+                           white_balance=args.white_balance, png=not args.no_png)
+    if args.json:
+        print(dumps(res))
+        return 0
+    d = res["delta_e"]
+    print(f"{args.out}: ColorChecker found ({res['detector']['name']}), {res['method_name']}; "
+          f"ΔE2000 before {d['before']['mean']:.2f} mean / {d['before']['max']:.2f} max, after "
+          f"{d['after']['mean']:.2f} / {d['after']['max']:.2f}"
+          + (f"; scale {res['scale']:.6g}" if "scale" in res else ""))
+    for n in res["notes"]:
+        print(f"  note: {n}", file=sys.stderr)
+    return 0
