@@ -133,3 +133,98 @@ def apply_matrix(image: np.ndarray, matrix: np.ndarray, *, out: np.ndarray | Non
         res = blk @ m.T
         out[r0:r0 + rows] = res
     return out
+
+
+# --------------------------------------------------------------------------- DNG chapter 6
+
+#: CalibrationIlluminant code → correlated colour temperature (K), as the Adobe DNG SDK maps
+#: them (dng_camera_profile.cpp, IlluminantToTemperature)
+DNG_ILLUMINANT_CCT: dict[int, float] = {
+    17: 2850.0, 3: 2850.0, 24: 3200.0, 23: 5000.0, 20: 5500.0, 1: 5500.0, 9: 5500.0, 4: 5500.0,
+    18: 5500.0, 21: 6500.0, 19: 6500.0, 10: 6500.0, 22: 7500.0, 11: 7500.0,
+    12: (5700.0 + 7100.0) / 2, 13: (4600.0 + 5500.0) / 2, 14: (3800.0 + 4500.0) / 2,
+    2: (3800.0 + 4500.0) / 2, 15: (3250.0 + 3800.0) / 2, 16: (2600.0 + 3250.0) / 2,
+}
+
+
+def _xy_to_cct(xy) -> float:
+    import colour
+
+    uv = colour.xy_to_UCS_uv(np.asarray(xy, np.float64))
+    return float(colour.temperature.uv_to_CCT(uv, method="Robertson 1968")[0])
+
+
+def dng_color_matrix(cm1, illuminant_1: int | None, cm2=None, illuminant_2: int | None = None, *,
+                     as_shot_neutral=None, analog_balance=None, camera_calibration_1=None,
+                     camera_calibration_2=None, forward_matrix_1=None, forward_matrix_2=None,
+                     iterations: int = 20) -> tuple[np.ndarray, dict]:
+    """XYZ → camera for the scene, as the DNG specification (1.4, chapter 6) maps camera colour.
+
+    ``CM = AB · CC · ColorMatrix`` per calibration illuminant; with two, they are interpolated
+    linearly in inverse CCT (mired) at the scene white, found by iterating: guess a white, take
+    the matrix there, the white is then ``CM⁻¹ · AsShotNeutral`` (xy → CCT, Robertson 1968 via
+    colour-science), until it stops moving; outside the two illuminants the nearer matrix is
+    used. With ForwardMatrix (interpolated the same way) camera → XYZ is the spec's
+    ``FM · diag(1/ReferenceNeutral) · (AB · CC)⁻¹``, which lands on D50: it is adapted back
+    (linear Bradford, colour-science) from D50 to the scene white, so the result stays
+    colorimetric (docs/conventions.md), and its inverse is returned.
+
+    Returns
+    -------
+    (3, 3) XYZ → camera, and info: ``cct_k`` (scene white, None when not needed),
+    ``weight_1`` (the weight of matrix 1), ``forward_matrix`` (bool).
+    """
+    def m3(v):
+        return None if v is None else np.asarray(v, np.float64).reshape(3, 3)
+
+    c1, c2 = _as_color_matrix(cm1), (None if cm2 is None else _as_color_matrix(cm2))
+    ab = np.eye(3) if analog_balance is None else np.diag(np.asarray(analog_balance, np.float64).reshape(3))
+    cc1 = np.eye(3) if camera_calibration_1 is None else m3(camera_calibration_1)
+    cc2 = np.eye(3) if camera_calibration_2 is None else m3(camera_calibration_2)
+    fm1, fm2 = m3(forward_matrix_1), m3(forward_matrix_2)
+    t1 = DNG_ILLUMINANT_CCT.get(int(illuminant_1 or 0))
+    t2 = DNG_ILLUMINANT_CCT.get(int(illuminant_2 or 0)) if c2 is not None else None
+    neutral = None if as_shot_neutral is None else np.asarray(as_shot_neutral, np.float64).reshape(3)
+    info: dict = {"cct_k": None, "weight_1": 1.0, "forward_matrix": fm1 is not None}
+    two = c2 is not None and t1 is not None and t2 is not None and t1 != t2
+
+    def weight(cct: float) -> float:
+        if not two:
+            return 1.0
+        lo, hi = (t1, t2) if t1 < t2 else (t2, t1)  # type: ignore[operator]
+        cct = min(max(cct, lo), hi)
+        g = (1 / cct - 1 / t2) / (1 / t1 - 1 / t2)  # type: ignore[operator]
+        return float(min(1.0, max(0.0, g)))
+
+    def at(g: float) -> np.ndarray:
+        cm = g * (cc1 @ c1) + (1 - g) * (cc2 @ c2) if two else cc1 @ c1  # type: ignore[operator]
+        return ab @ cm
+
+    g = 1.0
+    cct = None
+    if two or (fm1 is not None and neutral is not None):
+        if neutral is None or not np.all(neutral > 0):
+            g = weight(6500.0) if two else 1.0  # no neutral: the D65-nearest end
+        else:
+            g = 0.5 if two else 1.0
+            for _ in range(iterations):
+                xyz = np.linalg.solve(at(g), neutral)
+                cct = _xy_to_cct(xyz[:2] / xyz.sum())
+                g_new = weight(cct)
+                if abs(g_new - g) < 1e-9:
+                    break
+                g = g_new
+    info["cct_k"], info["weight_1"] = cct, g
+    cm = at(g)
+    if fm1 is not None and neutral is not None and np.all(neutral > 0):
+        import colour
+
+        fm = g * fm1 + (1 - g) * fm2 if (two and fm2 is not None) else fm1
+        abcc = at(g) @ np.linalg.inv(g * c1 + (1 - g) * c2 if two else c1)  # AB · CC (interpolated)
+        ref_neutral = np.linalg.solve(abcc, neutral)
+        cam_to_d50 = fm @ np.diag(1.0 / ref_neutral) @ np.linalg.inv(abcc)
+        white = np.linalg.solve(cm, neutral)
+        d50 = colour.xy_to_XYZ(colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D50"])
+        cat = colour.adaptation.matrix_chromatic_adaptation_VonKries(d50, white / white[1], transform="Bradford")
+        cm = np.linalg.inv(cat @ cam_to_d50)
+    return cm, info

@@ -369,7 +369,7 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
         "clipped_fraction": hdr.merge.clipped_fraction,
         "exposure_ratios": r.to_dict() if r is not None else None,
         "noise": hdr.merge.noise.to_dict(),
-        "notes": list(hdr.merge.notes),
+        "notes": list(hdr.merge.notes) + [n for n in frames[0].notes if "warning:" in n],
         "warnings": ratio_warnings(frames, r) + colour_notes,
         **({"colour": colour.summary()} if colour is not None else {}),
         "timings": timings,

@@ -192,7 +192,9 @@ def _exif_values(tags: dict[str, Any]) -> dict[str, Any]:
         if name in tags:
             out[key] = str(tags[name]).strip()
     for key, tag in (("color_matrix_1", "Image Tag 0xC621"), ("color_matrix_2", "Image Tag 0xC622"),
-                     ("as_shot_neutral", "Image Tag 0xC628")):
+                     ("as_shot_neutral", "Image Tag 0xC628"), ("analog_balance", "Image Tag 0xC627"),
+                     ("camera_calibration_1", "Image Tag 0xC623"), ("camera_calibration_2", "Image Tag 0xC624"),
+                     ("forward_matrix_1", "Image Tag 0xC714"), ("forward_matrix_2", "Image Tag 0xC715")):
         if tag in tags and tags[tag].values:
             vals = [_ratio(v) for v in tags[tag].values]
             if all(v is not None for v in vals):
@@ -238,7 +240,43 @@ def _check_strips(path: Path, exif: dict) -> None:
                            f"file has {size})")
 
 
+def _dng_matrix(exif: dict) -> tuple[np.ndarray, str] | None:
+    """The DNG chapter-6 matrix (calibrate.color.dng_color_matrix) when the file has more than
+    one D65 ColorMatrix alone: two illuminants, ForwardMatrix, AnalogBalance or CameraCalibration
+    (a D65-only ColorMatrix1 is used as it is, exactly as before)."""
+    from calibrate.color import dng_color_matrix
+
+    def m(key, n=9):
+        v = exif.get(key)
+        return np.array([float(x) for x in v]) if v is not None and len(v) == n else None
+
+    cm1, cm2 = m("color_matrix_1"), m("color_matrix_2")
+    extra = {k: m(k, 3 if k == "analog_balance" else 9) for k in (
+        "analog_balance", "camera_calibration_1", "camera_calibration_2", "forward_matrix_1", "forward_matrix_2")}
+    if cm1 is None or (cm2 is None and not any(v is not None for v in extra.values())):
+        return None
+    neutral = m("as_shot_neutral", 3)
+    try:
+        cm, info = dng_color_matrix(cm1, exif.get("illuminant_1"), cm2, exif.get("illuminant_2"),
+                                    as_shot_neutral=neutral, **extra)
+    except (ValueError, np.linalg.LinAlgError, CalibrateError):
+        return None
+    ill = exif.get("illuminant_1", "unstated")
+    parts = ["ColorMatrix1/2 interpolated" if cm2 is not None else
+             "ColorMatrix1" + ("" if ill == 21 else f" (illuminant {ill}, not D65)")]
+    if info["cct_k"]:
+        parts.append(f"at {info['cct_k']:.0f} K (weight {info['weight_1']:.3f} on matrix 1)")
+    if extra["forward_matrix_1"] is not None and neutral is not None:
+        parts.append("ForwardMatrix, adapted back from D50")
+    parts += [n for n, k in (("AnalogBalance", "analog_balance"), ("CameraCalibration", "camera_calibration_1"))
+              if extra[k] is not None]
+    return cm, "DNG chapter 6: " + ", ".join(parts)
+
+
 def _pick_color_matrix(exif: dict, libraw_matrix: np.ndarray) -> tuple[np.ndarray | None, str]:
+    dng = _dng_matrix(exif)
+    if dng is not None:
+        return dng
     for i in (1, 2):
         cm = exif.get(f"color_matrix_{i}")
         if cm is not None and len(cm) == 9 and exif.get(f"illuminant_{i}") == 21:
@@ -357,6 +395,9 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
     if neutral is None and np.all(cam_wb[:3] > 0):
         neutral = (1.0 / cam_wb[:3]) / (1.0 / cam_wb[1])
     notes: list[str] = []
+    if "not D65" in cm_src:
+        notes.append(f"{p.name}: warning: the only colour matrix is {cm_src.removeprefix('DNG ')}: colours "
+                     f"are approximate (calibrate them with a ColorChecker: `unlight calibrate colour`)")
     src = "exif"
     t = exif.get("exposure_s")
     if t is None and getattr(other, "shutter_speed", 0) and other.shutter_speed > 0 \

@@ -238,8 +238,11 @@ def render_chart(preset: str = "sunny-morning", *, width: int = 960, height: int
     B = np.stack([cam.signal(basis[:, i] * e / math.pi) for i in range(3)])  # (3 albedo, 3 cam)
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float64)
-    pts = np.stack([xx / 90.0, yy / 90.0, np.full_like(xx, seed * 3.1)], axis=-1).reshape(-1, 3)
-    n1 = fbm(pts, seed=seed, octaves=4).reshape(height, width)
+    hs, ws = (height + 3) // 4, (width + 3) // 4  # the texture is smooth: noise at ¼ resolution
+    ys, xs = np.mgrid[0:hs, 0:ws].astype(np.float64) * 4.0
+    pts = np.stack([xs / 90.0, ys / 90.0, np.full_like(xs, seed * 3.1)], axis=-1).reshape(-1, 3)
+    n1 = cv2.resize(fbm(pts, seed=seed, octaves=4).reshape(hs, ws).astype(np.float32), (width, height),
+                    interpolation=cv2.INTER_LINEAR).astype(np.float64)
     vein = np.abs(np.sin((xx + yy * 0.4) / 40.0 + 6.0 * n1))
     base = np.array([0.78, 0.74, 0.66])
     albedo = base[None, None] * (0.85 + 0.25 * n1[..., None]) * (1 - 0.25 * (vein[..., None] < 0.15))
@@ -278,7 +281,8 @@ def render_chart(preset: str = "sunny-morning", *, width: int = 960, height: int
                           [tw / ppm - BORDER_MM, th / ppm - BORDER_MM],
                           [BORDER_MM, th / ppm - BORDER_MM]]) * ppm
     corners = cv2.perspectiveTransform(field_src[None].astype(np.float32), Hm)[0].astype(np.float64)
-    info.update({"patch_signal": patch_sig, "preset": preset, "camera": cam.name, "spectra": CHART_SPECTRA, "patches": names})
+    info.update({"patch_signal": patch_sig, "preset": preset, "camera": cam.name, "spectra": CHART_SPECTRA,
+                 "patches": names})
     return ChartShot(img.astype(np.float32), corners, patch_xyz, e, info)
 
 

@@ -1,0 +1,261 @@
+"""``unlight calibrate colour`` end to end: the virtual ColorChecker under every virtual sky (real
+DNGs through the real HDR merge and cv2.mcc), the real colorchart.dng, bad inputs through the
+CLI, the DNG dual-illuminant interpolation, and the correction applied by ``calibrate hdr`` and
+``calibrate session``."""
+
+from __future__ import annotations
+
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim import sky
+from unlight_cli import main
+
+W, H = 720, 480
+REF = "BabelColor Average"  # the reference of the spectra the virtual chart is made of
+
+
+def _real(name: str) -> Path:
+    root = Path(__file__).resolve().parents[1]
+    for base in (root.parent / "shared", root.parent.parent / "shared"):
+        p = base / "fixtures" / "real" / "raw" / name
+        if p.is_file():
+            return p
+    pytest.skip(f"real fixture {name} not present")
+
+
+@pytest.fixture(scope="module")
+def camera():
+    from sim.chart import virtual_camera
+
+    return virtual_camera()
+
+
+@pytest.fixture(scope="module")
+def chart_dngs(tmp_path_factory, camera):
+    from sim.chart import chart_dng
+
+    d = tmp_path_factory.mktemp("charts")
+    out = {}
+    for i, preset in enumerate(sky.preset_names()):
+        data, shot = chart_dng(preset, width=W, height=H, seed=i, camera=camera)
+        (d / f"{preset}.dng").write_bytes(data)
+        out[preset] = (d / f"{preset}.dng", shot)
+    return out
+
+
+@pytest.mark.parametrize("preset", sky.preset_names())
+def test_virtual_chart_under_each_sky(preset, chart_dngs, tmp_path, capsys):
+    from calibrate.color import REC709_TO_XYZ, camera_to_rec709
+    from sim.chart import virtual_camera
+
+    dng, shot = chart_dngs[preset]
+    res = {}
+    for method in ("cheung", "finlayson"):
+        out = tmp_path / f"{method}.json"
+        assert main(["calibrate", "colour", str(dng), "-o", str(out), "--reference", REF,
+                     "--method", method, "--json"]) == 0
+        res[method] = json.loads(capsys.readouterr().out)
+        assert json.loads(out.read_text())["matrix"] == res[method]["matrix"]
+        assert (tmp_path / f"{method}.png").stat().st_size > 1000
+    r = res["cheung"]
+    assert len(r["patches"]) == 24 and r["input_encoding"] == "linear" and r["reference"] == REF
+    # the patches were sampled where they are: the measured linear RGB equals the true radiance
+    # seen through the camera and its DNG matrix (noise, demosaic), within 1.5 % on the greens
+    truth = shot.info["patch_signal"] @ camera_to_rec709(virtual_camera().color_matrix).T
+    meas = np.array([p["rgb"] for p in r["patches"]])
+    rel = np.abs(meas[:, 1] / truth[:, 1] - 1)
+    assert np.median(rel) < 0.005 and rel.max() < 0.015, rel
+    assert np.allclose(truth @ REC709_TO_XYZ.T, shot.patch_xyz, rtol=0.02, atol=0.02 * shot.patch_xyz[18, 1])
+    b, a, f = (r["delta_e"]["before"], r["delta_e"]["after"], res["finlayson"]["delta_e"]["after"])
+    print(f"\n{preset} ({shot.info['cct_k']:.0f} K, {shot.info['lux']:.0f} lx): ΔE2000 before "
+          f"{b['mean']:.2f}/{b['max']:.2f}, after 3×3 {a['mean']:.2f}/{a['max']:.2f}, "
+          f"root-polynomial {f['mean']:.2f}/{f['max']:.2f} (mean/max)")
+    assert a["mean"] < b["mean"] and f["mean"] < a["mean"]
+    if preset == "sunset":
+        # 3750 K with a 3° sun: a 3×3 (or a root-polynomial) cannot undo the camera's
+        # metamerism and the adaptation's colour inconstancy this far from daylight
+        assert f["mean"] <= 1.5 and f["max"] <= 5.5 and a["mean"] <= 2.0
+    else:
+        assert f["mean"] <= 1.0 and f["max"] <= 3.0      # the issue's target (root-polynomial)
+        assert a["mean"] <= 1.15 and a["max"] <= 3.0      # the 3×3 default
+
+
+def test_absolute_scale_and_white_balance(chart_dngs, tmp_path, capsys):
+    dng, shot = chart_dngs["overcast"]
+    out = tmp_path / "abs.json"
+    assert main(["calibrate", "colour", str(dng), "-o", str(out), "--reference", REF, "--absolute",
+                 "--white-balance", "--json", "--no-png"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert not (tmp_path / "abs.png").exists()
+    m = np.array(r["matrix"])
+    white = m @ np.array(r["patches"][18]["rgb"])
+    # a white diffuser lit like the chart reads 1: the white patch reads its reflectance (Y ≈ 0.9),
+    # and, white-balanced, it is neutral
+    assert white[1] == pytest.approx(0.90, abs=0.03)
+    assert np.ptp(white / white[1]) < 0.03
+    assert r["scale"] == pytest.approx(1 / r["exposure"])
+
+
+def test_real_colorchart_dng(tmp_path, capsys):
+    dng = _real("colorchart.dng")
+    out = tmp_path / "colour.json"
+    assert main(["calibrate", "colour", str(dng), "-o", str(out)]) == 0
+    cap = capsys.readouterr()
+    r = json.loads(out.read_text())
+    b, a = r["delta_e"]["before"], r["delta_e"]["after"]
+    print(f"\ncolorchart.dng ({r['camera']}, scene {r['scene_cct_k']:.0f} K): ΔE2000 before "
+          f"{b['mean']:.2f}/{b['max']:.2f}, after {a['mean']:.2f}/{a['max']:.2f} (mean/max)")
+    assert "ΔE2000 before" in cap.out
+    assert r["detector"]["name"].startswith("cv2.mcc")
+    # the classic chart of the Passport, not its other card: the grey ramp descends, white
+    # patch top-left of the bottom row
+    ys = [p["rgb"][1] for p in r["patches"][18:]]
+    assert all(x > y for x, y in zip(ys, ys[1:]))
+    # a real scene (tungsten-ish, ≈ 2800 K, blurred, non-D65 matrix): the correction helps
+    assert 1.0 < b["mean"] < 8.0 and a["mean"] < b["mean"] and a["mean"] < 4.0
+    assert any("not D65" in n for n in r["notes"])
+
+
+def _png_gradient(path):
+    import cv2
+
+    y, x = np.mgrid[0:200, 0:300]
+    img = np.stack([x % 255, y % 255, (x + y) % 255], axis=-1).astype(np.uint8)
+    cv2.imwrite(str(path), img)
+
+
+@pytest.mark.parametrize("case", ["nochart", "clipped", "garbage", "missing", "type", "mixed", "badcolour"])
+def test_bad_inputs(case, chart_dngs, camera, tmp_path, capsys):
+    from sim.chart import chart_dng
+
+    out = tmp_path / "colour.json"
+    args = ["calibrate", "colour"]
+    if case == "nochart":
+        p = tmp_path / "wall.png"
+        _png_gradient(p)
+        args += [str(p)]
+        pattern = "no ColorChecker"
+    elif case == "clipped":
+        data, _ = chart_dng("hazy", width=W, height=H, seed=3, camera=camera, white_fraction=1.6)
+        p = tmp_path / "over.dng"
+        p.write_bytes(data)
+        args += [str(p)]
+        pattern = "clipped"
+    elif case == "garbage":
+        p = tmp_path / "x.dng"
+        p.write_bytes(b"II*\x00" + bytes(5000))
+        args += [str(p)]
+        pattern = "x.dng"
+    elif case == "missing":
+        args += [str(tmp_path / "nope.exr")]
+        pattern = "no such"
+    elif case == "type":
+        p = tmp_path / "a.txt"
+        p.write_text("hello")
+        args += [str(p)]
+        pattern = "unsupported image type"
+    elif case == "mixed":
+        p = tmp_path / "a.png"
+        _png_gradient(p)
+        args += [str(p), str(chart_dngs["hazy"][0])]
+        pattern = "mixed image types"
+    else:  # calibrate hdr with a malformed colour.json
+        bad = tmp_path / "c.json"
+        bad.write_text(json.dumps({"matrix": [[1, 0], [0, 1]]}))
+        out = tmp_path / "x.exr"
+        args = ["calibrate", "hdr", str(chart_dngs["hazy"][0]), "--colour", str(bad)]
+        pattern = "invertible 3×3"
+    code = main(args + ["-o", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 1
+    assert len(err.splitlines()) == 1 and err.startswith("unlight: error:"), err
+    assert pattern in err
+    assert not out.exists() and not out.with_suffix(".png").exists()
+
+
+def test_apply_in_hdr_recorded_in_header(chart_dngs, tmp_path, capsys):
+    from calibrate.exr import read_exr
+
+    dng = chart_dngs["sunny-afternoon"][0]
+    cj = tmp_path / "colour.json"
+    assert main(["calibrate", "colour", str(dng), "-o", str(cj), "--reference", REF]) == 0
+    plain, corr = tmp_path / "plain.exr", tmp_path / "corr.exr"
+    assert main(["calibrate", "hdr", str(dng), "-o", str(plain)]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", "hdr", str(dng), "-o", str(corr), "--colour", str(cj), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    a, _ = read_exr(plain)
+    b, meta = read_exr(corr)
+    m = np.array(json.loads(cj.read_text())["matrix"])
+    expect = a @ m.T.astype(np.float32)
+    assert np.allclose(b, expect, rtol=1e-5, atol=1e-5 * float(np.abs(a).max()))
+    assert meta["colourMethod"] == "cheung" and "colour.json" in meta["colourCorrection"]
+    assert np.allclose(np.array(meta["colourMatrix"]).reshape(3, 3), m)
+    assert summary["colour"]["method"] == "cheung"
+    # the corrected HDR, graded again: the chart now reads (nearly) the reference
+    assert main(["calibrate", "colour", str(corr), "-o", str(tmp_path / "again.json"), "--reference", REF]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())
+    first = json.loads(cj.read_text())
+    assert again["delta_e"]["before"]["mean"] == pytest.approx(first["delta_e"]["after"]["mean"], abs=0.05)
+    assert any("already colour-corrected" in n for n in again["notes"])
+
+
+def test_apply_in_session(tmp_path, capsys, chart_dngs):
+    from test_hdr_cli import _write_session
+
+    from calibrate.exr import read_exr
+
+    s = tmp_path / "S"
+    s.mkdir()
+    _write_session(s)
+    cj = tmp_path / "chart.json"
+    assert main(["calibrate", "colour", str(chart_dngs["hazy"][0]), "-o", str(cj), "--reference", REF,
+                 "--no-png"]) == 0
+    doc = json.loads(cj.read_text())
+    doc["camera"] = "Canon EOS 5D Mark II"  # the session's structure camera (the probe is a D700)
+    (s / "colour.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["calibrate", "session", str(s), "--no-lighting", "--json"]) == 0
+    cal = json.loads((s / "calibrated" / "calibration.json").read_text())
+    assert cal["colour"]["camera"] == "Canon EOS 5D Mark II"
+    for shot, cams in cal["shots"].items():
+        assert cams["structure"]["colour"] is True and cams["probe"]["colour"] is False
+        _, ms = read_exr(s / "calibrated" / cams["structure"]["file"])
+        _, mp = read_exr(s / "calibrated" / cams["probe"]["file"])
+        assert "colourCorrection" in ms and "colourCorrection" not in mp
+
+
+def test_dual_illuminant_interpolation():
+    """DNG 1.4 chapter 6: ColorMatrix interpolated linearly in inverse CCT (mired) between the
+    two calibration illuminants, the white point found by iterating from AsShotNeutral."""
+    import colour
+
+    from calibrate.color import dng_color_matrix
+
+    cm_a = np.array([[0.9, -0.2, -0.1], [-0.5, 1.3, 0.2], [-0.1, 0.3, 0.6]])  # Standard A (2856 K)
+    cm_d65 = np.array([[0.7, -0.1, -0.05], [-0.6, 1.4, 0.25], [-0.15, 0.2, 0.8]])  # D65 (6504 K)
+    # hand-computed case: the scene white is 4000 K (Planckian locus); mired 1e6/2850 = 350.9,
+    # 1e6/6500 = 153.8, 1e6/4000 = 250 → weight of A = (250 − 153.8) / (350.9 − 153.8) = 0.4879
+    g = (1e6 / 4000 - 1e6 / 6500) / (1e6 / 2850 - 1e6 / 6500)  # the DNG SDK's 2850 K and 6500 K
+    cm_true = g * cm_a + (1 - g) * cm_d65
+    xy = colour.temperature.CCT_to_xy_Kang2002(4000)
+    xyz = colour.xy_to_XYZ(xy)
+    neutral = cm_true @ xyz
+    neutral /= neutral[1]
+    cm, info = dng_color_matrix(cm_a, 17, cm_d65, 21, as_shot_neutral=neutral)
+    assert info["cct_k"] == pytest.approx(4000, rel=0.01)
+    assert info["weight_1"] == pytest.approx(g, abs=0.005)
+    assert np.allclose(cm, cm_true, atol=2e-3)
+    # beyond the calibrated range the nearer matrix is used as it is
+    n65 = cm_d65 @ colour.xy_to_XYZ(colour.temperature.CCT_to_xy_Kang2002(9000))
+    cm9, info9 = dng_color_matrix(cm_a, 17, cm_d65, 21, as_shot_neutral=n65 / n65[1])
+    assert np.allclose(cm9, cm_d65) and info9["weight_1"] == 0.0
+    # AnalogBalance and CameraCalibration multiply in (DNG spec: CM = AB · CC · ColorMatrix)
+    ab, cc = np.diag([1.1, 1.0, 0.9]), np.diag([1.02, 1.0, 0.97])
+    cm_only, _ = dng_color_matrix(cm_d65, 21, analog_balance=np.diag(ab), camera_calibration_1=cc)
+    assert np.allclose(cm_only, ab @ cc @ cm_d65)
