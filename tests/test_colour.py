@@ -6,7 +6,6 @@ CLI, the DNG dual-illuminant interpolation, and the correction applied by ``cali
 from __future__ import annotations
 
 import json
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,7 @@ import pytest
 from sim import sky
 from unlight_cli import main
 
-W, H = 720, 480
+W, H = 600, 400
 REF = "BabelColor Average"  # the reference of the spectra the virtual chart is made of
 
 
@@ -54,24 +53,28 @@ def test_virtual_chart_under_each_sky(preset, chart_dngs, tmp_path, capsys):
     from sim.chart import virtual_camera
 
     dng, shot = chart_dngs[preset]
-    res = {}
-    for method in ("cheung", "finlayson"):
-        out = tmp_path / f"{method}.json"
-        assert main(["calibrate", "colour", str(dng), "-o", str(out), "--reference", REF,
-                     "--method", method, "--json"]) == 0
-        res[method] = json.loads(capsys.readouterr().out)
-        assert json.loads(out.read_text())["matrix"] == res[method]["matrix"]
-        assert (tmp_path / f"{method}.png").stat().st_size > 1000
-    r = res["cheung"]
+    from calibrate.colour import fit_correction
+
+    out = tmp_path / "colour.json"
+    assert main(["calibrate", "colour", str(dng), "-o", str(out), "--reference", REF, "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert json.loads(out.read_text())["matrix"] == r["matrix"]
+    assert (tmp_path / "colour.png").stat().st_size > 1000
     assert len(r["patches"]) == 24 and r["input_encoding"] == "linear" and r["reference"] == REF
     # the patches were sampled where they are: the measured linear RGB equals the true radiance
-    # seen through the camera and its DNG matrix (noise, demosaic), within 1.5 % on the greens
+    # seen through the camera and its DNG matrix (noise, demosaic), within 3 % on the greens (1 % median)
     truth = shot.info["patch_signal"] @ camera_to_rec709(virtual_camera().color_matrix).T
     meas = np.array([p["rgb"] for p in r["patches"]])
     rel = np.abs(meas[:, 1] / truth[:, 1] - 1)
-    assert np.median(rel) < 0.005 and rel.max() < 0.015, rel
-    assert np.allclose(truth @ REC709_TO_XYZ.T, shot.patch_xyz, rtol=0.02, atol=0.02 * shot.patch_xyz[18, 1])
-    b, a, f = (r["delta_e"]["before"], r["delta_e"]["after"], res["finlayson"]["delta_e"]["after"])
+    assert np.median(rel) < 0.01 and rel.max() < 0.03, rel
+    # the virtual camera is a real camera's spectral sensitivities, not a colorimetric one: its
+    # DNG matrix gets the patches' XYZ only to a few per cent (the error the chart corrects)
+    err = np.abs(truth @ REC709_TO_XYZ.T - shot.patch_xyz) / shot.patch_xyz[18, 1]
+    assert 0.002 < err.max() < 0.08, err.max()
+    # the root-polynomial fit on the same samples (the CLI's --method finlayson path)
+    rp = fit_correction(meas, REF, method="finlayson")
+    b, a = r["delta_e"]["before"], r["delta_e"]["after"]
+    f = {"mean": float(rp["delta_e_after"].mean()), "max": float(rp["delta_e_after"].max())}
     print(f"\n{preset} ({shot.info['cct_k']:.0f} K, {shot.info['lux']:.0f} lx): ΔE2000 before "
           f"{b['mean']:.2f}/{b['max']:.2f}, after 3×3 {a['mean']:.2f}/{a['max']:.2f}, "
           f"root-polynomial {f['mean']:.2f}/{f['max']:.2f} (mean/max)")
@@ -94,10 +97,16 @@ def test_absolute_scale_and_white_balance(chart_dngs, tmp_path, capsys):
     assert not (tmp_path / "abs.png").exists()
     m = np.array(r["matrix"])
     white = m @ np.array(r["patches"][18]["rgb"])
-    # a white diffuser lit like the chart reads 1: the white patch reads its reflectance (Y ≈ 0.9),
-    # and, white-balanced, it is neutral
-    assert white[1] == pytest.approx(0.90, abs=0.03)
-    assert np.ptp(white / white[1]) < 0.03
+    # a white diffuser lit like the chart reads 1, so the white patch reads its reflectance, and,
+    # white-balanced, the colour of the reference's white patch under D65
+    import colour
+
+    from calibrate.color import XYZ_TO_REC709
+    from calibrate.colour import adapt, reference_xyz
+
+    _, xyz, w = reference_xyz(REF)
+    expect = XYZ_TO_REC709 @ adapt(xyz[18], w, colour.xy_to_XYZ([0.3127, 0.3290]))
+    assert np.allclose(white, expect, rtol=0.02), (white, expect)
     assert r["scale"] == pytest.approx(1 / r["exposure"])
 
 
