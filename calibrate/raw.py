@@ -396,8 +396,8 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
         neutral = (1.0 / cam_wb[:3]) / (1.0 / cam_wb[1])
     notes: list[str] = []
     if "not D65" in cm_src:
-        notes.append(f"{p.name}: warning: the only colour matrix is {cm_src.removeprefix('DNG ')}: colours "
-                     f"are approximate (calibrate them with a ColorChecker: `unlight calibrate colour`)")
+        notes.append(f"{p.name}: warning: the only colour matrix is not for D65 ({cm_src}): colours are "
+                     f"approximate (calibrate them with a ColorChecker: `unlight calibrate colour`)")
     src = "exif"
     t = exif.get("exposure_s")
     if t is None and getattr(other, "shutter_speed", 0) and other.shutter_speed > 0 \

@@ -128,6 +128,12 @@ def test_real_colorchart_dng(tmp_path, capsys):
     # a real scene (tungsten-ish, ≈ 2800 K, blurred, non-D65 matrix): the correction helps
     assert 1.0 < b["mean"] < 8.0 and a["mean"] < b["mean"] and a["mean"] < 4.0
     assert any("not D65" in n for n in r["notes"])
+    # calibrate hdr says so too, in one line and in --json notes
+    capsys.readouterr()
+    assert main(["calibrate", "hdr", str(dng), "-o", str(tmp_path / "c.exr"), "--exposure", "1/60",
+                 "--f-number", "5.6", "--iso", "100", "--json"]) == 0
+    notes = json.loads(capsys.readouterr().out)["notes"]
+    assert sum("warning: the only colour matrix is not for D65" in n for n in notes) == 1
 
 
 def _png_gradient(path):
@@ -268,3 +274,20 @@ def test_dual_illuminant_interpolation():
     ab, cc = np.diag([1.1, 1.0, 0.9]), np.diag([1.02, 1.0, 0.97])
     cm_only, _ = dng_color_matrix(cm_d65, 21, analog_balance=np.diag(ab), camera_calibration_1=cc)
     assert np.allclose(cm_only, ab @ cc @ cm_d65)
+
+
+def test_hand_written_colorimetry_equals_colour_science():
+    """calibrate.color keeps its own Rec.709 matrices (importing colour-science costs seconds at
+    every CLI start, the matrices are needed by every HDR merge): they equal colour-science's."""
+    import colour
+
+    from calibrate.color import D65_XYZ, REC709_TO_XYZ, XYZ_TO_REC709
+    from calibrate.colour import srgb_encode_u8
+
+    cs = colour.RGB_COLOURSPACES["ITU-R BT.709"]
+    assert np.allclose(REC709_TO_XYZ, cs.matrix_RGB_to_XYZ, atol=1e-9)
+    assert np.allclose(XYZ_TO_REC709, cs.matrix_XYZ_to_RGB, atol=1e-9)
+    assert np.allclose(D65_XYZ, colour.xy_to_XYZ(cs.whitepoint), atol=1e-12)
+    x = np.linspace(0, 1, 1001)
+    ref = np.round(colour.cctf_encoding(x, function="sRGB") * 255)
+    assert np.array_equal(srgb_encode_u8(x).astype(float), ref)
