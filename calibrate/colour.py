@@ -28,8 +28,10 @@ Public objects
 - :func:`calibrate_colour` (files → result dict, also written as colour.json + PNG)
 - :func:`load_linear` → :class:`LinearImage`; :func:`detect_chart` → :class:`ChartDetection`;
   :func:`sample_patches`; :func:`fit_correction`; :func:`reference_xyz`
-- :class:`ColourCorrection` (``load``, ``apply``, ``apply_hdr``, ``applies_to``, ``summary``),
-  :func:`load_correction`, :func:`session_correction`
+- :class:`ColourCorrection` (``from_dict``, ``apply``, ``apply_planes``, ``apply_hdr``,
+  ``applies_to``, ``summary``), :func:`load_correction`, :func:`session_correction` →
+  :class:`ColourSet` (one correction per camera), :func:`match_radiometry` (one radiance
+  scale across cameras)
 - :data:`REFERENCES`, :data:`DEFAULT_REFERENCE`, :class:`ColourCalibrationError`
 
 References
@@ -503,10 +505,12 @@ def _sha256(path: str) -> str:
 def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike | None, *,
                      reference: str = DEFAULT_REFERENCE, method: str = "cheung", degree: int = 2,
                      absolute: bool = False, white_balance: bool = False,
-                     png: str | os.PathLike | None | bool = True) -> dict[str, Any]:
+                     png: str | os.PathLike | None | bool = True,
+                     match: str | os.PathLike | None = None) -> dict[str, Any]:
     """Find, sample and fit the chart; write ``out`` (colour.json) and its PNG; return the dict.
 
     ``png``: True → beside ``out`` (``<stem>.png``), a path, or False/None for none.
+    ``match``: another camera's colour.json of the same chart: see :func:`match_radiometry`.
     Nothing is written when anything fails (one :class:`ColourCalibrationError` line).
     """
     if reference not in REFERENCES:
@@ -514,6 +518,11 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
                                      f"(known: {', '.join(REFERENCES)})")
     if method not in METHODS:
         raise ColourCalibrationError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
+    if match is not None and (absolute or white_balance):
+        raise ColourCalibrationError("--match: not with --absolute or --white-balance (the cameras are "
+                                     "matched in their own, colorimetric, HDR units)")
+    if match is not None:
+        _read_other(match)  # validated before any work
     img = load_linear(paths)
     where = ", ".join(Path(p).name for p in img.source)
     det = detect_chart(img.rgb, img.clipped, where=where)
@@ -574,6 +583,8 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
         res["degree"] = int(degree)
     if absolute:
         res["scale"] = fit["scale"]
+    if match is not None:
+        match_radiometry(res, match)
     if out is not None:
         _write_outputs(Path(out), res, img, det, png)
     return res
@@ -785,13 +796,92 @@ def load_correction(path: str | os.PathLike) -> ColourCorrection:
     return c
 
 
-def session_correction(session_dir: str | os.PathLike, explicit: str | os.PathLike | None = None
-                       ) -> ColourCorrection | None:
-    """``explicit`` if given, else ``S/colour.json`` when the session has one, else None."""
+@dataclass
+class ColourSet:
+    """The corrections of a session, one per camera (``S/colour.json`` and/or ``S/colour/*.json``,
+    or ``--colour`` files)."""
+
+    corrections: list[ColourCorrection]
+
+    def __bool__(self) -> bool:
+        return bool(self.corrections)
+
+    def for_frames(self, paths: Sequence[str | os.PathLike]) -> ColourCorrection | None:
+        """The correction fitted for the camera of these RAW files (one naming no camera applies to
+        every camera), or None."""
+        named = [c for c in self.corrections if c.camera]
+        for c in named:
+            if c.applies_to_frames(paths):
+                return c
+        return next((c for c in self.corrections if not c.camera), None)
+
+    def summary(self) -> list[dict[str, Any]]:
+        return [c.summary() for c in self.corrections]
+
+
+def session_correction(session_dir: str | os.PathLike, explicit=None) -> ColourSet | None:
+    """``explicit`` (a path or a list of paths) if given, else ``S/colour.json`` and every
+    ``S/colour/*.json`` the session has, else None. Two corrections for one camera are refused."""
     if explicit is not None:
-        return load_correction(explicit)
-    p = Path(session_dir) / "colour.json"
-    return load_correction(p) if p.is_file() else None
+        paths = [Path(p) for p in (explicit if isinstance(explicit, (list, tuple)) else [explicit])]
+    else:
+        s = Path(session_dir)
+        paths = ([s / "colour.json"] if (s / "colour.json").is_file() else []) + sorted(
+            (s / "colour").glob("*.json") if (s / "colour").is_dir() else [])
+    if not paths:
+        return None
+    cs = [load_correction(p) for p in paths]
+    seen: dict[str | None, str] = {}
+    for c in cs:
+        if c.camera in seen:
+            raise ColourCalibrationError(f"{c.source}: a second colour correction for camera "
+                                         f"{c.camera or '(any)'!r} (the first is {seen[c.camera]})")
+        seen[c.camera] = c.source
+    return ColourSet(cs)
+
+
+def match_radiometry(res: dict[str, Any], other: str | os.PathLike) -> dict[str, Any]:
+    """Scale a fitted correction so that this camera reads the radiance units of ``other``'s
+    (another camera's colour.json of the *same chart in the same light*): the gain is the ratio
+    of the two charts' exposure factors (greys, least squares), folded into ``matrix`` and
+    ``terms``. Returns the ``radiometry`` record: gain, and the two cameras' agreement in % on
+    the four light greys before (their HDR units as merged) and after."""
+    doc = _read_other(other)
+    e_other = float(doc["exposure"])
+    e_this = float(res["exposure"])
+    if not (e_other > 0 and e_this > 0):
+        raise ColourCalibrationError(f"{other}: exposure factors must be > 0 to match cameras")
+    gain = e_other / e_this
+    m_o = np.asarray(doc["matrix"], np.float64) / float(doc.get("scale") or 1.0)
+    y_other = np.array([(m_o @ np.asarray(doc["patches"][i]["rgb"], np.float64))[1] for i in WHITE_PATCHES])
+    m_t = np.asarray(res["matrix"], np.float64)
+    y_this = np.array([(m_t @ np.asarray(res["patches"][i]["rgb"], np.float64))[1] for i in WHITE_PATCHES])
+    before = float(100 * np.max(np.abs(y_this / y_other - 1)))
+    after = float(100 * np.max(np.abs(gain * y_this / y_other - 1)))
+    res["matrix"] = (m_t * gain).tolist()
+    if "terms" in res:
+        res["terms"] = (np.asarray(res["terms"], np.float64) * gain).tolist()
+    rec = {"match": Path(other).name, "match_camera": doc.get("camera"), "gain": gain,
+           "agreement_before_pct": before, "agreement_after_pct": after,
+           "note": "this camera's HDR × gain = the other camera's radiance units"}
+    res["radiometry"] = rec
+    return rec
+
+
+def _read_other(path) -> dict:
+    from rigs.jsonio import read_json
+
+    doc = read_json(path, error=ColourCalibrationError, what="colour.json of the camera to match")
+    try:
+        _ = (float(doc["exposure"]), np.asarray(doc["matrix"], np.float64).reshape(3, 3),
+             [np.asarray(doc["patches"][i]["rgb"], np.float64).reshape(3) for i in WHITE_PATCHES])
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise ColourCalibrationError(f"{path}: not a colour.json of `unlight calibrate colour` "
+                                     f"({type(exc).__name__}: {exc})") from None
+    if doc.get("white_balance"):
+        raise ColourCalibrationError(f"{path}: fitted with --white-balance: match cameras on "
+                                     f"colorimetric fits")
+    return doc
 
 
 def dumps(res: dict) -> str:

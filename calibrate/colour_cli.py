@@ -43,6 +43,10 @@ def register(s):
     p.add_argument("--white-balance", action="store_true",
                    help="map the scene white to D65 (a white-balanced rendering) instead of keeping "
                    "the light's colour (colorimetric, the project's convention)")
+    p.add_argument("--match", metavar="OTHER.json",
+                   help="another camera's colour.json of the same chart in the same light: fold the "
+                   "gain that puts this camera in the other's radiance units into the matrix "
+                   "(one radiance scale across cameras; agreement reported in %%)")
     p.add_argument("--no-png", action="store_true", help="do not write the chart PNG")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=cmd_colour)
@@ -55,7 +59,7 @@ def cmd_colour(args) -> int:
         raise ColourCliError("--degree: only with --method finlayson")
     res = calibrate_colour(args.images, args.out, reference=args.reference, method=args.method,
                            degree=args.degree, absolute=args.absolute,
-                           white_balance=args.white_balance, png=not args.no_png)
+                           white_balance=args.white_balance, png=not args.no_png, match=args.match)
     if args.json:
         print(dumps(res))
         return 0
@@ -64,6 +68,10 @@ def cmd_colour(args) -> int:
           f"ΔE2000 before {d['before']['mean']:.2f} mean / {d['before']['max']:.2f} max, after "
           f"{d['after']['mean']:.2f} / {d['after']['max']:.2f}"
           + (f"; scale {res['scale']:.6g}" if "scale" in res else ""))
+    if "radiometry" in res:
+        r = res["radiometry"]
+        print(f"  gain {r['gain']:.4f} to {r['match_camera'] or r['match']}: the cameras agree to "
+              f"{r['agreement_before_pct']:.2f}% before, {r['agreement_after_pct']:.2f}% after")
     for n in res["notes"]:
         print(f"  note: {n}", file=sys.stderr)
     return 0

@@ -75,8 +75,9 @@ def register(s):
     q.add_argument("--ratio-tolerance", type=float, default=0.02, metavar="R",
                    help="replace a frame's exposure by the measured one when they differ by more "
                    "than this relative amount (>= 0, default 0.02)")
-    q.add_argument("--colour", metavar="colour.json", help="colour correction for the camera it was "
-                   "fitted for (default: S/colour.json when present; docs/colour.md)")
+    q.add_argument("--colour", nargs="+", action="extend", metavar="colour.json",
+                   help="colour corrections, each applied to the camera it was fitted for (default: "
+                   "S/colour.json and S/colour/*.json when present; docs/colour.md)")
     q.set_defaults(func=cmd_session)
 
 

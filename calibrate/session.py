@@ -202,7 +202,7 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
                                "failures": [], "warnings": [], "lighting": {}}
     from calibrate.colour import session_correction
 
-    colour = session_correction(s, merge_kw.pop("colour", None))  # --colour F, else S/colour.json
+    colour = session_correction(s, merge_kw.pop("colour", None))  # --colour F…, else S/colour[/*].json
     if colour is not None:
         summary["colour"] = colour.summary()
     total = len(groups)
@@ -247,8 +247,7 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
             try:
                 try:
                     res = hdr_from_files(paths, target, overrides=ovs, half=half, camera=camera_obj,
-                                         colour=colour if colour and colour.applies_to_frames(paths)
-                                         else None, **merge_kw)
+                                         colour=colour.for_frames(paths) if colour else None, **merge_kw)
                 except OSError as exc:  # the output folder: read-only, full disk
                     raise SessionError(_write_error(target, exc)) from None
                 entry.update({"file": str(target.relative_to(out)), "ok": True, **{

@@ -296,20 +296,26 @@ def _mosaic_signal(signal: np.ndarray, cfa: np.ndarray) -> np.ndarray:
 
 
 def chart_dng(preset: str = "sunny-morning", *, width: int = 960, height: int = 640, seed: int = 0,
-              white_fraction: float = 0.6, **render_kw) -> tuple[bytes, ChartShot]:
+              white_fraction: float = 0.6, sensitivity: float = 1.0,
+              model: str = "Nikon D5100 (virtual, NPL sensitivities)", **render_kw) -> tuple[bytes, ChartShot]:
     """One DNG (bytes) of the rendered chart, exposed so the white patch reaches
-    ``white_fraction`` of full scale (f/8, ISO 100, an exact 1/n s shutter)."""
+    ``white_fraction`` of full scale (f/8, ISO 100, an exact 1/n s shutter).
+
+    ``sensitivity``: the camera's true response over its nominal one (a camera whose ISO is
+    optimistic by 20 % has 0.8): the file's metadata does not know it, so its HDR units are off
+    by that factor — what :func:`calibrate.colour.match_radiometry` measures between cameras.
+    """
     from sim.sensor import structure_sensor
 
     cam = render_kw.pop("camera", None) or virtual_camera()
     shot = render_chart(preset, width=width, height=height, seed=seed, camera=cam, **render_kw)
-    sensor = structure_sensor(width, height, color_matrix=cam.color_matrix, make="Nikon",
-                              model="Nikon D5100 (virtual, NPL sensitivities)")
+    sensor = structure_sensor(width, height, color_matrix=cam.color_matrix, make="Nikon", model=model)
     sig_white = float(shot.info["patch_signal"][18].max())  # the white patch's brightest channel
     f_number, iso = 8.0, 100
     t = white_fraction * f_number ** 2 / (iso / 100.0) / max(sig_white, 1e-12)
+    t *= float(np.exp(np.random.default_rng(seed).uniform(-0.15, 0.15)))  # not exactly on target
     t_exact = Fraction(1, max(1, round(1 / t))) if t < 1 else Fraction(round(t))
-    signal = _mosaic_signal(shot.signal, sensor.cfa_colors)
+    signal = _mosaic_signal(shot.signal, sensor.cfa_colors) * np.float32(sensitivity)
     data = sensor.capture(signal, exposure_s=t_exact, f_number=f_number, iso=iso,
                           rng=np.random.default_rng(seed + 1))
     shot.info.update({"exposure_s": str(t_exact), "f_number": f_number, "iso": iso})

@@ -237,12 +237,27 @@ def test_apply_in_session(tmp_path, capsys, chart_dngs):
     capsys.readouterr()
     assert main(["calibrate", "session", str(s), "--no-lighting", "--json"]) == 0
     cal = json.loads((s / "calibrated" / "calibration.json").read_text())
-    assert cal["colour"]["camera"] == "Canon EOS 5D Mark II"
+    assert [c["camera"] for c in cal["colour"]] == ["Canon EOS 5D Mark II"]
     for shot, cams in cal["shots"].items():
         assert cams["structure"]["colour"] is True and cams["probe"]["colour"] is False
         _, ms = read_exr(s / "calibrated" / cams["structure"]["file"])
         _, mp = read_exr(s / "calibrated" / cams["probe"]["file"])
         assert "colourCorrection" in ms and "colourCorrection" not in mp
+    # one file per camera under S/colour/: each bracket gets its own camera's correction
+    doc["camera"], doc["matrix"] = "NIKON D700", (np.array(doc["matrix"]) * 1.25).tolist()
+    (s / "colour").mkdir()
+    (s / "colour" / "probe.json").write_text(json.dumps(doc))
+    assert main(["calibrate", "session", str(s), "--no-lighting", "-o", str(tmp_path / "c2")]) == 0
+    cal = json.loads((tmp_path / "c2" / "calibration.json").read_text())
+    assert sorted(c["camera"] for c in cal["colour"]) == ["Canon EOS 5D Mark II", "NIKON D700"]
+    _, mp = read_exr(tmp_path / "c2" / cal["shots"]["0000"]["probe"]["file"])
+    assert np.allclose(np.array(mp["colourMatrix"]).reshape(3, 3), doc["matrix"])
+    # two corrections for one camera: one line, nothing written
+    (s / "colour" / "again.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert main(["calibrate", "session", str(s), "--no-lighting", "-o", str(tmp_path / "c3")]) == 1
+    assert "a second colour correction for camera 'NIKON D700'" in capsys.readouterr().err
+    assert not (tmp_path / "c3").exists()
 
 
 def test_dual_illuminant_interpolation():
@@ -291,3 +306,39 @@ def test_hand_written_colorimetry_equals_colour_science():
     x = np.linspace(0, 1, 1001)
     ref = np.round(colour.cctf_encoding(x, function="sRGB") * 255)
     assert np.array_equal(srgb_encode_u8(x).astype(float), ref)
+
+
+def test_one_radiance_scale_across_cameras(camera, tmp_path, capsys):
+    """Two cameras photograph the same chart in the same light; the second one's sensor is 18 %
+    less sensitive than its ISO says. --match folds the gain into its correction: afterwards
+    both read the chart's greys alike, and a session applies each camera's own file."""
+    from sim.chart import chart_dng
+
+    a, _ = chart_dng("hazy", width=W, height=H, seed=11, camera=camera)
+    b, _ = chart_dng("hazy", width=W, height=H, seed=12, camera=camera, sensitivity=0.82,
+                     model="Nikon D5100 (virtual, second body)", tilt_deg=-12.0, roll_deg=-3.0)
+    (tmp_path / "a.dng").write_bytes(a)
+    (tmp_path / "b.dng").write_bytes(b)
+    ja, jb = tmp_path / "a.json", tmp_path / "b.json"
+    assert main(["calibrate", "colour", str(tmp_path / "a.dng"), "-o", str(ja), "--reference", REF]) == 0
+    assert main(["calibrate", "colour", str(tmp_path / "b.dng"), "-o", str(jb), "--reference", REF,
+                 "--match", str(ja)]) == 0
+    out = capsys.readouterr().out
+    rb = json.loads(jb.read_text())
+    r = rb["radiometry"]
+    print(f"\ngain {r['gain']:.4f} (true {1 / 0.82:.4f}); agreement {r['agreement_before_pct']:.2f}% → "
+          f"{r['agreement_after_pct']:.2f}%")
+    assert "the cameras agree to" in out
+    assert r["gain"] == pytest.approx(1 / 0.82, rel=0.01)
+    assert r["agreement_before_pct"] > 15 and r["agreement_after_pct"] < 1.0
+    assert r["match_camera"] == "Nikon D5100 (virtual, NPL sensitivities)"
+    # both corrected HDRs read the chart's white alike (same light, two bodies)
+    ma, mb = np.array(json.loads(ja.read_text())["matrix"]), np.array(rb["matrix"])
+    wa = ma @ np.array(json.loads(ja.read_text())["patches"][18]["rgb"])
+    wb = mb @ np.array(rb["patches"][18]["rgb"])
+    assert wb[1] == pytest.approx(wa[1], rel=0.01) and np.allclose(wa, wb, rtol=0.03), (wa, wb)
+    # --match refuses a file that is not a colour.json, before any work
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["calibrate", "colour", str(tmp_path / "b.dng"), "-o", str(tmp_path / "c.json"),
+                 "--match", str(tmp_path / "bad.json")]) == 1
+    assert "not a colour.json" in capsys.readouterr().err and not (tmp_path / "c.json").exists()
