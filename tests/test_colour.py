@@ -342,3 +342,32 @@ def test_one_radiance_scale_across_cameras(camera, tmp_path, capsys):
     assert main(["calibrate", "colour", str(tmp_path / "b.dng"), "-o", str(tmp_path / "c.json"),
                  "--match", str(tmp_path / "bad.json")]) == 1
     assert "not a colour.json" in capsys.readouterr().err and not (tmp_path / "c.json").exists()
+
+
+def test_exr_and_srgb_inputs(chart_dngs, tmp_path, capsys):
+    """The same chart as an HDR EXR (from calibrate hdr) and as an 8-bit sRGB PNG made from it:
+    both are found and sampled in linear terms (the PNG through the sRGB decoding)."""
+    import cv2
+
+    from calibrate.colour import srgb_encode_u8
+    from calibrate.exr import read_exr
+
+    dng = chart_dngs["overcast"][0]
+    exr = tmp_path / "c.exr"
+    assert main(["calibrate", "hdr", str(dng), "-o", str(exr)]) == 0
+    rgb, _ = read_exr(exr)
+    assert main(["calibrate", "colour", str(exr), "-o", str(tmp_path / "e.json"), "--reference", REF]) == 0
+    e = json.loads((tmp_path / "e.json").read_text())
+    white = float(np.array(e["patches"][18]["rgb"])[1])
+    png = tmp_path / "c.png"
+    cv2.imwrite(str(png), srgb_encode_u8(rgb * np.float32(0.8 / white))[..., ::-1])
+    assert main(["calibrate", "colour", str(png), "-o", str(tmp_path / "p.json"), "--reference", REF]) == 0
+    p = json.loads((tmp_path / "p.json").read_text())
+    assert e["input_encoding"] == "linear" and p["input_encoding"] == "srgb"
+    # the PNG's linearised patches are the EXR's, scaled (8-bit quantisation: ≤ 3 % on the light ones)
+    le, lp = np.array([r["rgb"] for r in e["patches"]]), np.array([r["rgb"] for r in p["patches"]])
+    k = lp[18, 1] / le[18, 1]
+    le = np.clip(le, 0, None)  # out-of-gamut (negative) Rec.709 channels are 0 in a PNG
+    err = np.abs(lp / k - le) / (le + 0.01 * le[18, 1])  # near-zero channels: 1 % of white absolute
+    assert np.median(err) < 0.01 and err.max() < 0.05, err
+    assert abs(p["delta_e"]["after"]["mean"] - e["delta_e"]["after"]["mean"]) < 0.3
