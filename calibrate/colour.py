@@ -26,7 +26,8 @@ patches to fix the exposure scale (then a perfect white diffuser lit like the ch
 Public objects
 --------------
 - :func:`calibrate_colour` (files → result dict, also written as colour.json + PNG)
-- :func:`load_linear` → :class:`LinearImage`; :func:`detect_chart` → :class:`ChartDetection`;
+- :func:`load_linear` → :class:`LinearImage`; :func:`detect_charts` / :func:`detect_chart` →
+  :class:`ChartDetection`;
   :func:`sample_patches`; :func:`fit_correction`; :func:`reference_xyz`
 - :class:`ColourCorrection` (``from_dict``, ``apply``, ``apply_planes``, ``apply_hdr``,
   ``applies_to``, ``summary``), :func:`load_correction`, :func:`session_correction` →
@@ -53,7 +54,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -306,11 +307,14 @@ def preview_u8(rgb: np.ndarray, clipped: np.ndarray | None = None, *, percentile
     return srgb_encode_u8(rgb * np.float32(0.9 / max(top, 1e-12)))
 
 
-def detect_chart(rgb: np.ndarray, clipped: np.ndarray | None = None, *, where: str = "image") -> ChartDetection:
-    """Find a ColorChecker Classic 24 with ``cv2.mcc`` on 8-bit previews of the linear data.
+def detect_charts(rgb: np.ndarray, clipped: np.ndarray | None = None, *, where: str = "image"
+                  ) -> list[ChartDetection]:
+    """Every ColorChecker Classic 24 ``cv2.mcc`` finds on 8-bit previews of the linear data,
+    lowest mcc cost first (a Passport shows two cards; a scene may hold look-alikes: the caller
+    checks each candidate's patches).
 
-    Two exposures of the preview are tried (the chart is often darker than the scene's
-    highlights); among every candidate mcc returns, the lowest mcc cost wins.
+    Previews at three exposures are tried in turn (the chart is often darker than the scene's
+    highlights) until one gives candidates.
 
     Raises
     ------
@@ -319,8 +323,7 @@ def detect_chart(rgb: np.ndarray, clipped: np.ndarray | None = None, *, where: s
     """
     import cv2
 
-    best: ChartDetection | None = None
-    n = 0
+    found: list[ChartDetection] = []
     for pct in (99.0, 90.0, 99.9):
         img = preview_u8(rgb, clipped, percentile=pct)
         scale = 1.0
@@ -337,20 +340,23 @@ def detect_chart(rgb: np.ndarray, clipped: np.ndarray | None = None, *, where: s
             continue
         for c in det.getListColorChecker():
             pts = np.asarray(c.getColorCharts(), np.float64).reshape(-1, 4, 2)
-            if pts.shape[0] != 24:
-                continue
-            n += 1
-            cand = ChartDetection(pts / scale, float(c.getCost()), "cv2.mcc (MCC24)")
-            if best is None or cand.cost < best.cost:
-                best = cand
-        if best is not None and pct == 99.0:
+            if pts.shape[0] == 24 and np.all(np.isfinite(pts)):
+                found.append(ChartDetection(pts / scale, float(c.getCost()), "cv2.mcc (MCC24)"))
+        if found:
             break
-    if best is None:
+    if not found:
         raise ColourCalibrationError(f"{where}: no ColorChecker Classic 24 found (cv2.mcc found no "
                                      f"chart; is it in the frame, in focus, ≥ 20 px a patch, not "
                                      f"clipped?)")
-    best.candidates = n
-    return best
+    found.sort(key=lambda d: d.cost)
+    for d in found:
+        d.candidates = len(found)
+    return found
+
+
+def detect_chart(rgb: np.ndarray, clipped: np.ndarray | None = None, *, where: str = "image") -> ChartDetection:
+    """The lowest-cost candidate of :func:`detect_charts`."""
+    return detect_charts(rgb, clipped, where=where)[0]
 
 
 # --------------------------------------------------------------------------- sampling
@@ -506,7 +512,8 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
                      reference: str = DEFAULT_REFERENCE, method: str = "cheung", degree: int = 2,
                      absolute: bool = False, white_balance: bool = False,
                      png: str | os.PathLike | None | bool = True,
-                     match: str | os.PathLike | None = None) -> dict[str, Any]:
+                     match: str | os.PathLike | None = None,
+                     progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Find, sample and fit the chart; write ``out`` (colour.json) and its PNG; return the dict.
 
     ``png``: True → beside ``out`` (``<stem>.png``), a path, or False/None for none.
@@ -521,25 +528,39 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
     if match is not None and (absolute or white_balance):
         raise ColourCalibrationError("--match: not with --absolute or --white-balance (the cameras are "
                                      "matched in their own, colorimetric, HDR units)")
+    def step(what: str) -> None:
+        if progress is not None:
+            progress(what)
+
     if match is not None:
         _read_other(match)  # validated before any work
+    step("reading / merging " + ", ".join(Path(p).name for p in paths))
     img = load_linear(paths)
     where = ", ".join(Path(p).name for p in img.source)
-    det = detect_chart(img.rgb, img.clipped, where=where)
-    samples = sample_patches(img.rgb, img.clipped, det)
+    step("finding the chart")
     names, _, _ = reference_xyz(reference)
-    bad = [names[i] for i in range(24) if samples.clipped[i] > MAX_CLIPPED_FRACTION or samples.pixels[i] < 4]
-    if bad:
-        raise ColourCalibrationError(f"{where}: the chart is clipped: {len(bad)} of 24 patches have "
-                                     f"clipped pixels ({', '.join(bad[:6])}{'…' if len(bad) > 6 else ''}): "
-                                     f"shoot it again less exposed (or bracket it)")
-    samples, det, turned = _orient(samples, det, reference)
+    problems: list[str] = []
+    chosen = None
+    for cand in detect_charts(img.rgb, img.clipped, where=where):
+        samples, det, turned = _orient(sample_patches(img.rgb, img.clipped, cand), cand, reference)
+        bad = [names[i] for i in range(24) if samples.clipped[i] > MAX_CLIPPED_FRACTION or samples.pixels[i] < 4]
+        neutral = samples.rgb[list(NEUTRALS)]
+        if bad:
+            problems.append(f"the chart is clipped: {len(bad)} of 24 patches have clipped pixels "
+                            f"({', '.join(bad[:6])}{'…' if len(bad) > 6 else ''}): shoot it again less "
+                            f"exposed (or bracket it)")
+        elif np.any(neutral[:, 1] <= 0) or not np.all(np.diff(neutral[:, 1]) < 0):
+            problems.append("the chart's grey ramp is not ordered white → black (a false detection, "
+                            "or a chart in deep shadow or flare): refused")
+        else:
+            chosen = (samples, det, turned)
+            break
+    if chosen is None:
+        raise ColourCalibrationError(f"{where}: {problems[0]}")
+    samples, det, turned = chosen
+    step("fitting")
     fit = fit_correction(samples.rgb, reference, method=method, degree=degree, absolute=absolute,
                          white_balance=white_balance)
-    neutral = samples.rgb[list(NEUTRALS)]
-    if np.any(neutral[:, 1] <= 0) or not np.all(np.diff(neutral[:, 1]) < 0):
-        raise ColourCalibrationError(f"{where}: the chart's grey ramp is not ordered white → black "
-                                     f"(a false detection or a chart in deep shadow/flare): refused")
     de_b, de_a = fit["delta_e_before"], fit["delta_e_after"]
     rows = []
     for i in range(24):
@@ -586,6 +607,7 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
     if match is not None:
         match_radiometry(res, match)
     if out is not None:
+        step("writing")
         _write_outputs(Path(out), res, img, det, png)
     return res
 

@@ -57,9 +57,14 @@ def cmd_colour(args) -> int:
 
     if args.degree != 2 and args.method != "finlayson":
         raise ColourCliError("--degree: only with --method finlayson")
-    res = calibrate_colour(args.images, args.out, reference=args.reference, method=args.method,
-                           degree=args.degree, absolute=args.absolute,
-                           white_balance=args.white_balance, png=not args.no_png, match=args.match)
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    with console.status("calibrate colour", spinner="dots") if console.is_terminal else _Quiet() as st:
+        res = calibrate_colour(args.images, args.out, reference=args.reference, method=args.method,
+                               degree=args.degree, absolute=args.absolute,
+                               white_balance=args.white_balance, png=not args.no_png, match=args.match,
+                               progress=lambda what: st.update(f"calibrate colour: {what}"))
     if args.json:
         print(dumps(res))
         return 0
@@ -75,3 +80,16 @@ def cmd_colour(args) -> int:
     for n in res["notes"]:
         print(f"  note: {n}", file=sys.stderr)
     return 0
+
+
+class _Quiet:
+    """A stand-in for rich's status when stderr is not a terminal."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, *_a, **_k) -> None:
+        pass
