@@ -20,6 +20,13 @@ Public objects
 - :func:`camera_to_rec709` (3×3 from a ColorMatrix), :func:`rec709_to_camera` (its inverse,
   used by the sensor model in ``sim``), :func:`camera_neutral` (the D65 camera white)
 - :func:`apply_matrix` (float32 (H, W, 3) × 3×3, in row chunks)
+- :func:`dng_color_matrix` (DNG 1.4 chapter 6: two illuminants interpolated in mired at the
+  scene white, ForwardMatrix, AnalogBalance, CameraCalibration; CCT and the Bradford
+  adaptation from colour-science), :data:`DNG_ILLUMINANT_CCT`
+
+The Rec.709 matrices stay hand-computed here (from the header chromaticities): importing
+colour-science costs seconds at every command start and every HDR merge needs them;
+tests/test_colour.py checks that they equal colour-science's.
 
 References
 ----------

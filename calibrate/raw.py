@@ -8,11 +8,15 @@ What is read, and from where (docs/hdr.md, "The pipeline"):
   mapped through ``color_desc`` to 0 = R, 1 = G, 2 = B; only 2×2 Bayer RGB sensors are merged;
 - **black** per CFA position (``black_level_per_channel`` by colour index) and the **white
   level** (``white_level``: the file's WhiteLevel / the camera maximum, not a data maximum);
-- the **colour matrix** XYZ (D65) → camera: the DNG ``ColorMatrix1``/``ColorMatrix2`` whose
-  CalibrationIlluminant is D65 (21), read from the TIFF tags (LibRaw only exposes its own
+- the **colour matrix** XYZ → camera, from the TIFF tags (LibRaw only exposes its own
   built-in table as ``rgb_xyz_matrix`` — all zero for cameras it does not list — and turns
-  the DNG matrix into a row-normalised camera → sRGB matrix that loses the scale we need);
-  else LibRaw's table (Adobe's D65 matrices); else none (the caller must supply one);
+  the DNG matrix into a row-normalised camera → sRGB matrix that loses the scale we need):
+  as the DNG specification (chapter 6) says when the file has two ``ColorMatrix`` tags,
+  ``ForwardMatrix``, ``AnalogBalance`` or ``CameraCalibration``
+  (:func:`calibrate.color.dng_color_matrix`: interpolated in mired at the scene white found
+  from ``AsShotNeutral``); a lone D65 ``ColorMatrix1`` as it is; else LibRaw's table (Adobe's
+  D65 matrices); else a lone non-D65 matrix with a one-line warning in ``notes``; else none
+  (the caller must supply one);
 - **as-shot neutral**: reciprocal of LibRaw's camera multipliers, G = 1 (recorded, not applied);
 - **exposure**: ExposureTime and FNumber as exact EXIF rationals (EXIF IFD, else IFD 0 as in
   Kodak KDC files), ISO from ISOSpeedRatings / PhotographicSensitivity; when EXIF has none,

@@ -371,3 +371,31 @@ def test_exr_and_srgb_inputs(chart_dngs, tmp_path, capsys):
     err = np.abs(lp / k - le) / (le + 0.01 * le[18, 1])  # near-zero channels: 1 % of white absolute
     assert np.median(err) < 0.01 and err.max() < 0.05, err
     assert abs(p["delta_e"]["after"]["mean"] - e["delta_e"]["after"]["mean"]) < 0.3
+
+
+def test_forward_matrix_and_single_d65_matrix():
+    """ForwardMatrix (DNG 1.2+) lands on D50; adapted back it must give the colorimetric matrix
+    of a camera calibrated at D65 and keep any scene's neutral on its white. A lone D65
+    ColorMatrix1 (the simulator's DNGs) is returned unchanged, so their HDR is as before."""
+    import colour
+
+    from calibrate.color import dng_color_matrix
+    from sim.sensor import CANON_5D_MARK_II_COLOR_MATRIX as C
+
+    d65 = colour.xy_to_XYZ([0.3127, 0.3290])
+    d50 = colour.xy_to_XYZ(colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D50"])
+    n65 = C @ d65
+    cat = colour.adaptation.matrix_chromatic_adaptation_VonKries(d65, d50, transform="Bradford")
+    fm = cat @ np.linalg.inv(C) @ np.diag(n65)  # what a raw converter writes for this camera
+    assert np.allclose(fm @ np.ones(3), d50, atol=1e-9)
+    # AsShotNeutral is stored normalised (G = 1): the matrix's overall scale is free (the merge's
+    # green-preserving scale cancels it), its shape must be C's
+    cm, info = dng_color_matrix(C, 21, as_shot_neutral=n65 / n65[1], forward_matrix_1=fm)
+    assert info["forward_matrix"] and np.allclose(cm / cm[1, 1], C / C[1, 1], atol=1e-9)
+    w = colour.xy_to_XYZ(colour.temperature.CCT_to_xy_CIE_D(5000))
+    nw = C @ w
+    cm_w, _ = dng_color_matrix(C, 21, as_shot_neutral=nw / nw[1], forward_matrix_1=fm)
+    white = np.linalg.solve(cm_w, nw)
+    assert np.allclose(white / white[1], w / w[1], atol=1e-9)
+    same, info = dng_color_matrix(C, 21)
+    assert np.array_equal(same, C) and info["weight_1"] == 1.0
