@@ -252,6 +252,11 @@ def test_apply_in_session(tmp_path, capsys, chart_dngs):
     assert sorted(c["camera"] for c in cal["colour"]) == ["Canon EOS 5D Mark II", "NIKON D700"]
     _, mp = read_exr(tmp_path / "c2" / cal["shots"]["0000"]["probe"]["file"])
     assert np.allclose(np.array(mp["colourMatrix"]).reshape(3, 3), doc["matrix"])
+    # --colour names the files instead (here: the structure camera's only)
+    assert main(["calibrate", "session", str(s), "--no-lighting", "-o", str(tmp_path / "c4"),
+                 "--colour", str(s / "colour.json")]) == 0
+    cal = json.loads((tmp_path / "c4" / "calibration.json").read_text())
+    assert [c["camera"] for c in cal["colour"]] == ["Canon EOS 5D Mark II"]
     # two corrections for one camera: one line, nothing written
     (s / "colour" / "again.json").write_text(json.dumps(doc))
     capsys.readouterr()
