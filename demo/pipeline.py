@@ -7,9 +7,13 @@
    an overcast one.
 2. **calibrate** — ``unlight calibrate session``: every bracket → HDR, every probe → sky
    env + sun.
-3. **solve** — the camera poses are known from the virtual rig (the session's shot records);
-   ``unlight solve`` recovers the albedo; ``unlight relight`` renders it under a sunset.
-4. **report** — ``DIR/report.html``: photos, recovered skies with the sun marked, the
+3. **scene** — the camera poses: the virtual rig knows them (the session's shot records),
+   written as a poses folder in the world frame (:func:`true_poses`); ``unlight scene build``
+   matches them to the session's photos, undistorts the HDRs, orients the lighting and writes
+   ``scene/scene.json`` — the command a field team runs on its own poses (docs/field-guide.md);
+4. **solve** — ``unlight solve`` recovers the albedo; ``unlight relight`` renders it under a
+   sunset.
+5. **report** — ``DIR/report.html``: photos, recovered skies with the sun marked, the
    diffuse sphere observed vs predicted, the albedo recovered vs truth and its error map, the
    convergence plot, the relit building, accuracies and timings — checked against the
    virtual world's ground truth.
@@ -18,7 +22,7 @@ Each stage runs as the command a user would type (a subprocess of this Python), 
 exercises exactly the command line; the ground truth comes from :class:`sim.world.VirtualWorld`
 built with the same seed and quality (its renders are cached on disk, never made twice).
 
-Public objects: :func:`run_demo`, :data:`PROFILES`, :data:`RIG`.
+Public objects: :func:`run_demo`, :func:`true_poses`, :data:`POSES`, :data:`PROFILES`, :data:`RIG`.
 """
 
 from __future__ import annotations
@@ -44,6 +48,43 @@ PROFILES: dict[str, dict[str, Any]] = {
     "default": {"quality": "default", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.5,
                 "relight": "sunset"},
 }
+
+
+#: where the demo's poses come from → the function writing the poses folder (frame "world"
+#: or aligned by scene build's --gcp); ``sfm`` (pycolmap on the virtual photos, aligned by
+#: sim.gcp's targets) plugs in here
+POSES: dict[str, Any] = {}
+
+
+def true_poses(session: Path, out: Path, world) -> dict[str, Any]:
+    """The virtual rig's known structure poses (the session's shot records) as a poses folder.
+
+    Returns ``{"poses": out, "gcp": None}`` (``scene build`` arguments: these poses are in
+    the world frame, nothing to align).
+
+    Raises
+    ------
+    DemoError
+        A shot without a known structure camera.
+    """
+    from rigs.session import load_session
+    from scene.poses import write_poses
+
+    state = load_session(session)
+    cams = {}
+    for s in range(world.n_shots):
+        cam = (state.shots.get(s, {}).get("cameras") or {}).get("structure")
+        if cam is None:
+            raise DemoError(f"demo: the session has no known structure camera for shot {s}")
+        cams[f"{s:04d}"] = cam
+    if out.exists():
+        shutil.rmtree(out)
+    write_poses(out, cams, report={"frame": "world", "source": "the virtual rig's known poses "
+                                   "(session shot records)"})
+    return {"poses": out, "gcp": None}
+
+
+POSES["true"] = true_poses
 
 
 # --------------------------------------------------------------------------------------
@@ -135,7 +176,6 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     """
     from rich.console import Console
 
-    from demo.scene import write_scene
     from rigs.atomic import atomic_write_json
     from rigs.jsonio import to_jsonable
     from rigs.model import load_rig
@@ -174,7 +214,16 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     # 3. scene.json from the calibrated session and the known poses, then solve --------------
     with st.timed("ground truth"):
         truth = world.write_ground_truth(out / "truth")
-    scene_path, scene_info = write_scene(out, session, calibrated, world, profile)
+    poses = POSES["true"](session, out / "poses", world)
+    tw = max(8, int(round(world.albedo.shape[1] * profile["texture_scale"])))
+    th = max(8, int(round(world.albedo.shape[0] * profile["texture_scale"])))
+    if tw != th:
+        raise DemoError(f"demo: the ground-truth albedo is not square ({tw}x{th} at the profile's scale)")
+    st.run("scene", ["scene", "build", str(session), "--mesh", str(truth["mesh"]), "--poses", str(poses["poses"]),
+                     *(["--gcp", str(poses["gcp"])] if poses.get("gcp") else []),
+                     "--texture", str(tw), "-o", str(out / "scene")])
+    scene_path = out / "scene" / "scene.json"
+    scene_info = _scene_info(out / "scene", calibrated)
     solve_dir = out / "solve"
     st.run("solve", ["solve", str(scene_path), "-o", str(solve_dir), "--iterations",
                      str(profile["iterations"]), "--spp", str(profile["spp"])])
@@ -220,6 +269,17 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     atomic_write_json(out / "demo.json", to_jsonable(_without_arrays(summary)))
     print_summary(con, metrics, st.timings, report_path, check)
     return summary
+
+
+def _scene_info(scene_dir: Path, calibrated: Path) -> dict[str, Any]:
+    """What the report needs of the built scene: ``{"texture": (w, h), "photos": n,
+    "calibration": calibration.json, "build": build.json}``."""
+    from rigs.jsonio import read_json
+
+    build = read_json(scene_dir / "build.json", error=DemoError, what="scene build report")
+    cal = read_json(calibrated / "calibration.json", error=DemoError, what="calibration report")
+    return {"texture": tuple(build["texture"]), "photos": int(build["n_photos"]), "calibration": cal,
+            "build": build}
 
 
 def _without_arrays(x: Any) -> Any:

@@ -100,13 +100,20 @@ class Triangulated:
     reprojection_px: tuple[float, ...]  # of the triangulated point, per pick
 
 
-def triangulate(cameras: dict[str, Camera], gcp: GroundControlPoint) -> Triangulated:
+#: the widest angle between a GCP's rays must be at least this (rays from one viewpoint — the
+#: same camera position under another lighting — meet anywhere along their line)
+MIN_RAY_ANGLE_DEG = 2.0
+
+
+def triangulate(cameras: dict[str, Camera], gcp: GroundControlPoint, *,
+                min_ray_angle_deg: float = MIN_RAY_ANGLE_DEG) -> Triangulated:
     """One GCP from its picks (DLT, then refined). Picks in photos with no camera are ignored.
 
     Raises
     ------
     AlignError
-        Fewer than 2 picks in photos that have a camera, or the point behind a camera.
+        Fewer than 2 picks in photos that have a camera, rays that meet at less than
+        ``min_ray_angle_deg`` (no baseline), or the point behind a camera.
     """
     picks = [p for p in gcp.picks if p.photo in cameras]
     if len(picks) < 2:
@@ -116,6 +123,12 @@ def triangulate(cameras: dict[str, Camera], gcp: GroundControlPoint) -> Triangul
     cams = [cameras[p.photo] for p in picks]
     uv = np.array([[p.u, p.v] for p in picks])
     X = refine_point(cams, uv, triangulate_dlt(cams, uv))
+    rays = np.array([X - c.position for c in cams])
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+    widest = float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+    if not widest >= min_ray_angle_deg:
+        raise AlignError(f"GCP {gcp.name} (line {gcp.line}): its rays meet at {widest:.2f}° "
+                         f"(< {min_ray_angle_deg:g}°): pick it in photos from viewpoints farther apart")
     depth = np.array([c.project(X)[1][0] for c in cams])
     if np.any(depth <= 0):
         bad = ", ".join(p.photo for p, d in zip(picks, depth) if d <= 0)
@@ -148,8 +161,8 @@ class Alignment:
     ----------
     similarity : Similarity — reconstruction frame → world
     gcps : per GCP ``{"name", "residual_m", "picks", "triangulation_px"}``
-    photos : per photo stem ``{"rms_px", "max_px", "picks"}`` — the surveyed GCPs through the
-        aligned cameras
+    photos : per photo stem ``{"rms_px", "max_px", "picks"}`` — every surveyed GCP picked in
+        it (triangulated or not) through the aligned camera
     skipped : GCPs left out (fewer than 2 usable picks), with the reason
     """
 
@@ -212,7 +225,7 @@ def align_to_gcps(cameras: dict[str, Camera], gcps: list[GroundControlPoint], *,
     rows = [{"name": g.name, "residual_m": float(np.linalg.norm(m - g.world)), "picks": len(t.photos),
              "triangulation_px": float(max(t.reprojection_px))} for (g, t), m in zip(tri, moved)]
     aligned = {k: sim.apply_camera(c) for k, c in cameras.items()}
-    return Alignment(sim, rows, _photo_errors(aligned, [g for g, _ in tri]), skipped)
+    return Alignment(sim, rows, _photo_errors(aligned, gcps), skipped)
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, *, seed: int = 0,

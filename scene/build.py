@@ -159,7 +159,6 @@ def _import_mesh(path: str | os.PathLike[str], out_dir: Path, **opts: Any) -> Im
                          f"(GLB and other formats: convert first)")
     if not src.is_file():
         raise BuildError(f"{src}: no such mesh file")
-    _run_solve_check("mesh", src)
     try:
         tm = trimesh.load(str(src), process=False, force="mesh")
     except Exception as exc:  # noqa: BLE001 - trimesh raises anything from its parsers
@@ -173,16 +172,14 @@ def _import_mesh(path: str | os.PathLike[str], out_dir: Path, **opts: Any) -> Im
         raise BuildError(f"{src}: {int(bad.sum())} of {len(V)} vertices are NaN or infinite "
                          f"(first: vertex {int(np.flatnonzero(bad)[0])})")
     uv = getattr(tm.visual, "uv", None)
-    uv = None if uv is None else np.asarray(uv, np.float64)
+    if uv is None or len(uv) != len(V):
+        raise BuildError(f"{src}: the mesh has no per-vertex UVs (the solver needs a texture atlas): "
+                         f"run 'unlight scene unwrap {src} -o MESH_UV.ply --texel-size M' first")
+    uv = np.asarray(uv, np.float64)
     out_dir.mkdir(parents=True, exist_ok=True)
     dst = out_dir / f"mesh{ext}"
     shutil.copyfile(src, dst)
     return ImportedMesh(dst, V, F, uv, Similarity.identity())
-
-
-def _check_mesh_header(p: Path) -> None:
-    """The solver's check (solve.io.check_mesh), run in a child process: faces and UVs present."""
-    _run_solve_check("mesh", p)
 
 
 def _run_solve_check(kind: str, p: Path) -> None:
@@ -597,7 +594,7 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.building-", dir=parent))
     try:
         report = _build_into(tmp, state=state, rig=rig, s_dir=s_dir, cal_dir=cal_dir, poses_dir=poses_dir,
-                             cams=cams, rep=rep, matched=matched, mesh=Path(mesh), gcps=gcps,
+                             cams=cams, rep=rep, matched=matched, index=index, mesh=Path(mesh), gcps=gcps,
                              gcp_src=os.fspath(gcp) if gcp else None, icp=icp, tex=tex,
                              masks=Path(masks) if masks is not None else None,
                              max_px=float(max_reprojection_px), probe_yaw_deg=probe_yaw_deg,
@@ -626,8 +623,24 @@ def _replace_dir(tmp: Path, out_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _picks_by_pose_stem(g, matched: dict[str, SessionPhoto], index: dict[str, SessionPhoto]):
+    """``g``'s picks with each photo named by its poses stem: a pick may name the photo by any
+    of the session's names for it (``0004``, ``0004_02``, ``IMG_0042``); unknown names stay."""
+    from scene.gcp import Pick
+
+    by_shot = {(ph.shot, ph.camera): stem for stem, ph in matched.items()}
+    out = []
+    for p in g.picks:
+        if p.photo not in matched and p.photo in index:
+            ph = index[p.photo]
+            p = Pick(by_shot.get((ph.shot, ph.camera), p.photo), p.u, p.v)
+        out.append(p)
+    return tuple(out)
+
+
 def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir: Path, cams: dict[str, Camera],
-                rep: dict, matched: dict[str, SessionPhoto], mesh: Path, gcps, gcp_src, icp: bool,
+                rep: dict, matched: dict[str, SessionPhoto], index: dict[str, SessionPhoto], mesh: Path, gcps,
+                gcp_src, icp: bool,
                 tex: int | None, masks: Path | None, max_px: float, probe_yaw_deg: float | None,
                 mesh_options: dict, tick) -> dict[str, Any]:
     from rigs.atomic import atomic_write_json
@@ -644,7 +657,8 @@ def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir:
         from scene.align import align_to_gcps, icp_refine
         from scene.gcp import GroundControlPoint
 
-        world_gcps = [GroundControlPoint(g.name, m.to_world.apply(g.world)[0], g.picks, g.line) for g in gcps]
+        world_gcps = [GroundControlPoint(g.name, m.to_world.apply(g.world)[0], _picks_by_pose_stem(g, matched, index),
+                                         g.line) for g in gcps]
         al = align_to_gcps(cams, world_gcps, source=str(gcp_src))
         sim = al.similarity
         report["alignment"] = al.to_dict()

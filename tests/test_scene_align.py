@@ -106,6 +106,17 @@ def test_triangulation_needs_two_picks():
         triangulate(cams, g)
 
 
+def test_one_viewpoint_is_no_baseline():
+    """The same viewpoint under two lightings: the rays coincide, the point is refused."""
+    cams = _true_cameras(2)
+    same = {"a": cams["IMG_0000"], "b": cams["IMG_0000"]}
+    X = np.array([1.0, 2.0, 0.5])
+    uv = same["a"].project(X)[0][0]
+    g = GroundControlPoint("p", X, (Pick("a", *uv), Pick("b", *(uv + 0.3))), 5)
+    with pytest.raises(AlignError, match=r"GCP p \(line 5\): its rays meet at 0\.00° \(< 2°\)"):
+        triangulate(same, g)
+
+
 def test_collinear_gcps_refused(temple):
     true = _true_cameras()
     pts = [np.array([x, 1.0, 3.5]) for x in (-6.0, -2.0, 2.0, 6.0)]  # along the south stylobate edge
