@@ -219,7 +219,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     th = max(8, int(round(world.albedo.shape[0] * profile["texture_scale"])))
     if tw != th:
         raise DemoError(f"demo: the ground-truth albedo is not square ({tw}x{th} at the profile's scale)")
-    st.run("scene", ["scene", "build", str(session), "--mesh", str(truth["mesh"]), "--poses", str(poses["poses"]),
+    st.run("scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(truth["mesh"]),
+                     "--poses", str(poses["poses"]),
                      *(["--gcp", str(poses["gcp"])] if poses.get("gcp") else []),
                      "--texture", str(tw), "-o", str(out / "scene")])
     scene_path = out / "scene" / "scene.json"

@@ -286,7 +286,7 @@ def undistort_photo(src_exr: Path, cam: Camera, dst_exr: Path, *, mask: np.ndarr
     channels: dict[str, np.ndarray] = {}
     for k, ch in out_ch.items():
         channels[k] = ch > 0.5 if k in ("clipped", "mask") else ch
-    attrs = {k: v for k, v in meta.items() if isinstance(v, (int, float, str))}
+    attrs = {k: v for k, v in meta.items() if k != "chromaticities"}  # write_exr sets Rec.709
     attrs["undistorted"] = 1
     attrs["unlight_resampled_from"] = (f"{cam.width}x{cam.height} fx={cam.fx:.6g} fy={cam.fy:.6g} "
                                        f"dist={[round(float(d), 8) for d in cam.dist]}")
@@ -454,7 +454,7 @@ def _write_lighting(entry: dict[str, Any], dst: Path) -> dict[str, Any]:
         rot = rotate_env(env, R)
         out_ch = {k: rotate_env(np.asarray(v, np.float32)[..., None], R)[..., 0] for k, v in chans.items()}
         out_ch = {k: (v > 0.5 if k == "mask" else v) for k, v in out_ch.items()}
-        attrs = {k: v for k, v in meta.items() if isinstance(v, (int, float, str))}
+        attrs = {k: v for k, v in meta.items() if k != "chromaticities"}  # write_exr sets Rec.709
         attrs["unlight_probe_yaw_deg"] = float(yaw)
         write_exr(dst / "env.exr", np.maximum(rot, 0), attributes=attrs, channels=out_ch or None)
         if sun_src is not None:
@@ -589,6 +589,7 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
     if icp and not (poses_dir / POINTS).is_file():
         raise BuildError(f"{poses_dir}: --icp needs the sparse points {POINTS}")
 
+    _check_out(out_dir, [s_dir, cal_dir, poses_dir, Path(mesh).parent] + ([Path(masks)] if masks else []))
     parent = out_dir.resolve().parent
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.building-", dir=parent))
@@ -607,6 +608,22 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return report
+
+
+def _check_out(out_dir: Path, inputs: list[Path]) -> None:
+    """``out_dir`` may be replaced: it is not an input (or holds one), and it is absent, empty
+    or a scene folder of an earlier build (its scene.json)."""
+    o = out_dir.resolve()
+    for p in inputs:
+        r = p.resolve()
+        if r == o or o in r.parents:
+            raise BuildError(f"{out_dir}: -o must not be (or contain) an input ({p}): it is replaced")
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise BuildError(f"{out_dir}: exists and is not a folder")
+        if any(out_dir.iterdir()) and not (out_dir / "scene.json").is_file():
+            raise BuildError(f"{out_dir}: exists and is not a scene folder (no scene.json): refusing to "
+                             f"replace it")
 
 
 def _replace_dir(tmp: Path, out_dir: Path) -> None:

@@ -129,7 +129,7 @@ def gcp_picks(mesh, cameras: dict[str, Camera], *, noise_px: float = PICK_NOISE_
         for stem, cam in cameras.items():
             if not vis[stem][i]:
                 continue
-            uv = cam.project(X)[0][0] + rng.normal(0.0, noise_px, 2) * (noise_px > 0)
+            uv = cam.project(X)[0][0] + rng.normal(0.0, noise_px, 2)
             picks.append(Pick(stem, float(uv[0]), float(uv[1])))
         if picks:
             out.append(GroundControlPoint(name, np.asarray(X, np.float64), tuple(picks), i + 1))

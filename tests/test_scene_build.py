@@ -46,9 +46,9 @@ def _spot_image(cam: Camera, sigma_px=2.5) -> np.ndarray:
 
 
 def make_session(root: Path, cams: dict[int, Camera], *, probe_known=True, yaw_deg=0.0,
-                 sun_noise_deg=0.0) -> tuple[Path, Path]:
+                 sun_noise_deg=0.0, hdr_width: int | None = None) -> tuple[Path, Path]:
     """A calibrated virtual session with one structure photo per entry of ``cams`` (shot →
-    Camera, as shot); returns (session, mesh)."""
+    Camera, as shot; the HDR ``hdr_width`` wide, default the camera's); returns (session, mesh)."""
     from calibrate.exr import write_exr
     from rigs.atomic import atomic_write_json
     from rigs.lighting import Sun, save_sun
@@ -66,7 +66,8 @@ def make_session(root: Path, cams: dict[int, Camera], *, probe_known=True, yaw_d
     S.mkdir(parents=True)
     cal = S / "calibrated"
     j = Journal(S / "journal.jsonl")
-    j.append({"type": "session", "version": 1, "rig": rig.to_dict(), "plan": "sunny", "shots": len(cams)})
+    j.append({"type": "session", "version": 1, "rig": rig.to_dict(), "plan": "sunny", "shots": len(cams),
+               "simulate": True, "quality": "test", "seed": 0})
     R = rotation_y(-yaw_deg)  # world → the probe's frame
     rng = np.random.default_rng(3)
     for shot, cam in cams.items():
@@ -88,7 +89,7 @@ def make_session(root: Path, cams: dict[int, Camera], *, probe_known=True, yaw_d
                           "object": {"filename": f"IMG_{role[0]}{shot:02d}{frame}.CR2"}})
                 j.append({"type": "saved", **base, "file": raw_path(role, shot, frame, "dng"),
                           "sha256": "0" * 64, "size": 1, "ext": "dng"})
-        img = _spot_image(cam)
+        img = _spot_image(cam if hdr_width is None else cam.scaled(hdr_width / cam.width))
         clipped = np.zeros(img.shape[:2], bool)
         clipped[:2, :2] = True
         write_exr(cal / "hdr" / "structure" / f"{shot:04d}.exr", img, channels={"clipped": clipped})
@@ -214,6 +215,27 @@ def test_gcp_alignment_and_icp(tmp_path):
         got = json.loads((tmp_path / "SCENE" / "cameras" / f"{k:04d}.json").read_text())
         pos = np.asarray(got["world_from_camera"])[:3, 3]
         assert np.linalg.norm(pos - c.position) < 0.05
+
+
+def test_sim_gcp_then_build_via_cli(tmp_path):
+    """The worked example of docs/field-guide.md at test size: ``sim gcp`` (targets, picks, a
+    mesh and poses in an SfM frame) → ``scene build --gcp --icp``."""
+    cams = {k: _camera(k, 1920, 1280) for k in range(3)}
+    S, _ = make_session(tmp_path, cams, hdr_width=HDR_W)
+    r = _cli("sim", "gcp", S, "-o", tmp_path / "gcp.csv", "--mesh-out", tmp_path / "temple.ply",
+             "--poses-out", tmp_path / "POSES", "--seed", 4)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "POSES" / "poses.json").read_text())["frame"] == "sfm"
+    r = _cli("scene", "build", S, "--mesh", tmp_path / "temple.ply", "--poses", tmp_path / "POSES",
+             "--gcp", tmp_path / "gcp.csv", "--icp", "--texture", 64, "-o", tmp_path / "SCENE", "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["alignment"]["rms_m"] < 0.02 and rep["icp"]["rms_after_m"] < 0.02
+    for k, c in cams.items():
+        got = json.loads((tmp_path / "SCENE" / "cameras" / f"{k:04d}.json").read_text())
+        assert np.linalg.norm(np.asarray(got["world_from_camera"])[:3, 3] - c.position) < 0.03
+    r = _cli("sim", "gcp", tmp_path / "nowhere", "-o", tmp_path / "g2.csv")
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and not (tmp_path / "g2.csv").exists()
 
 
 @pytest.mark.parametrize("yaw", [37.3, -141.0])
@@ -344,3 +366,11 @@ def test_bad_sfm_poses_without_gcps(small_session, tmp_path):
     out = tmp_path / "SCENE"
     r = _cli("scene", "build", S, "--mesh", mesh, "--poses", poses, "-o", out)
     _fails(r, r"reconstruction's own frame .* give --gcp gcp\.csv", out)
+
+
+def test_bad_out_is_the_session(small_session, tmp_path):
+    root, S, mesh, cams = small_session
+    poses = _poses(tmp_path, {f"{k:04d}": c for k, c in cams.items()})
+    r = _cli("scene", "build", S, "--mesh", mesh, "--poses", poses, "-o", S)
+    assert r.returncode == 1 and "-o must not be (or contain) an input" in r.stderr, r.stderr
+    assert (S / "journal.jsonl").is_file() and (S / "calibrated" / "calibration.json").is_file()
