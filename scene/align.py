@@ -14,7 +14,9 @@ more photos, fix it:
    coincident are refused: a rotation about the line is left free);
 3. **check** — per GCP, the residual in metres (aligned triangulation vs survey); per pick,
    the reprojection error in pixels of the *surveyed* point through the *aligned* camera —
-   what the solver will see: a photo whose RMS is over the threshold is refused by name;
+   what the solver will see: a photo whose RMS is over the threshold is refused by name, and
+   the fit is repeated without it (:func:`align_refusing`: one badly registered photo must
+   not bend the alignment of the others);
 4. **ICP** (optional) — the aligned sparse points (``POSES/points.ply``) are pulled onto the
    mesh surface (ICP against dense, area-uniform surface samples in a ``scipy.spatial.cKDTree``,
    point-to-plane: each point is paired with its foot on the nearest sample's face plane;
@@ -23,6 +25,7 @@ more photos, fix it:
    before/after RMS distance says how well the reconstruction sits on the mesh.
 
 Public objects: :func:`triangulate`, :func:`align_to_gcps` → :class:`Alignment`,
+:func:`align_refusing` (a photo that the fit cannot explain set aside),
 :func:`icp_refine` → :class:`IcpResult`, :func:`surface_samples`, :func:`reprojection_errors`,
 :class:`AlignError`.
 """
@@ -181,7 +184,7 @@ class Alignment:
                 "photos": self.photos, "skipped": self.skipped}
 
 
-def _photo_errors(cameras: dict[str, Camera], gcps: list[GroundControlPoint]) -> dict[str, dict[str, Any]]:
+def photo_errors(cameras: dict[str, Camera], gcps: list[GroundControlPoint]) -> dict[str, dict[str, Any]]:
     out = {}
     for stem, errs in reprojection_errors(cameras, gcps).items():
         e = np.array([x for _, x in errs])
@@ -225,7 +228,50 @@ def align_to_gcps(cameras: dict[str, Camera], gcps: list[GroundControlPoint], *,
     rows = [{"name": g.name, "residual_m": float(np.linalg.norm(m - g.world)), "picks": len(t.photos),
              "triangulation_px": float(max(t.reprojection_px))} for (g, t), m in zip(tri, moved)]
     aligned = {k: sim.apply_camera(c) for k, c in cameras.items()}
-    return Alignment(sim, rows, _photo_errors(aligned, gcps), skipped)
+    return Alignment(sim, rows, photo_errors(aligned, gcps), skipped)
+
+
+def align_refusing(cameras: dict[str, Camera], gcps: list[GroundControlPoint], max_px: float, *,
+                   source: str = "gcp") -> tuple[Alignment, dict[str, float]]:
+    """:func:`align_to_gcps`, leaving out the photos whose picks the alignment cannot explain.
+
+    A photo with a wrong pose (a bad SfM registration) would bend the fit for all: while the
+    worst photo's reprojection RMS is over ``max_px``, the photo without which the others fit
+    best is set aside and the fit repeated (as long as 2 photos and 3 GCPs remain, and it
+    helps). The result's ``photos`` covers
+    every photo (the set-aside ones measured with the final similarity).
+
+    Returns
+    -------
+    (Alignment, {stem: RMS px} of the photos over ``max_px`` under the final similarity)
+    """
+    used = dict(cameras)
+    al = align_to_gcps(used, gcps, source=source)
+
+    def worst(a: Alignment) -> float:
+        return max((v["rms_px"] for v in a.photos.values()), default=0.0)
+
+    while len(used) > 2 and worst(al) > max_px:
+        # leave one out: the photo without which the others fit best (the worst-fitting photo
+        # is often a good one that the bad one pulled away)
+        best = None
+        for k in used:
+            trial = {q: c for q, c in used.items() if q != k}
+            try:
+                a = align_to_gcps(trial, gcps, source=source)
+            except AlignError:
+                continue
+            a.photos = {q: v for q, v in a.photos.items() if q != k}
+            if best is None or worst(a) < worst(best[1]):
+                best = (k, a)
+        if best is None or worst(best[1]) >= worst(al):
+            break
+        used = {q: c for q, c in used.items() if q != best[0]}
+        al = best[1]
+    aligned = {k: al.similarity.apply_camera(c) for k, c in cameras.items()}
+    al.photos = photo_errors(aligned, gcps)
+    over = {k: v["rms_px"] for k, v in al.photos.items() if v["rms_px"] > max_px}
+    return al, over
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, *, seed: int = 0,

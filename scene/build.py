@@ -671,12 +671,12 @@ def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir:
     # alignment ---------------------------------------------------------------------------
     refused: dict[str, str] = {}
     if gcps is not None:
-        from scene.align import align_to_gcps, icp_refine
+        from scene.align import photo_errors, align_refusing, icp_refine
         from scene.gcp import GroundControlPoint
 
         world_gcps = [GroundControlPoint(g.name, m.to_world.apply(g.world)[0], _picks_by_pose_stem(g, matched, index),
                                          g.line) for g in gcps]
-        al = align_to_gcps(cams, world_gcps, source=str(gcp_src))
+        al, over = align_refusing(cams, world_gcps, max_px, source=str(gcp_src))
         sim = al.similarity
         report["alignment"] = al.to_dict()
         if icp:
@@ -684,14 +684,14 @@ def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir:
             res = icp_refine(sim, pts, m.vertices, m.faces)
             sim = res.similarity
             report["icp"] = res.to_dict()
-            from scene.align import _photo_errors
-
-            report["alignment"]["photos_after_icp"] = _photo_errors(
-                {k: sim.apply_camera(c) for k, c in cams.items()}, world_gcps)
+            after = photo_errors({k: sim.apply_camera(c) for k, c in cams.items()}, world_gcps)
+            report["alignment"]["photos_after_icp"] = after
+            over = {k: v["rms_px"] for k, v in after.items() if v["rms_px"] > max_px}
         cams = {k: sim.apply_camera(c) for k, c in cams.items()}
         photo_err = report["alignment"].get("photos_after_icp", al.photos)
-        for stem, e in photo_err.items():
-            if stem in cams and e["rms_px"] > max_px:
+        for stem in over:
+            if stem in cams:
+                e = photo_err[stem]
                 refused[stem] = (f"GCP reprojection RMS {e['rms_px']:.2f} px over {e['picks']} picks > "
                                  f"--max-reprojection-px {max_px:g}")
     for stem, info in (rep.get("photos") or {}).items():

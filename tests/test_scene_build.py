@@ -374,3 +374,37 @@ def test_bad_out_is_the_session(small_session, tmp_path):
     r = _cli("scene", "build", S, "--mesh", mesh, "--poses", poses, "-o", S)
     assert r.returncode == 1 and "-o must not be (or contain) an input" in r.stderr, r.stderr
     assert (S / "journal.jsonl").is_file() and (S / "calibrated" / "calibration.json").is_file()
+
+
+def test_photo_over_the_reprojection_threshold_refused(tmp_path):
+    """A photo whose pose is 0.4° off (its SfM registration went wrong) is refused by name;
+    the others make the scene."""
+    from scene.build import build_scene
+    from scene.probe import rotation_y
+    from sim.building import build_temple
+    from sim.gcp import write_temple_gcp_csv
+
+    big = {k: _camera(k, 1920, 1280) for k in range(4)}
+    S, mesh = make_session(tmp_path, big, hdr_width=HDR_W)
+    stems = {f"{k:04d}": c for k, c in big.items()}
+    gcp = write_temple_gcp_csv(tmp_path / "gcp.csv", build_temple("low"), stems, noise_px=0.3, seed=2)
+    bad = stems["0003"]
+    M = bad.world_from_camera.copy()
+    M[:3, :3] = rotation_y(0.4) @ M[:3, :3]
+    posed = dict(stems, **{"0003": Camera(bad.width, bad.height, bad.K, M)})
+    poses = _poses(tmp_path, posed, frame="sfm")
+    rep = build_scene(S, mesh=mesh, poses=poses, out=tmp_path / "SCENE", gcp=gcp, texture=64,
+                      max_reprojection_px=3.0)
+    print({k: round(v["rms_px"], 2) for k, v in rep["alignment"]["photos"].items()})
+    assert list(rep["refused"]) == ["0003"] and "GCP reprojection RMS" in rep["refused"]["0003"]
+    assert rep["n_photos"] == 3 and not (tmp_path / "SCENE" / "photos" / "0003.exr").exists()
+
+
+def test_shot_time_sources():
+    from scene.probe import shot_time
+
+    assert shot_time({"time": "2004-06-15T09:30:00+03:00"}).isoformat() == "2004-06-15T09:30:00+03:00"
+    t = shot_time({}, utc_offset_h=3, exif_datetime="2004:06:15 09:32:05")
+    assert t.isoformat() == "2004-06-15T09:32:05+03:00"
+    assert shot_time({"time": "2004-06-15T09:30:00"}) is None  # no UTC offset: not a time
+    assert shot_time({}, exif_datetime="2004:06:15 09:32:05") is None  # no site offset
