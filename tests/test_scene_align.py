@@ -142,3 +142,26 @@ def test_icp_pulls_points_onto_the_mesh(temple):
     assert res.rms_after_m < 0.5 * res.rms_before_m
     err = max(np.linalg.norm(res.similarity.apply(pts_sfm[:50]) - pts_world[:50], axis=1))
     assert err < 0.02, err
+
+
+def test_gcp_csv_reading(tmp_path):
+    from scene.gcp import GcpError, read_gcp_csv, write_gcp_csv
+
+    p = tmp_path / "gcp.csv"
+    p.write_text("# surveyed 2004-06-15, total station\nname,X,Y,Z,photo,u,v\n\n"
+                 "a, 1000, 2000, -500, IMG_0001, 10.5, 20.25, IMG_0002, 30, 40,\n"
+                 "b,0,0,0,IMG_0001,1,2\n")
+    g = read_gcp_csv(p, units="mm")
+    assert [x.name for x in g] == ["a", "b"] and g[0].line == 4
+    assert np.allclose(g[0].world, [1.0, 2.0, -0.5]) and len(g[0].picks) == 2
+    assert g[0].picks[0] == Pick("IMG_0001", 10.5, 20.25)
+    back = read_gcp_csv(write_gcp_csv(tmp_path / "out.csv", g))
+    assert np.allclose(back[0].world, g[0].world) and back[0].picks == g[0].picks
+    for body, msg in [("a,1,2,3,IMG_1,1,2,IMG_2,3\n", r":1: a: picks come in threes"),
+                      ("a,1,2,3,IMG_1,1,2\na,1,2,3,IMG_1,1,2\n", r":2: a: duplicate point name \(also on line 1\)"),
+                      ("a,1,2,3,IMG_1,nan,2\n", r":1: a: pick 1 \(IMG_1\): u, v = 'nan', '2' are not finite"),
+                      ("a,1,2,3\n", r":1: expected name, X, Y, Z, then at least one photo, u, v pick"),
+                      ("# nothing\n", r"no ground control points")]:
+        p.write_text(body)
+        with pytest.raises(GcpError, match=msg):
+            read_gcp_csv(p)
