@@ -17,8 +17,12 @@ Every number in the report is measured here, against :class:`sim.world.VirtualWo
 - **Relight**: the sunset render of the recovered albedo against the same render of the true
   albedo.
 
-Public objects: :func:`measure`, :func:`albedo_accuracy`, :data:`TARGETS`,
-:data:`MIN_PART_TEXELS`.
+The verdicts are honest: ``ok`` is true only when every target is met (``targets_met`` says
+how many of how many); the quick demo has its own targets (:data:`QUICK_TARGETS`, the reason
+in :data:`QUICK_TARGETS_NOTE`), stated in the report and demo.json.
+
+Public objects: :func:`measure`, :func:`albedo_accuracy`, :func:`targets_for`, :data:`TARGETS`,
+:data:`QUICK_TARGETS`, :data:`MIN_PART_TEXELS`.
 """
 
 from __future__ import annotations
@@ -39,8 +43,23 @@ TARGETS = {
     "hdr_median": 0.01, "hdr_p95": 0.04, "sun_angle_deg": 0.25, "sun_irradiance": 0.03,
     "sky_median": 0.03, "albedo_median": 0.02, "albedo_p90": 0.08, "coverage": 0.90,
 }
+#: the quick demo's targets: the same, except where its size alone limits it (issue 15)
+QUICK_TARGETS = {**TARGETS, "albedo_median": 0.04}
+QUICK_TARGETS_NOTE = (
+    "The quick demo renders the photos at a quarter of the full demo's pixels and solves a 128×128 "
+    "texture with 4 iterations: each texel is seen by fewer, larger pixels, the texture sits nearer the "
+    "sensor's Nyquist rate and more texels are sub-pixel or grazing, so its albedo median target is 4 % "
+    "(issue 15) instead of 2 %. Every other target is the full demo's.")
 #: a part's median and p90 are reported only over at least this many seen texels
 MIN_PART_TEXELS = 20
+
+
+def targets_for(profile: dict) -> tuple[dict[str, float], str | None]:
+    """The targets a demo profile is judged against, and why they differ from
+    :data:`TARGETS` (None when they do not)."""
+    if profile.get("quality") == "quick":
+        return dict(QUICK_TARGETS), QUICK_TARGETS_NOTE
+    return dict(TARGETS), None
 
 
 def _rel(a: np.ndarray, b: np.ndarray, floor: float) -> np.ndarray:
@@ -62,7 +81,9 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
         ``shots`` (per-shot HDR, sun and sky errors), ``hdr``, ``hdr_probe`` (pooled),
         ``sun_angle_deg_max``, ``sun_irradiance_err_max``, ``overcast_no_sun``,
         ``sky_median_max``, ``albedo`` (:func:`albedo_accuracy`, with ``parts``), ``relight``,
-        ``solve`` (the solver's report), ``verdicts`` (rows of the accuracy table), ``ok``.
+        ``solve`` (the solver's report), ``targets`` and ``targets_note`` (:func:`targets_for`),
+        ``verdicts`` (rows of the accuracy table), ``targets_met`` ({"met": k, "of": n}) and
+        ``ok`` (every target met).
         Entries named ``_arrays`` hold images for the report, not numbers.
     """
     m: dict[str, Any] = {"shots": [], "profile": profile}
@@ -92,9 +113,17 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
     m["relight"] = _relight_error(relight_dir)
     solve_json = solve_dir / "solve.json"
     m["solve"] = read_json(solve_json, error=DemoError, what="solve report") if solve_json.exists() else {}
+    m["targets"], m["targets_note"] = targets_for(profile)
     m["verdicts"] = _verdicts(m)
-    m["ok"] = True  # the demo ran end to end; the verdicts say how accurate it was
+    m.update(verdict_summary(m["verdicts"]))
     return m
+
+
+def verdict_summary(verdicts) -> dict[str, Any]:
+    """``targets_met`` ({"met": k, "of": n} over the rows with a verdict) and ``ok`` (k == n)."""
+    judged = [row[4] for row in verdicts if row[4] is not None]
+    met = sum(1 for v in judged if v)
+    return {"targets_met": {"met": met, "of": len(judged)}, "ok": met == len(judged)}
 
 
 def _hdr_error(hdr: np.ndarray, truth: np.ndarray, clipped) -> dict[str, float]:
@@ -285,24 +314,25 @@ def _relight_error(relight_dir: Path) -> dict[str, Any] | None:
 def _verdicts(m: dict) -> list[tuple[str, str, float | None, float, bool | None]]:
     """(metric, unit, measured, target, passed) rows for the accuracy table."""
     rows = []
+    targets = m.get("targets") or TARGETS
 
     def add(name, unit, value, target, lower_is_better=True):
         ok = None if value is None else (value <= target if lower_is_better else value >= target)
         rows.append((name, unit, value, target, ok))
 
-    add("HDR structure: median relative error", "", (m["hdr"] or {}).get("median"), TARGETS["hdr_median"])
-    add("HDR structure: p95 relative error", "", (m["hdr"] or {}).get("p95"), TARGETS["hdr_p95"])
-    add("HDR structure, 2×2 binned: median error", "", (m["hdr"] or {}).get("median_2x2"), TARGETS["hdr_median"])
-    add("HDR structure, 2×2 binned: p95 error", "", (m["hdr"] or {}).get("p95_2x2"), TARGETS["hdr_p95"])
-    add("HDR probe: median relative error", "", (m["hdr_probe"] or {}).get("median"), TARGETS["hdr_median"])
-    add("sun direction: worst angle error", "°", m["sun_angle_deg_max"], TARGETS["sun_angle_deg"])
-    add("sun irradiance: worst channel error", "", m["sun_irradiance_err_max"], TARGETS["sun_irradiance"])
-    add("sky: worst median relative error", "", m["sky_median_max"], TARGETS["sky_median"])
+    add("HDR structure: median relative error", "", (m["hdr"] or {}).get("median"), targets["hdr_median"])
+    add("HDR structure: p95 relative error", "", (m["hdr"] or {}).get("p95"), targets["hdr_p95"])
+    add("HDR structure, 2×2 binned: median error", "", (m["hdr"] or {}).get("median_2x2"), targets["hdr_median"])
+    add("HDR structure, 2×2 binned: p95 error", "", (m["hdr"] or {}).get("p95_2x2"), targets["hdr_p95"])
+    add("HDR probe: median relative error", "", (m["hdr_probe"] or {}).get("median"), targets["hdr_median"])
+    add("sun direction: worst angle error", "°", m["sun_angle_deg_max"], targets["sun_angle_deg"])
+    add("sun irradiance: worst channel error", "", m["sun_irradiance_err_max"], targets["sun_irradiance"])
+    add("sky: worst median relative error", "", m["sky_median_max"], targets["sky_median"])
     a = m["albedo"]
-    add("albedo: median relative error", "", a.get("median"), TARGETS["albedo_median"])
-    add("albedo: p90 relative error", "", a.get("p90"), TARGETS["albedo_p90"])
-    add("albedo: coverage of visible texels", "", a.get("coverage"), TARGETS["coverage"], lower_is_better=False)
-    add("albedo (confidence ≥ 1 px): median error", "", a.get("median_firm"), TARGETS["albedo_median"])
-    add("albedo (confidence ≥ 1 px): p90 error", "", a.get("p90_firm"), TARGETS["albedo_p90"])
+    add("albedo: median relative error", "", a.get("median"), targets["albedo_median"])
+    add("albedo: p90 relative error", "", a.get("p90"), targets["albedo_p90"])
+    add("albedo: coverage of visible texels", "", a.get("coverage"), targets["coverage"], lower_is_better=False)
+    add("albedo (confidence ≥ 1 px): median error", "", a.get("median_firm"), targets["albedo_median"])
+    add("albedo (confidence ≥ 1 px): p90 error", "", a.get("p90_firm"), targets["albedo_p90"])
     rows.append(("overcast: no sun reported", "", None, float("nan"), m["overcast_no_sun"]))
     return rows

@@ -17,6 +17,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep", action="store_true", help="keep an existing DIR/session instead of starting over")
     p.add_argument("--no-browser-check", action="store_true",
                    help="do not load the report in headless Chromium at the end")
+    p.add_argument("--budget", action="store_true",
+                   help="also solve the error budget's stages (true/recovered radiance × lighting) and report them")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when any accuracy target is not met (default: exit 0 whenever the pipeline ran)")
     p.set_defaults(func=cmd_demo)
 
 
@@ -24,5 +28,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from demo.pipeline import run_demo
 
     summary = run_demo(Path(args.out), quick=args.quick, seed=args.seed, keep=args.keep,
-                       browser_check=not args.no_browser_check)
-    return 0 if summary["ok"] else 1
+                       browser_check=not args.no_browser_check, budget=args.budget)
+    if not summary.get("pipeline_ok", True):
+        return 1
+    return 1 if args.strict and not summary["ok"] else 0

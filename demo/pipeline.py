@@ -106,7 +106,7 @@ def _quote(a: str) -> str:
 
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = False,
-             browser_check: bool = True) -> dict[str, Any]:
+             browser_check: bool = True, budget: bool = False) -> dict[str, Any]:
     """Run the whole pipeline into ``out``; returns the summary written to ``out/demo.json``.
 
     Parameters
@@ -121,11 +121,14 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
         Reuse a complete ``out/session`` instead of capturing again.
     browser_check : bool
         Load the report in headless Chromium at the end (:func:`demo.html.check_in_browser`).
+    budget : bool
+        Also solve the error budget's stages (:func:`demo.budget.run_budget`).
 
     Returns
     -------
     dict
-        ``ok``, ``report``, ``metrics``, ``timings``, ``commands``, ``browser_check``,
+        ``ok`` (every target met), ``pipeline_ok``, ``targets_met``, ``report``, ``metrics``,
+        ``timings``, ``commands``, ``browser_check``,
         ``profile``, ``seed``, ``shots``.
 
     Raises
@@ -178,6 +181,11 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     solve_dir = out / "solve"
     st.run("solve", ["solve", str(scene_path), "-o", str(solve_dir), "--iterations",
                      str(profile["iterations"]), "--spp", str(profile["spp"])])
+    budget_res = None
+    if budget:
+        from demo.budget import run_budget
+
+        budget_res = run_budget(out, world, scene_path, solve_dir, st, profile)
     # 4. relight under a sunset: the recovered albedo, and (for comparison) the truth -------
     relight_dir = out / "relight"
     relight_dir.mkdir(exist_ok=True)
@@ -202,6 +210,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
         from demo.report import print_summary, write_report
 
         metrics = measure(out, world, session, calibrated, solve_dir, relight_dir, scene_info, profile)
+        metrics["budget"] = budget_res
         st.timings["total"] = time.perf_counter() - t_start
         report_path = write_report(out, world, metrics, st.timings, st.commands, profile, quick=quick)
     check = None
@@ -213,7 +222,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
         except ReportError as exc:
             check = {"loaded": False, "error": str(exc)}
     browser_ok = check is None or bool(check.get("loaded") and not check.get("broken") and not check.get("errors"))
-    summary = {"ok": bool(metrics.get("ok", True)) and browser_ok,
+    summary = {"ok": bool(metrics.get("ok")), "pipeline_ok": browser_ok, "targets_met": metrics.get("targets_met"),
                "report": str(report_path), "metrics": metrics, "timings": st.timings,
                "commands": [c for _, c in st.commands], "browser_check": check,
                "profile": profile, "seed": seed, "shots": n_shots}

@@ -68,6 +68,11 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
         rows.append([name, _fmt(value, unit) if value is not None else ("yes" if ok else "no"), tgt,
                      Verdict("pass" if ok else ("fail" if ok is not None else "n/a"), bool(ok))])
     r.table(["metric", "measured", "target", ""], rows)
+    r.text(targets_line(m))
+    if m.get("targets_note"):
+        r.text("Why the quick demo's targets differ: " + m["targets_note"])
+    if m.get("budget"):
+        budget_section(r, m["budget"])
     r.section("Timings")
     r.table(["stage", "seconds"], [[k, round(v, 1)] for k, v in timings.items()])
     r.html("<p class='note'>Commands run:</p><pre>" + "\n".join(c for _, c in commands) + "</pre>")
@@ -164,6 +169,34 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
     return r.write()
 
 
+def targets_line(m: dict) -> str:
+    """"k of n targets met" (and whether that is all of them)."""
+    t = m.get("targets_met") or {}
+    k, n = t.get("met", 0), t.get("of", 0)
+    return f"{k} of {n} targets met" + ("." if k == n else f": {n - k} not met (demo.json's ok is false).")
+
+
+def budget_rows(budget: dict) -> list[list[Any]]:
+    """The error budget's rows: stage, what it feeds the solver, median, p90, coverage, and the
+    same on texels with ≥ 1 px of evidence."""
+    rows = []
+    for st in budget.get("stages", []):
+        a = st.get("albedo") or {}
+        rows.append([st["stage"], st["label"], _fmt(a.get("median")), _fmt(a.get("p90")), _fmt(a.get("coverage")),
+                     _fmt(a.get("median_firm")), _fmt(a.get("p90_firm"))])
+    return rows
+
+
+def budget_section(r, budget: dict) -> None:
+    """The error budget table (:mod:`demo.budget`) on the report page."""
+    r.section("Error budget: where the albedo error enters")
+    r.table(["stage", "the solver is given", "median error", "p90 error", "coverage", "median (≥ 1 px)",
+             "p90 (≥ 1 px)"], budget_rows(budget),
+            caption="the same photographs and cameras, solved with the same command and settings, in the same run")
+    if budget.get("notes"):
+        r.text(" ".join(budget["notes"]))
+
+
 def part_rows(parts: dict[str, dict[str, Any]]) -> list[list[Any]]:
     """The per-part table's rows: part, seen texels, median and p90 relative error."""
     return [[k, v["texels"], _fmt(v["median"]), _fmt(v["p90"])] for k, v in parts.items()]
@@ -206,6 +239,14 @@ def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None)
         t.add_row(name, _fmt(value, unit) if value is not None else ("yes" if ok else "no"), tgt,
                   "[green]pass[/green]" if ok else ("[red]fail[/red]" if ok is not None else "n/a"))
     con.print(t)
+    con.print(targets_line(m))
+    if m.get("budget"):
+        bt = Table(title="error budget: albedo error per stage")
+        for c in ("stage", "the solver is given", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"):
+            bt.add_column(c)
+        for row in budget_rows(m["budget"]):
+            bt.add_row(*[str(v) for v in row])
+        con.print(bt)
     tt = Table(title="timings (s)")
     tt.add_column("stage")
     tt.add_column("seconds", justify="right")
