@@ -32,7 +32,7 @@ import math
 import os
 import time as _time
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +98,8 @@ def _check_image(rgb) -> np.ndarray:
 
 def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera, out_dir=None,
                      env_width: int = 1024, clipped_mask: np.ndarray | None = None,
-                     site: Site | None = None, time: datetime | None = None, lmax: int = 8) -> LightingResult:
+                     site: Site | None = None, time: datetime | None = None, lmax: int = 8,
+                     time_source: str | None = None) -> LightingResult:
     """Recover the sky env and the sun from a probe HDR image.
 
     Parameters
@@ -112,6 +113,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         ``clipped`` channel).
     site, time : optional — the ephemeris cross-check (time must carry a UTC offset).
     lmax : SH order of the cosine convolution.
+    time_source : optional — where ``time`` came from (recorded in lighting.json).
 
     Returns
     -------
@@ -199,6 +201,8 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         "observations": {k: v.to_dict() for k, v in obs.items()},
         "cross_check_deg": cross,
         "ephemeris_to_sun": None if ephem is None else [float(v) for v in ephem],
+        "estimate_vs_ephemeris": cross.get("estimate_vs_ephemeris"),
+        "ephemeris": _ephemeris_status(site, time, to_sun, time_source),
         "irradiance_fit": irr.to_dict(),
         "sky_irradiance_horizontal": [float(v) for v in e_sky],
         "sun_sky_ratio": ratio,
@@ -213,6 +217,18 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     if out_dir is not None:
         write_outputs(res, out_dir, probe_rgb=img)
     return res
+
+
+def _ephemeris_status(site: Site | None, time: datetime | None, to_sun, source: str | None) -> dict:
+    """lighting.json's ``ephemeris``: the time used (UTC) and its source, or why no check ran."""
+    if site is None:
+        return {"checked": False, "reason": "the rig has no [site]"}
+    if time is None:
+        return {"checked": False, "reason": "no shot time (a time with a UTC offset)"}
+    utc = time.astimezone(timezone.utc).isoformat()
+    if to_sun is None:
+        return {"checked": False, "reason": "no sun was measured", "time_utc": utc, "time_source": source}
+    return {"checked": True, "time_utc": utc, "time_source": source}
 
 
 def write_outputs(res: LightingResult, out_dir, *, probe_rgb: np.ndarray | None = None) -> dict:

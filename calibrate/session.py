@@ -305,7 +305,9 @@ def calibrate_session(session_dir: str | os.PathLike, out_dir: str | os.PathLike
                                  state.shots.get(shot) or {})
             summary["lighting"][shot_key] = {"ok": True, "dir": f"lighting/{shot_key}",
                                              "sun": to_jsonable(res.sun),
-                                             "sun_sky_ratio": to_jsonable(res.sun_sky_ratio)}
+                                             "sun_sky_ratio": to_jsonable(res.sun_sky_ratio),
+                                             "estimate_vs_ephemeris": res.report.get("estimate_vs_ephemeris"),
+                                             "warnings": res.report.get("warnings", [])}
         except UnlightError as exc:
             summary["lighting"][shot_key] = {"ok": False, "error": str(exc)}
             summary["failures"].append({"shot": shot, "camera": probe_id, "error": str(exc)})
@@ -346,8 +348,16 @@ def _rig_of_snapshot(session_dir: Path, snapshot: dict) -> Rig | None:
     return Rig.from_dict(snapshot, where=f"{session_dir}: session rig")
 
 
-def _shot_time(shot_rec: dict) -> _dt.datetime | None:
-    for key in ("time", "time_utc", "datetime"):
+#: shot-record keys holding an ISO 8601 time with a UTC offset, in the order they are read
+TIME_KEYS = ("time_utc", "time", "datetime")
+
+
+def shot_time(shot_rec: dict) -> tuple[_dt.datetime | None, str | None]:
+    """When a shot was taken, and which journal key said so: ``time_utc`` (what the capture
+    runner writes: ISO 8601 with offset; a simulated rig writes its virtual clock's), ``time``
+    or ``datetime`` (the same, from other tools), else ``started`` (seconds since the epoch,
+    the capture laptop's clock). (None, None) when the record has none of them."""
+    for key in TIME_KEYS:
         v = shot_rec.get(key)
         if isinstance(v, str):
             try:
@@ -355,8 +365,11 @@ def _shot_time(shot_rec: dict) -> _dt.datetime | None:
             except ValueError:
                 continue
             if t.tzinfo is not None:
-                return t
-    return None
+                return t, key
+    v = shot_rec.get("started")
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < 1e11:
+        return _dt.datetime.fromtimestamp(float(v), _dt.timezone.utc), "started"
+    return None, None
 
 
 def _call_lighting(probe_exr: Path, rig: Rig | None, camera: dict, out_dir: Path,
@@ -373,6 +386,7 @@ def _call_lighting(probe_exr: Path, rig: Rig | None, camera: dict, out_dir: Path
             raise SessionError(f"{probe_exr}: probe camera JSON is {cam.width}×{cam.height}, "
                                f"the HDR {rgb.shape[1]}×{rgb.shape[0]} (different aspect)")
         cam = cam.scaled(f)
+    when, source = shot_time(shot_rec)
     return recover_lighting(rgb, board=rig.probe, camera=cam, out_dir=out_dir,
                             clipped_mask=clipped > 0 if clipped is not None else None,
-                            site=rig.site, time=_shot_time(shot_rec))
+                            site=rig.site, time=when, time_source=source)

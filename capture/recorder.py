@@ -14,6 +14,7 @@ Public objects
 
 from __future__ import annotations
 
+import datetime as _dt
 import os
 import platform
 import threading
@@ -173,7 +174,12 @@ class Recorder:
         """Journal the start of a shot (once; a resumed shot only refreshes ``info``)."""
         known = self.session.shots.get(shot, {})
         if "started" not in known:
-            rec = {"type": "shot", "shot": shot, "plan": plan, "started": time.time(), **info}
+            now = time.time()
+            # started: the laptop's clock (seconds since the epoch); time_utc: the same as ISO
+            # 8601 with its offset, what calibrate's ephemeris check reads (a simulated rig's
+            # hooks give their virtual clock's instead)
+            rec = {"type": "shot", "shot": shot, "plan": plan, "started": now,
+                   "time_utc": _dt.datetime.fromtimestamp(now, _dt.timezone.utc).isoformat(), **info}
             self.log(rec)
             self.session.shots.setdefault(shot, {}).update(
                 {k: v for k, v in rec.items() if k not in ("type", "shot")})

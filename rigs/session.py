@@ -282,7 +282,7 @@ _EXPOSURE_FIELDS: dict[str, _Check] = {
 _FIELDS: dict[str, dict[str, _Check]] = {
     "session": _HEADER_FIELDS,
     "camera": {"camera": _STR, "identity": _OBJ, "role": _STR},
-    "shot": {"shot": _INT0, "plan": _STR, "started": _NUM, "lighting": _STR,
+    "shot": {"shot": _INT0, "plan": _STR, "started": _NUM, "time_utc": _STR, "lighting": _STR,
              "cameras": (lambda v: isinstance(v, dict) and all(
                  CAMERA_ID.fullmatch(str(k)) and isinstance(c, dict) for k, c in v.items()),
                  "an object of camera id → camera JSON object")},

@@ -25,6 +25,7 @@ Public objects
 
 from __future__ import annotations
 
+import datetime as _dt
 import os
 import threading
 from typing import Any
@@ -59,8 +60,12 @@ class SimHooks(Hooks):
         for spec in self.sim.rig.cameras:
             w.radiance(spec.role, ws)
         cams = {spec.id: w.camera(spec.role, ws).to_dict() for spec in self.sim.rig.cameras}
-        return {"cameras": cams, "lighting": w.shots[ws].lighting, "world_shot": ws,
+        info = {"cameras": cams, "lighting": w.shots[ws].lighting, "world_shot": ws,
                 "simulated": True, "radiance": w.radiance_source}
+        when = w.lighting(ws).meta.get("when")  # the virtual sun's time (ISO, site offset)
+        if when:
+            info["time_utc"] = _dt.datetime.fromisoformat(when).astimezone(_dt.timezone.utc).isoformat()
+        return info
 
     def before_frame(self, shot: int, frame: int, requested: dict[str, dict[str, Any]]) -> None:
         with self.sim.lock:
