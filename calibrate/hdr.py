@@ -33,7 +33,7 @@ from calibrate.color import apply_matrix, camera_neutral, camera_to_rec709
 from calibrate.demosaic import _check, demosaic_hue_Cok1987
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, merge_mosaic,
-                             noise_weights_Granados2010)
+                             noise_weights_Granados2010, shared_exposure_warnings)
 from calibrate.raw import RawError, RawFrame, camera_name, read_exif, read_raw
 from rigs.exposure import format_exposure
 
@@ -368,6 +368,6 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
         "exposure_ratios": r.to_dict() if r is not None else None,
         "noise": hdr.merge.noise.to_dict(),
         "notes": list(hdr.merge.notes),
-        "warnings": ratio_warnings(frames, r),
+        "warnings": ratio_warnings(frames, r) + shared_exposure_warnings(frames),
         "timings": timings,
     }

@@ -38,6 +38,7 @@ Public objects
 --------------
 - :func:`merge_mosaic` → :class:`MergeResult`
 - :func:`noise_weights_Granados2010`, :func:`weights_hat_Debevec1997` (injectable weights)
+- :func:`shared_exposure_warnings` — frames of a bracket that share one exposure and ND
 - :class:`NoiseModel`, :func:`estimate_noise`
 - :func:`measure_exposure_ratios` → :class:`RatioCheck`
 - :class:`MergeError`
@@ -54,12 +55,14 @@ References
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from rigs.errors import CalibrateError
+from rigs.exposure import format_exposure
 
 
 class MergeError(CalibrateError):
@@ -512,3 +515,29 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
         raise MergeError(f"no usable photosite: every sample is clipped or below the noise "
                          f"floor ({low_dn:.1f} DN above black) in every frame")
     return MergeResult(out, clipped, used, frac, scale_used, noise, ratios, notes)
+
+
+def shared_exposure_warnings(frames) -> list[str]:
+    """One line when frames of a bracket share an exposure time, f-number, ISO and ND.
+
+    A bracket shot partly through an ND filter (the probe's sun frames) repeats exposures; if
+    the ND is not recorded (no ``--nd``, no ``nd`` in the plan), those frames claim the same
+    scale and the merge is silently wrong (a probe bracket merged without ``--nd`` is ~5 % low
+    in the sky). ``frames`` are :class:`calibrate.raw.RawFrame`-like (``path``, ``exposure_s``,
+    ``f_number``, ``iso``, ``nd_transmittance``).
+    """
+    groups: dict[tuple, list[int]] = {}
+    for i, f in enumerate(frames):
+        if f.exposure_s is not None:
+            key = (f.exposure_s, f.f_number, f.iso, round(float(f.nd_transmittance), 9))
+            groups.setdefault(key, []).append(i)
+    same = [(k, idx) for k, idx in groups.items() if len(idx) > 1]
+    if not same:
+        return []
+    parts = [" = ".join(os.path.basename(str(frames[i].path)) for i in idx)
+             + f" ({format_exposure(t)} s, f/{n:g}, ISO {iso:g})" for (t, n, iso, _), idx in same]
+    nd_none = all(k[3] == 1.0 for k, _ in same)
+    what = "no ND filter recorded" if nd_none else "the same ND recorded"
+    return [f"{sum(len(i) for _, i in same)} frames share an exposure with {what}: {'; '.join(parts)} — "
+            "if some were shot through an ND filter, give its density (--nd, or the plan's nd), else the "
+            "merged radiance is wrong"]

@@ -184,6 +184,8 @@ def _solve(args) -> int:
         tab.add_row("final" if h.get("final") else str(h["iteration"] + 1), f"{h['residual']:.4f}",
                     "" if h.get("final") else f"{h['change']:.2e}", f"{h['seconds']:.1f}")
     Console().print(tab)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     seen = int((result.confidence > 0).sum())
     print(f"{result.stop_reason}; {seen} texels solved; {time.perf_counter() - t0:.1f} s; "
           f"wrote {args.out}/albedo.exr, confidence.exr, solve.json")

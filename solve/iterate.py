@@ -65,7 +65,7 @@ from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.fill import push_pull_fill
 from solve.io import PhotoInput, SolveInput
-from solve.raycast import RayHits, cast_photo_rays
+from solve.raycast import RayHits, back_face_message, back_face_share, cast_photo_rays
 from solve.splat import Footprint, build_footprint
 from solve.weights import WeightSettings, photo_valid, ray_weights, render_valid
 
@@ -74,6 +74,7 @@ TEXTURE_KEY = f"{SHAPE_ID}.bsdf.reflectance.data"
 ESTIMATORS = ("ls", "pooled", "pixel")
 MAX_SEED = 4000
 LS_FLOOR = 1e-3  # the "ls" update's lower clamp (see _ls_update)
+BACK_FACE_WARN = 0.5  # more than this share of ray hits on back faces: warn (all: the error says why)
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,7 @@ class SolveResult:
     history : per-iteration dicts (residual, change, timings)
     residual_maps : per photo, (H, W, 3) float32 P − R of the final render (NaN: unused pixel)
     renders : per photo, the final render R
+    warnings : one line each: traps the solve ran into (most hits on back faces)
     """
 
     albedo: np.ndarray
@@ -193,6 +195,7 @@ class SolveResult:
     converged: bool
     stop_reason: str
     final_residual: float | None = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def seen(self) -> np.ndarray:
@@ -428,8 +431,12 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     if s.estimator == "ls" and s.ls_smoothing > 0:
         from solve.smooth import surface_neighbours
         pairs = surface_neighbours([pp.hits for pp in prepared], tw, th)
+    back, _ = back_face_share([pp.hits for pp in prepared])
     if not seen.any():
-        raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
+        why = f": {back_face_message(back)}" if back > BACK_FACE_WARN else " (check the cameras and masks)"
+        raise msc.SceneError(f"{inp.path}: no photo sees the mesh{why}")
+    warnings = [f"most of what the photos see is the mesh's back: {back_face_message(back)}"] \
+        if back > BACK_FACE_WARN else []
 
     rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float64)
     t_r0 = time.perf_counter()
@@ -527,4 +534,4 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     }
     final_res = history[-1]["residual"] if history and history[-1].get("final") else None
     return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps,
-                       out_renders, timings, variant_info(), converged, stop_reason, final_res)
+                       out_renders, timings, variant_info(), converged, stop_reason, final_res, warnings)

@@ -59,6 +59,7 @@ def solve_summary(result: SolveResult, inp: SolveInput) -> dict:
         "coverage": {"texels_seen": int(seen.sum()), "texels_total": int(seen.size),
                      "fraction_of_atlas": float(seen.mean())},
         "timings": result.timings,
+        "warnings": list(result.warnings),
     })
 
 

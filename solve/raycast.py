@@ -138,3 +138,17 @@ def cast_photo_rays(mesh_path: str | Path, camera: Camera, sun: Sun | None, *,
     if has_sun:
         lit = front & (img[..., 0] + img[..., 1] + img[..., 2] > 1e-7)
     return RayHits(camera, S, front, uv, n, p, dist, cosv, lit, time.perf_counter() - t0)
+
+
+def back_face_share(hits: "list[RayHits]") -> tuple[float, int]:
+    """The fraction of the photos' ray hits that are back faces, and the number of hits: most
+    hits on back faces means the mesh's faces are wound inward (normals pointing in)."""
+    n_hit = sum(int(np.isfinite(h.distance).sum()) for h in hits)
+    n_back = sum(int((np.isfinite(h.distance) & ~h.front).sum()) for h in hits)
+    return (n_back / n_hit if n_hit else 0.0), n_hit
+
+
+def back_face_message(share: float) -> str:
+    """The one line that says so (issue 15: a silent trap made loud)."""
+    return (f"{100 * share:.0f} % of hits were back faces — check the normals (the mesh's faces "
+            "may be wound inward: flip them)")
