@@ -136,7 +136,8 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     for k in ("mirror", "diffuse"):
         if k not in kinds:
             raise ProbeError(f"probe board has no {k} sphere (has {', '.join(kinds) or 'none'})")
-    fits = find_spheres(img, board, camera, clipped_mask=clipped_mask)
+    layout: dict = {}
+    fits = find_spheres(img, board, camera, clipped_mask=clipped_mask, layout_report=layout)
     timings = {"spheres_s": _time.perf_counter() - t0}
     by_kind = {f.kind: f for f in fits}
     mfit = by_kind["mirror"]
@@ -179,6 +180,9 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
             cross["estimate_vs_ephemeris"] = angle_deg(to_sun, ephem)
     warnings = [f"sun directions disagree by {v:.2f}° ({k})" for k, v in cross.items()
                 if v > CROSS_CHECK_WARN_DEG]
+    for i, dev in (layout.get("refit") or {}).items():
+        what = "failed" if dev is None else f"was {100 * dev:+.1f} % off in distance"
+        warnings.append(f"probe sphere {i}: its first fit {what}; refit where the board's layout puts it")
     dfit = by_kind["diffuse"]
     albedo = board.spheres[dfit.index].albedo or (0.30, 0.31, 0.32)
     irr = solve_irradiance(img, dfit, camera, local.env, albedo=albedo, to_sun=to_sun, others=others, lmax=lmax)
@@ -196,6 +200,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     filled = ~mir.valid
     report = {
         "spheres": [f.to_dict() for f in fits],
+        "layout": layout,
         "sun": None if sun is None else {**sun.to_dict(), "elevation_deg": sun.elevation_deg},
         "overcast": sun is None,
         "observations": {k: v.to_dict() for k, v in obs.items()},

@@ -48,6 +48,7 @@ MAX_RMS_FRACTION = 0.008  # edge-fit residual allowed: max(1 px, this × radius)
 HOUGH_MAX_SIZE = 1024  # candidates are searched on an image at most this big
 MIN_EDGE_CONTRAST = 0.2  # |Δ log L| across a silhouette edge point
 PSF_SIGMA_PX = 0.5  # the probe camera's blur (Gaussian σ, pixels) assumed at the black rim
+LAYOUT_TOLERANCE = 0.02  # a fit's distance may differ this much from what its neighbours say
 
 
 class ProbeError(CalibrateError):
@@ -405,7 +406,7 @@ def _assign_kinds(kinds: list[str], looks: list[dict]) -> tuple[list[int], bool]
 
 
 def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
-                 clipped_mask: np.ndarray | None = None) -> list[SphereFit]:
+                 clipped_mask: np.ndarray | None = None, layout_report: dict | None = None) -> list[SphereFit]:
     """Find and fit every sphere of the board.
 
     Parameters
@@ -415,6 +416,8 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
     camera : rigs.camera.Camera (K and distortion; the image size must match).
     clipped_mask : (H, W) bool, optional
         Photosites clipped in every frame (their edges are not used).
+    layout_report : dict, optional
+        Filled with :func:`check_layout`'s report (what lighting.json calls ``layout``).
 
     Returns
     -------
@@ -423,7 +426,8 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
     Raises
     ------
     ProbeError
-        Wrong image shape, a sphere not found, a fit that failed.
+        Wrong image shape, a sphere not found, a fit that failed, a fit the board's layout
+        contradicts and no refit agrees with.
     """
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3:
@@ -460,14 +464,20 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
         # keep the n strongest candidates of similar size, then order them left to right
         found = _best_row(found, n)
         cands = [(x, y, r, "hough") for x, y, r in found]
-    fits = []
+    fits: list = []
     for i, (x, y, r, src) in enumerate(cands):
         fit = _refine(lum, camera, board.spheres[i].radius_m, x, y, r, kind=kinds[i], index=i,
                       source=src, exclude=exclude, rim_ior=_rim_ior(board.spheres[i]) if hinted else None)
-        if not fit:
-            raise ProbeError(f"probe sphere {i} ({kinds[i]}) near pixel ({x:.0f}, {y:.0f}) not found: "
-                             f"{fit.reason}")
         fits.append(fit)
+    # the board's layout: a fit that contradicts its neighbours is refit from where they say
+    # it is, or refused (never used)
+    layout = check_layout(lum, camera, board, fits, cands, exclude=exclude, hinted=hinted)
+    if layout_report is not None:
+        layout_report.update(layout)
+    for i, (x, y, _, _) in enumerate(cands):
+        if not fits[i]:
+            raise ProbeError(f"probe sphere {i} ({kinds[i]}) near pixel ({x:.0f}, {y:.0f}) not found: "
+                             f"{fits[i].reason}")
     looks = [_appearance(lum, f, camera) for f in fits]
     order, consistent = (list(range(n)), True) if hinted else _assign_kinds(kinds, looks)
     out = []
@@ -486,6 +496,111 @@ def find_spheres(image: np.ndarray, board: ProbeBoard, camera: Camera, *,
                              f.rms_px, f.n_edges, f.source, app))
     _check_appearance(out)
     return out
+
+
+def layout_ratios(axes: np.ndarray) -> np.ndarray | None:
+    """Relative distances (mean 1) of sphere centres along their rays ``axes`` (n, 3), for
+    centres in a row at equal spacing: the second differences of t_k·u_k vanish, a
+    homogeneous linear system in t whose null vector is the answer. None when n < 3 or the
+    rays do not determine it (degenerate, or a negative distance)."""
+    u = np.asarray(axes, dtype=np.float64)
+    n = len(u)
+    if n < 3:
+        return None
+    A = np.zeros((3 * (n - 2), n))
+    for k in range(1, n - 1):
+        A[3 * (k - 1):3 * k, k - 1] = u[k - 1]
+        A[3 * (k - 1):3 * k, k] = -2 * u[k]
+        A[3 * (k - 1):3 * k, k + 1] = u[k + 1]
+    _, sv, vt = np.linalg.svd(A)
+    t = vt[-1]
+    t = t * np.sign(t.sum())
+    if np.any(t <= 0) or (len(sv) >= n and sv[n - 2] < 1e-9):
+        return None
+    return t / t.mean()
+
+
+def check_layout(lum: np.ndarray, camera: Camera, board: ProbeBoard, fits: list, cands: list, *,
+                 exclude: np.ndarray | None = None, hinted: bool = False) -> dict:
+    """Check the fits (left to right) against the board's layout; refit what it contradicts.
+
+    The spheres of the board sit side by side in a row on a flat board, equally spaced (the
+    Debevec board, and every board the rig can describe: the same diameter for all). Their
+    centres' *directions* are what a circle fit gets right even when a rim is weak; their
+    *distances* come from the apparent radius, which a low-contrast rim shrinks. So the
+    directions alone give the relative distances (:func:`layout_ratios`), the median of the
+    fits' distance / ratio the scale; a fit whose distance disagrees by more than
+    :data:`LAYOUT_TOLERANCE`, or that failed, is refit from the circle the layout predicts
+    (and replaced in ``fits`` when the refit agrees). One that still disagrees raises
+    :class:`ProbeError` naming the sphere, both distances and what to do.
+
+    Returns
+    -------
+    dict
+        ``checked`` (bool; ``reason`` when not), ``ratios``, ``predicted_distance_m``,
+        ``fitted_distance_m``, ``deviation`` (relative, per sphere, after any refit),
+        ``refit`` (the spheres refit, with their first deviation).
+    """
+    n = len(fits)
+    if n < 3:
+        return {"checked": False, "reason": "fewer than 3 spheres"}
+    if len({sp.diameter_mm for sp in board.spheres}) != 1:
+        return {"checked": False, "reason": "the spheres' diameters differ"}
+    radius_m = board.spheres[0].radius_m
+    axes = []
+    for f, (x, y, _, _) in zip(fits, cands):
+        axes.append(f.axis if f else pixel_rays(camera, np.array([[x, y]]))[0])
+    rho = layout_ratios(np.array(axes))
+    if rho is None:
+        return {"checked": False, "reason": "the spheres' directions do not determine a row"}
+    dist = np.array([f.distance_m if f else np.nan for f in fits])
+    ok = np.isfinite(dist)
+    if ok.sum() < 2:
+        return {"checked": False, "reason": "fewer than 2 spheres fitted"}
+    scale = float(np.median(dist[ok] / rho[ok]))
+    pred = scale * rho
+    dev = dist / pred - 1
+    refit: dict[str, float | None] = {}
+    for i in range(n):
+        if fits[i] and abs(dev[i]) <= LAYOUT_TOLERANCE:
+            continue
+        before = None if not fits[i] else float(dev[i])
+        a = _unit(np.asarray(axes[i]))
+        alpha = math.asin(min(radius_m / pred[i], 0.999))
+        c_px = project_cam(camera, a * pred[i])[0]
+        src = (fits[i].source if fits[i] else cands[i][3]) + "+layout"
+        f = _refine(lum, camera, radius_m, float(c_px[0]), float(c_px[1]), camera.fx * math.tan(alpha),
+                    kind=board.spheres[i].kind if hinted else "?", index=i, source=src, exclude=exclude,
+                    rim_ior=_rim_ior(board.spheres[i]) if hinted else None)
+        d_new = f.distance_m / pred[i] - 1 if f else None
+        what = (f"its fit puts it {dist[i]:.3f} m away (radius {fits[i].radius_px:.1f} px)" if fits[i]
+                else f"its fit failed ({fits[i].reason})")
+        if not f or abs(d_new) > LAYOUT_TOLERANCE:
+            after = f"the refit gave {f.distance_m:.3f} m" if f else f"the refit failed ({f.reason})"
+            raise ProbeError(
+                f"probe sphere {i} (the {('left', 'middle', 'right')[i] if n == 3 else f'#{i}'} one): {what}, "
+                f"but its neighbours on the board put it {pred[i]:.3f} m away (radius "
+                f"{camera.fx * math.tan(alpha):.1f} px; spheres in a row, equally spaced) and {after}: "
+                f"its rim is not where a sphere of {2000 * radius_m:.1f} mm would be — give center_px/radius_px "
+                f"hints in the rig, or check diameter_mm")
+        fits[i] = f
+        refit[str(i)] = before
+    if refit:  # the refit spheres' directions are better too: measure the row again
+        rho = layout_ratios(np.array([f.axis for f in fits]))
+        if rho is None:
+            raise ProbeError("probe spheres: after a refit their directions no longer make a row")
+        dist = np.array([f.distance_m for f in fits])
+        scale = float(np.median(dist / rho))
+        pred = scale * rho
+        dev = dist / pred - 1
+        bad = int(np.argmax(np.abs(dev)))
+        if abs(dev[bad]) > LAYOUT_TOLERANCE:
+            raise ProbeError(f"probe sphere {bad}: after refitting sphere(s) {', '.join(refit)} from the board's "
+                             f"layout it is {dist[bad]:.3f} m away, its neighbours say {pred[bad]:.3f} m: the fits "
+                             f"do not agree — give center_px/radius_px hints in the rig")
+    return {"checked": True, "ratios": [float(v) for v in rho], "predicted_distance_m": [float(v) for v in pred],
+            "fitted_distance_m": [float(v) for v in dist], "deviation": [float(v) for v in dev], "refit": refit,
+            "tolerance": LAYOUT_TOLERANCE}
 
 
 def _rim_ior(s) -> float | None:
