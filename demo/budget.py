@@ -9,7 +9,10 @@ solved with the same ``unlight solve`` command and settings, in the same run:
 - **b** — true radiance + recovered lighting: what the probe calibration adds;
 - **c** — calibrated HDR + true lighting: what the RAW → HDR calibration adds (demosaicing,
   noise, clipping, exposure);
-- **d** — the pipeline as shipped: the demo's own solve.
+- **d** — the pipeline as shipped: the demo's own solve;
+- **e** (a diagnostic for the HDR term) — true radiance through the sensor's Bayer CFA and
+  colour matrix and back through calibrate's demosaicing, noise-free and unclipped, + true
+  lighting: how much of c − a is demosaicing texture near the sensor's Nyquist rate.
 
 Each stage's scene is a ``scene.json`` beside the demo's (``DIR/budget/<stage>/scene.json``,
 the photos' true radiance under ``DIR/budget/radiance/``, the true lighting under
@@ -38,7 +41,22 @@ STAGES: dict[str, tuple[str, str, str]] = {
     "b": ("true", "recovered", "true radiance + recovered lighting"),
     "c": ("calibrated", "true", "calibrated HDR + true lighting"),
     "d": ("calibrated", "recovered", "the pipeline as shipped (calibrated HDR + recovered lighting)"),
+    "e": ("demosaiced", "true", "true radiance, mosaiced and demosaiced (no noise) + true lighting"),
 }
+
+
+def demosaiced_radiance(world, shot: int) -> np.ndarray:
+    """The shot's true radiance as the structure sensor's CFA samples it (its colour matrix,
+    no noise, no clipping) and calibrate demosaics it (:func:`calibrate.demosaic.demosaic_hue_Cok1987`,
+    then camera → Rec.709): the demosaicing error alone."""
+    from calibrate.color import apply_matrix, camera_to_rec709
+    from calibrate.demosaic import demosaic_hue_Cok1987
+
+    sensor = world.sensor("structure")
+    mosaic = sensor.camera_signal(world.radiance("structure", shot)).astype(np.float32)
+    rgb = demosaic_hue_Cok1987(mosaic, sensor.cfa_colors).astype(np.float32)
+    apply_matrix(rgb, camera_to_rec709(sensor.color_matrix).astype(np.float32), out=rgb)
+    return rgb
 
 
 def _shot_of(photo: dict, k: int) -> int:
@@ -51,7 +69,7 @@ def _shot_of(photo: dict, k: int) -> int:
 
 
 def write_stage_scenes(out: Path, world, scene_path: Path) -> dict[str, Path]:
-    """Write ``out/budget/{a,b,c}/scene.json`` from the demo's ``scene_path``; returns
+    """Write ``out/budget/{a,b,c,e}/scene.json`` from the demo's ``scene_path``; returns
     stage → scene file (stage d is the demo's own scene)."""
     from calibrate.exr import write_exr
     from rigs.atomic import atomic_write_json
@@ -63,6 +81,7 @@ def write_stage_scenes(out: Path, world, scene_path: Path) -> dict[str, Path]:
     rad_dir = root / "radiance"
     rad_dir.mkdir(parents=True, exist_ok=True)
     truth_photo: dict[int, Path] = {}
+    demosaiced: dict[int, Path] = {}
     truth_light: dict[int, dict[str, Path | None]] = {}
     for k, ph in enumerate(doc["photos"]):
         s = _shot_of(ph, k)
@@ -70,6 +89,10 @@ def write_stage_scenes(out: Path, world, scene_path: Path) -> dict[str, Path]:
         write_exr(p, world.radiance("structure", s).astype(np.float32),
                   attributes={"unlight_source": "sim.world true radiance (demo budget)"})
         truth_photo[k] = p
+        q = rad_dir / f"{s:04d}_demosaiced.exr"
+        write_exr(q, demosaiced_radiance(world, s),
+                  attributes={"unlight_source": "sim.world true radiance → CFA → demosaic (demo budget)"})
+        demosaiced[k] = q
         name = world.shots[s].lighting
         truth_light[k] = world.lighting(s).save(root / "lighting" / name)
     scenes = {}
@@ -86,7 +109,8 @@ def write_stage_scenes(out: Path, world, scene_path: Path) -> dict[str, Path]:
         new_photos = []
         for k, ph in enumerate(doc["photos"]):
             q = dict(ph)
-            q["image"] = rel(truth_photo[k]) if photos == "true" else rel(base / ph["image"])
+            q["image"] = rel({"true": truth_photo, "demosaiced": demosaiced}[photos][k]) if photos != "calibrated" \
+                else rel(base / ph["image"])
             q["camera"] = ph["camera"] if isinstance(ph["camera"], dict) else rel(base / ph["camera"])
             if ph.get("mask"):
                 q["mask"] = rel(base / ph["mask"])
@@ -110,7 +134,7 @@ def write_stage_scenes(out: Path, world, scene_path: Path) -> dict[str, Path]:
 
 
 def run_budget(out: Path, world, scene_path: Path, solve_dir: Path, stages, profile: dict) -> dict[str, Any]:
-    """Solve stages a–c (stage d is ``solve_dir``, the demo's own solve) and measure all four.
+    """Solve stages a–c and e (stage d is ``solve_dir``, the demo's own solve) and measure all four.
 
     Parameters
     ----------
@@ -160,5 +184,6 @@ def run_budget(out: Path, world, scene_path: Path, solve_dir: Path, stages, prof
     if all(v is not None for v in med.values()):
         notes.append(f"Median albedo error: the solver alone (a) {100 * med['a']:.2f} %; recovered lighting "
                      f"adds {100 * (med['b'] - med['a']):+.2f} points (b − a), the calibrated HDR "
-                     f"{100 * (med['c'] - med['a']):+.2f} points (c − a); as shipped (d) {100 * med['d']:.2f} %.")
+                     f"{100 * (med['c'] - med['a']):+.2f} points (c − a), of which demosaicing alone "
+                     f"{100 * (med['e'] - med['a']):+.2f} (e − a); as shipped (d) {100 * med['d']:.2f} %.")
     return {"stages": results, "notes": notes}
