@@ -32,7 +32,7 @@ import math
 import os
 import time as _time
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +98,8 @@ def _check_image(rgb) -> np.ndarray:
 
 def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera, out_dir=None,
                      env_width: int = 1024, clipped_mask: np.ndarray | None = None,
-                     site: Site | None = None, time: datetime | None = None, lmax: int = 8) -> LightingResult:
+                     site: Site | None = None, time: datetime | None = None, lmax: int = 8,
+                     time_source: str | None = None) -> LightingResult:
     """Recover the sky env and the sun from a probe HDR image.
 
     Parameters
@@ -112,6 +113,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         ``clipped`` channel).
     site, time : optional — the ephemeris cross-check (time must carry a UTC offset).
     lmax : SH order of the cosine convolution.
+    time_source : optional — where ``time`` came from (recorded in lighting.json).
 
     Returns
     -------
@@ -134,7 +136,8 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     for k in ("mirror", "diffuse"):
         if k not in kinds:
             raise ProbeError(f"probe board has no {k} sphere (has {', '.join(kinds) or 'none'})")
-    fits = find_spheres(img, board, camera, clipped_mask=clipped_mask)
+    layout: dict = {}
+    fits = find_spheres(img, board, camera, clipped_mask=clipped_mask, layout_report=layout)
     timings = {"spheres_s": _time.perf_counter() - t0}
     by_kind = {f.kind: f for f in fits}
     mfit = by_kind["mirror"]
@@ -177,6 +180,9 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
             cross["estimate_vs_ephemeris"] = angle_deg(to_sun, ephem)
     warnings = [f"sun directions disagree by {v:.2f}° ({k})" for k, v in cross.items()
                 if v > CROSS_CHECK_WARN_DEG]
+    for i, dev in (layout.get("refit") or {}).items():
+        what = "failed" if dev is None else f"was {100 * dev:+.1f} % off in distance"
+        warnings.append(f"probe sphere {i}: its first fit {what}; refit where the board's layout puts it")
     dfit = by_kind["diffuse"]
     albedo = board.spheres[dfit.index].albedo or (0.30, 0.31, 0.32)
     irr = solve_irradiance(img, dfit, camera, local.env, albedo=albedo, to_sun=to_sun, others=others, lmax=lmax)
@@ -194,11 +200,14 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     filled = ~mir.valid
     report = {
         "spheres": [f.to_dict() for f in fits],
+        "layout": layout,
         "sun": None if sun is None else {**sun.to_dict(), "elevation_deg": sun.elevation_deg},
         "overcast": sun is None,
         "observations": {k: v.to_dict() for k, v in obs.items()},
         "cross_check_deg": cross,
         "ephemeris_to_sun": None if ephem is None else [float(v) for v in ephem],
+        "estimate_vs_ephemeris": cross.get("estimate_vs_ephemeris"),
+        "ephemeris": _ephemeris_status(site, time, to_sun, time_source),
         "irradiance_fit": irr.to_dict(),
         "sky_irradiance_horizontal": [float(v) for v in e_sky],
         "sun_sky_ratio": ratio,
@@ -213,6 +222,18 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     if out_dir is not None:
         write_outputs(res, out_dir, probe_rgb=img)
     return res
+
+
+def _ephemeris_status(site: Site | None, time: datetime | None, to_sun, source: str | None) -> dict:
+    """lighting.json's ``ephemeris``: the time used (UTC) and its source, or why no check ran."""
+    if site is None:
+        return {"checked": False, "reason": "the rig has no [site]"}
+    if time is None:
+        return {"checked": False, "reason": "no shot time (a time with a UTC offset)"}
+    utc = time.astimezone(timezone.utc).isoformat()
+    if to_sun is None:
+        return {"checked": False, "reason": "no sun was measured", "time_utc": utc, "time_source": source}
+    return {"checked": True, "time_utc": utc, "time_source": source}
 
 
 def write_outputs(res: LightingResult, out_dir, *, probe_rgb: np.ndarray | None = None) -> dict:
