@@ -1,10 +1,10 @@
-"""``unlight calibrate …``: hdr and session (HDR merge code), lighting (probe code)."""
+"""``unlight calibrate …``: hdr and session (HDR merge code), lighting (probe code), intrinsics (boards)."""
 
 from __future__ import annotations
 
 import importlib
 
-OWNERS = ("calibrate.hdr_cli", "calibrate.lighting_cli")
+OWNERS = ("calibrate.hdr_cli", "calibrate.lighting_cli", "calibrate.intrinsics_cli")
 
 
 def register(sub):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-OWNERS = ("sim.camera_cli", "sim.shutterbox_cli", "sim.bracket_cli")
+OWNERS = ("sim.camera_cli", "sim.shutterbox_cli", "sim.bracket_cli", "sim.boards_cli")
 
 
 def register(sub):

@@ -26,6 +26,11 @@ Public objects
 - :func:`structure_sensor`, :func:`probe_sensor` — the virtual rig's two cameras
 - :data:`CANON_5D_MARK_II_COLOR_MATRIX`, :data:`NIKON_D700_COLOR_MATRIX`
 - :data:`CFA_PATTERNS` — ``"RGGB"``, ``"BGGR"``, ``"GRBG"``, ``"GBRG"`` (0 = R, 1 = G, 2 = B)
+- :class:`LensDistortion` — the optional lens step before the sensor: OpenCV's distortion
+  model (k1, k2, p1, p2, k3) applied to a pinhole radiance image by inverse mapping, with
+  supersampling; :meth:`LensDistortion.pinhole_frame` says which pinhole image to render.
+  Nothing in :class:`SensorModel` uses it unless the caller does (``sim/boards.py``), so
+  every existing frame is unchanged.
 
 Examples
 --------
@@ -47,6 +52,9 @@ References
 - Sensor figures (full well, read noise at base ISO) are of the order published for these
   sensors by sensorgen.info / photonstophotos.net (5D Mark II ≈ 63 ke⁻, ≈ 23 e⁻ at ISO 100;
   D700 ≈ 56 ke⁻, ≈ 5 e⁻); exact values do not matter to the tests, realism of scale does.
+- Lens model: OpenCV ``projectPoints`` / ``undistortPoints`` (Brown–Conrady radial +
+  tangential: Brown, "Decentering distortion of lenses", Photogrammetric Engineering 32(3),
+  1966); the inverse map is OpenCV's ``undistortPoints`` iteration run to convergence.
 - Granados, Ajdin, Wand, Theobalt, Seidel, Lensch, "Optimal HDR reconstruction with linear
   digital cameras", CVPR 2010, doi:10.1109/CVPR.2010.5540208 (the same noise model the merge
   weights assume).
@@ -338,3 +346,150 @@ def probe_sensor(width: int = 1024, height: int = 768, **kw) -> SensorModel:
                 full_well_e=56000.0, read_noise_e=5.0)
     args.update(kw)
     return SensorModel(width, height, **args)
+
+
+class LensDistortion:
+    """OpenCV's lens distortion applied to a pinhole radiance image (photons → lens → sensor).
+
+    The sensor's photo has intrinsics ``K`` and distortion ``dist`` (k1, k2, p1, p2, k3) in
+    the convention of docs/conventions.md ("Cameras": pixel centres at integer coordinates).
+    A radiance image rendered by an ideal pinhole camera (intrinsics ``K_src``, same centre
+    and orientation) is resampled by **inverse mapping**: for each output pixel, a
+    ``supersample`` × ``supersample`` grid of sub-pixel points is undistorted (OpenCV's
+    fixed-point iteration, run until it re-distorts within 1e-12) to its ray ``(x, y, 1)``,
+    that ray is looked up bilinearly in the pinhole image at ``K_src · (x, y, 1)``, and the
+    samples are averaged (a box filter over the pixel: antialiasing). The maps depend only on
+    the two cameras, so they are built once and reused for every image.
+
+    Parameters
+    ----------
+    K : (3, 3) array — the photo's intrinsics (pixels)
+    dist : 5 floats — OpenCV k1, k2, p1, p2, k3
+    size : (width, height) — the photo's size in pixels
+    supersample : int ≥ 1 — sub-pixel samples per axis (default 3)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    >>> lens = LensDistortion(K, [-0.1, 0.02, 0, 0, 0], (640, 480))
+    >>> K_src, (w, h) = lens.pinhole_frame(scale=2)
+    >>> photo = lens.apply(np.zeros((h, w, 3), np.float32), K_src)
+    >>> photo.shape
+    (480, 640, 3)
+    """
+
+    def __init__(self, K, dist, size: tuple[int, int], *, supersample: int = 3) -> None:
+        K = np.asarray(K, np.float64).reshape(3, 3)
+        d = np.asarray(dist, np.float64).reshape(-1)
+        if d.shape != (5,) or not np.all(np.isfinite(d)):
+            raise SensorError(f"lens distortion: expected 5 finite coefficients k1,k2,p1,p2,k3, got {d.tolist()}")
+        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise SensorError("lens distortion: K must be finite with fx, fy > 0")
+        w, h = (int(v) for v in size)
+        if w < 1 or h < 1:
+            raise SensorError(f"lens distortion: bad image size {w}×{h}")
+        if int(supersample) < 1:
+            raise SensorError(f"lens distortion: supersample must be ≥ 1, got {supersample}")
+        self.K, self.dist, self.size, self.supersample = K, d, (w, h), int(supersample)
+        self._maps: dict[bytes, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def _undistort(self, pts: np.ndarray) -> np.ndarray:
+        """Distorted pixel coordinates (N, 2) → undistorted normalised rays (x, y), (N, 2) float64.
+
+        OpenCV's fixed-point iteration (``undistortPoints``: x ← (x_d − tangential(x)) /
+        radial(x)), vectorised and run until the distorted re-projection matches to 1e-12 in
+        normalised coordinates (OpenCV's default stops after 5 iterations).
+        """
+        K = self.K
+        p = np.asarray(pts, np.float64).reshape(-1, 2)
+        yd = (p[:, 1] - K[1, 2]) / K[1, 1]
+        xd = (p[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        k1, k2, p1, p2, k3 = self.dist
+        x, y = xd.copy(), yd.copy()
+        for _ in range(200):
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            tx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+            ty = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+            ex, ey = x * radial + tx - xd, y * radial + ty - yd  # distort(x) − x_d
+            if max(float(np.abs(ex).max(initial=0)), float(np.abs(ey).max(initial=0))) < 1e-12:
+                break
+            x, y = (xd - tx) / radial, (yd - ty) / radial
+        else:
+            raise SensorError(f"lens distortion {self.dist.tolist()}: the model cannot be inverted over "
+                              f"this {self.size[0]}×{self.size[1]} frame (the iteration does not converge)")
+        return np.stack([x, y], axis=1)
+
+    def _sample_offsets(self) -> list[tuple[float, float]]:
+        s = self.supersample
+        offs = (np.arange(s) + 0.5) / s - 0.5
+        return [(float(offs[k % s]), float(offs[k // s])) for k in range(s * s)]
+
+    def pinhole_frame(self, *, scale: float = 2.0, margin_px: int = 4) -> tuple[np.ndarray, tuple[int, int]]:
+        """Intrinsics and size of a pinhole image that covers every ray of the photo.
+
+        The pinhole camera has ``scale`` × the photo's focal lengths (a finer grid, so that
+        the bilinear look-up does not blur) and a principal point chosen so that all the
+        undistorted rays (of the photo's border and of a grid inside it) land inside,
+        ``margin_px`` pixels from the border.
+
+        Returns
+        -------
+        K_src : (3, 3) float64; (width, height) : ints
+        """
+        w, h = self.size
+        xs = np.unique(np.r_[np.arange(0, w, 8), w - 1]).astype(np.float64)
+        ys = np.unique(np.r_[np.arange(0, h, 8), h - 1]).astype(np.float64)
+        jj, ii = np.meshgrid(np.r_[-0.5, xs, w - 0.5], np.r_[-0.5, ys, h - 0.5])
+        r = self._undistort(np.stack([jj.ravel(), ii.ravel()], axis=1))
+        fx, fy = self.K[0, 0] * scale, self.K[1, 1] * scale
+        x0, x1 = r[:, 0].min(), r[:, 0].max()
+        y0, y1 = r[:, 1].min(), r[:, 1].max()
+        cx = margin_px - fx * x0
+        cy = margin_px - fy * y0
+        w_src = int(np.ceil(fx * x1 + cx + margin_px)) + 1
+        h_src = int(np.ceil(fy * y1 + cy + margin_px)) + 1
+        K_src = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return K_src, (w_src, h_src)
+
+    def _maps_for(self, K_src: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        key = np.asarray(K_src, np.float64).tobytes()
+        if key not in self._maps:
+            Ks = np.asarray(K_src, np.float64)
+            w, h = self.size
+            jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            maps = []
+            for dx, dy in self._sample_offsets():
+                r = self._undistort(np.stack([(jj + dx).ravel(), (ii + dy).ravel()], axis=1))
+                mx = Ks[0, 0] * r[:, 0] + Ks[0, 1] * r[:, 1] + Ks[0, 2]
+                my = Ks[1, 1] * r[:, 1] + Ks[1, 2]
+                maps.append((mx.reshape(h, w).astype(np.float32), my.reshape(h, w).astype(np.float32)))
+            self._maps = {key: maps}  # one pinhole frame at a time: bounded memory
+        return self._maps[key]
+
+    def apply(self, image: np.ndarray, K_src) -> np.ndarray:
+        """The photo the lens forms from a pinhole image ``image`` with intrinsics ``K_src``.
+
+        Parameters
+        ----------
+        image : (h, w) or (h, w, C) float32, linear radiance (any units) — rays that fall
+            outside it take the nearest border value
+        K_src : (3, 3) — the pinhole image's intrinsics (e.g. from :meth:`pinhole_frame`)
+
+        Returns
+        -------
+        (H, W) or (H, W, C) float32 — the photo's size, same channels, same units
+        """
+        import cv2
+
+        a = np.asarray(image)
+        if a.ndim not in (2, 3) or a.shape[0] < 2 or a.shape[1] < 2:
+            raise SensorError(f"lens distortion: expected an (h, w) or (h, w, C) image, got {a.shape}")
+        a = a.astype(np.float32, copy=False)
+        w, h = self.size
+        acc = np.zeros((h, w) + a.shape[2:], np.float64)
+        maps = self._maps_for(np.asarray(K_src, np.float64))
+        for mx, my in maps:
+            acc += cv2.remap(a, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return (acc / len(maps)).astype(np.float32)

@@ -28,6 +28,7 @@ WRITING = [
     ("demo",), ("capture", "run"), ("capture", "shoot"), ("calibrate", "hdr"),
     ("calibrate", "session"), ("calibrate", "lighting"), ("solve",), ("relight",),
     ("sim", "bracket"),
+    ("calibrate", "intrinsics"), ("sim", "boards"),
 ]
 
 
