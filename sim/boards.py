@@ -158,8 +158,8 @@ def board_poses(board, camera, n: int, rng: np.random.Generator, *, max_tilt_deg
             t = t + np.array([du / camera.fx * z, dv / camera.fy * z, 0.0])
             pc = outline @ R.T + t
             px = camera.project_camera_frame(pc)
-            if np.all(pc[:, 2] > 0.05) and inside(px):
-                span = max((px[:, 0].max() - px[:, 0].min()) / W, (px[:, 1].max() - px[:, 1].min()) / H)
+            span = max((px[:, 0].max() - px[:, 0].min()) / W, (px[:, 1].max() - px[:, 1].min()) / H)
+            if np.all(pc[:, 2] > 0.05) and inside(px) and span <= fill[1]:
                 out.append({"R": R, "t": t, "tilt_deg": math.degrees(tilt), "fill": float(span)})
                 break
         else:
@@ -224,7 +224,8 @@ def _png_from_mosaic(sensor, mosaic: np.ndarray) -> bytes:
 
 def write_boards(out: str | Path, board, *, views: int = 12, seed: int = 0, fmt: str = "dng",
                  dist=DEFAULT_DIST, size: tuple[int, int] = (1536, 1024),
-                 fill: tuple[float, float] = (0.2, 0.8), progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+                 fill: tuple[float, float] = (0.2, 0.8),
+                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Photograph ``board`` ``views`` times with the virtual structure camera into ``out``.
 
     Writes ``view_NN.dng`` (or ``.png``) and ``truth.json``; returns the truth dict.

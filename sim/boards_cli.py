@@ -37,7 +37,8 @@ def register(s):
     p.add_argument("--format", choices=("png", "dng"), default="dng",
                    help="DNG (the RAW sensor data) or PNG (demosaiced, 8-bit) (default dng)")
     p.add_argument("--dist", default=None, metavar="K1,K2,P1,P2,K3",
-                   help="the lens's OpenCV distortion coefficients (default -0.1,0.05,0.0008,-0.0005,0)")
+                   help="the lens's OpenCV distortion coefficients (default -0.1,0.05,0.0008,-0.0005,0; "
+                   "write --dist=-0.1,... when the first is negative)")
     p.add_argument("--size", default="1536x1024", metavar="WxH",
                    help="image size, even numbers (default 1536x1024, the structure sensor)")
     p.add_argument("--json", action="store_true", help="print truth.json on stdout")
