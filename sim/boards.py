@@ -16,9 +16,10 @@ every virtual photo is — photons → lens → sensor → file:
    gamma-encoded to an 8-bit PNG, as a camera's own JPEG engine would.
 
 Poses: the board is tilted by up to 45° about a random axis in its plane, turned by up to
-±25° in its plane, and placed so that it spans 20–80 % of the frame's width or height and lies wholly
-inside the (distorted) frame. ``truth.json`` records the camera (K, dist, size), the board,
-and per view the board → camera pose (``camera_from_board`` 4×4 and OpenCV rvec/tvec), the
+±25° in its plane, and placed so that it spans 20–80 % of the frame's width or height, over
+the whole frame (stratified over a 3 × 3 grid), wholly inside the (distorted) frame — a
+ChArUco board may leave it by up to a quarter on each side, as it is found in part.
+``truth.json`` records the camera (K, dist, size), the board, and per view the board → camera pose (``camera_from_board`` 4×4 and OpenCV rvec/tvec), the
 tilt and the fill. The board frame is :class:`~calibrate.intrinsics.BoardSpec`'s: origin at
 the top-left outer corner of the square grid, x along a row, y down, z into the board.
 
@@ -113,8 +114,9 @@ def board_poses(board, camera, n: int, rng: np.random.Generator, *, max_tilt_deg
     Each pose: tilt ~ 45°·√U about a random in-plane axis (more strong tilts than weak ones:
     they are what constrains the focal length), an in-plane turn of ±25°, the board (with
     its white margin) filling a fraction in ``fill`` of the photo's width or height
-    (whichever it fills more), and its centre anywhere that keeps the whole board inside the
-    distorted frame.
+    (whichever it fills more), and its centre stratified over a 3 × 3 grid of the frame,
+    anywhere that keeps the whole chessboard — or the central half of a ChArUco board, which
+    is found in part — inside the distorted frame.
 
     Returns
     -------
@@ -126,6 +128,11 @@ def board_poses(board, camera, n: int, rng: np.random.Generator, *, max_tilt_deg
     pad = 0.75 * board.square_m
     outline = np.array([[-pad, -pad, 0], [wb + pad, -pad, 0], [wb + pad, hb + pad, 0], [-pad, hb + pad, 0]])
     centre_b = np.array([wb / 2, hb / 2, 0.0])
+    # a ChArUco board is found in part: up to a quarter of it on each side may leave the frame
+    # (its central half must stay in), as a field team fills the corners of the frame with it;
+    # a chessboard must be seen whole
+    partial = 0.25 if board.kind == "charuco" else 0.0
+    core_outline = centre_b + (outline - centre_b) * (1 - 2 * partial)
     W, H = camera.width, camera.height
     out: list[dict[str, Any]] = []
 
@@ -149,18 +156,30 @@ def board_poses(board, camera, n: int, rng: np.random.Generator, *, max_tilt_deg
             if np.any(pc[:, 2] <= 0.05):
                 continue
             px = camera.project_camera_frame(pc)
-            room_x = (px[:, 0].min() - 3, W - 4 - px[:, 0].max())
-            room_y = (px[:, 1].min() - 3, H - 4 - px[:, 1].max())
+            bw, bh = np.ptp(px[:, 0]), np.ptp(px[:, 1])
+            room_x = (px[:, 0].min() - 3 + partial * bw, W - 4 - px[:, 0].max() + partial * bw)
+            room_y = (px[:, 1].min() - 3 + partial * bh, H - 4 - px[:, 1].max() + partial * bh)
             if min(room_x + room_y) < 0:
                 continue
-            du = rng.uniform(-room_x[0], room_x[1]) * 0.95
-            dv = rng.uniform(-room_y[0], room_y[1]) * 0.95
-            t = t + np.array([du / camera.fx * z, dv / camera.fy * z, 0.0])
-            pc = outline @ R.T + t
-            px = camera.project_camera_frame(pc)
-            span = max((px[:, 0].max() - px[:, 0].min()) / W, (px[:, 1].max() - px[:, 1].min()) / H)
-            if np.all(pc[:, 2] > 0.05) and inside(px) and span <= fill[1]:
-                out.append({"R": R, "t": t, "tilt_deg": math.degrees(tilt), "fill": float(span)})
+            # stratified over a 3 × 3 grid of the frame (view k → cell k mod 9), as a field
+            # calibration covers the whole frame, corners included
+            cx_k, cy_k = (k % 3 + rng.uniform()) / 3, ((k // 3) % 3 + rng.uniform()) / 3
+            du = -room_x[0] + cx_k * (room_x[0] + room_x[1])
+            dv = -room_y[0] + cy_k * (room_y[0] + room_y[1])
+            placed = None
+            for shrink in (1.0, 0.9, 0.8, 0.7, 0.6, 0.5):  # perspective: the near edge moves more
+                t_k = t + np.array([shrink * du / camera.fx * z, shrink * dv / camera.fy * z, 0.0])
+                pc = outline @ R.T + t_k
+                px = camera.project_camera_frame(pc)
+                core = camera.project_camera_frame(core_outline @ R.T + t_k)
+                if np.all(pc[:, 2] > 0.05) and inside(core):
+                    placed = t_k
+                    break
+            if placed is None:
+                continue
+            span = max(np.ptp(px[:, 0]) / W, np.ptp(px[:, 1]) / H)  # of the whole board, even in part
+            if span <= fill[1]:
+                out.append({"R": R, "t": placed, "tilt_deg": math.degrees(tilt), "fill": float(span)})
                 break
         else:
             raise BoardsError(f"view {k}: no board pose fits in the {W}×{H} frame (the board is too "

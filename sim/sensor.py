@@ -356,7 +356,8 @@ class LensDistortion:
     A radiance image rendered by an ideal pinhole camera (intrinsics ``K_src``, same centre
     and orientation) is resampled by **inverse mapping**: for each output pixel, a
     ``supersample`` × ``supersample`` grid of sub-pixel points is undistorted (OpenCV's
-    fixed-point iteration, run until it re-distorts within 1e-12) to its ray ``(x, y, 1)``,
+    fixed-point iteration, run until it re-distorts within 1e-12, at each pixel centre, and
+    its first-order expansion around it) to its ray ``(x, y, 1)``,
     that ray is looked up bilinearly in the pinhole image at ``K_src · (x, y, 1)``, and the
     samples are averaged (a box filter over the pixel: antialiasing). The maps depend only on
     the two cameras, so they are built once and reused for every image.
@@ -459,12 +460,17 @@ class LensDistortion:
             Ks = np.asarray(K_src, np.float64)
             w, h = self.size
             jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            # the exact ray of every pixel centre; the sub-pixel samples from its first-order
+            # expansion (the map's second derivative is ~1e-7 of a pixel over a pixel)
+            r0 = self._undistort(np.stack([jj.ravel(), ii.ravel()], axis=1)).reshape(h, w, 2)
+            dr_du = np.gradient(r0, axis=1) if w > 1 else np.zeros_like(r0)
+            dr_dv = np.gradient(r0, axis=0) if h > 1 else np.zeros_like(r0)
             maps = []
             for dx, dy in self._sample_offsets():
-                r = self._undistort(np.stack([(jj + dx).ravel(), (ii + dy).ravel()], axis=1))
-                mx = Ks[0, 0] * r[:, 0] + Ks[0, 1] * r[:, 1] + Ks[0, 2]
-                my = Ks[1, 1] * r[:, 1] + Ks[1, 2]
-                maps.append((mx.reshape(h, w).astype(np.float32), my.reshape(h, w).astype(np.float32)))
+                r = r0 + dx * dr_du + dy * dr_dv
+                mx = Ks[0, 0] * r[..., 0] + Ks[0, 1] * r[..., 1] + Ks[0, 2]
+                my = Ks[1, 1] * r[..., 1] + Ks[1, 2]
+                maps.append((mx.astype(np.float32), my.astype(np.float32)))
             self._maps = {key: maps}  # one pinhole frame at a time: bounded memory
         return self._maps[key]
 

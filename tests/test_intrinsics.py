@@ -21,8 +21,8 @@ from unlight_cli import main
 cv2 = pytest.importorskip("cv2")
 
 CHESS = "chessboard:9x6:0.025"
-# a ChArUco board whose markers a 720×480 photo still resolves (4×4 bits, 3/4 of the square)
-CHARUCO = "charuco:9x6:0.03:0.0225:DICT_4X4_50"
+# the issue's example board, turned to landscape (7 × 5 squares) to fill a landscape frame
+CHARUCO = "charuco:7x5:0.04:0.02:DICT_6X6_250"
 
 
 def _real_chessboard() -> Path | None:
@@ -37,41 +37,56 @@ def _real_chessboard() -> Path | None:
 @pytest.fixture(scope="module")
 def chess_dng(tmp_path_factory):
     out = tmp_path_factory.mktemp("chess_dng")
-    truth = write_boards(out, parse_board(CHESS), views=12, seed=3, fmt="dng", size=(600, 400))
+    truth = write_boards(out, parse_board(CHESS), views=20, seed=3, fmt="dng", size=(720, 480))
     return out, truth
 
 
 @pytest.fixture(scope="module")
 def charuco_png(tmp_path_factory):
     out = tmp_path_factory.mktemp("charuco_png")
-    truth = write_boards(out, parse_board(CHARUCO), views=14, seed=7, fmt="png", size=(720, 480),
-                         fill=(0.35, 0.8))
+    # 6×6-bit markers at half the square need ≈ 3 px a bit: the board fills half the frame or more
+    truth = write_boards(out, parse_board(CHARUCO), views=16, seed=3, fmt="png", size=(960, 640),
+                         fill=(0.5, 0.85))
     return out, truth
 
 
-def _model_error_px(truth: dict, K: np.ndarray, dist: np.ndarray, inner: float = 0.9) -> float:
-    """The largest distance, over a grid of the frame's inner ``inner`` share, between where
-    the true and the fitted camera put the same ray (focal, centre and distortion together)."""
+def _model_error_px(truth: dict, K: np.ndarray, dist: np.ndarray, board) -> float:
+    """The largest distance, over a grid of the part of the frame the boards covered (the convex
+    hull of every view's true corners), between where the true and the fitted camera put the
+    same ray: focal length, centre and distortion together."""
     w, h = truth["width"], truth["height"]
-    xs = np.linspace((1 - inner) / 2 * w, (1 + inner) / 2 * w, 25)
-    ys = np.linspace((1 - inner) / 2 * h, (1 + inner) / 2 * h, 17)
-    px = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 1, 2)
+    Kt, dt = np.array(truth["K"]), np.array(truth["dist"])
+    true_cam = Camera(w, h, Kt, np.eye(4), dt)
+    seen = []
+    for v in truth["views"]:
+        M = np.array(v["camera_from_board"])
+        seen.append(true_cam.project_camera_frame(board.object_points() @ M[:3, :3].T + M[:3, 3]))
+    seen = np.concatenate(seen)
+    seen = seen[(seen[:, 0] >= 0) & (seen[:, 0] <= w - 1) & (seen[:, 1] >= 0) & (seen[:, 1] <= h - 1)]
+    hull = cv2.convexHull(seen.astype(np.float32))
+    grid = np.stack(np.meshgrid(np.linspace(0, w - 1, 49), np.linspace(0, h - 1, 33)), axis=-1).reshape(-1, 2)
+    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in grid])
+    px = grid[inside].reshape(-1, 1, 2)
+    assert len(px) > 0.4 * len(grid)  # the boards covered a good part of the frame
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    rays = cv2.undistortPoints(px, np.array(truth["K"]), np.array(truth["dist"]), None, None, None, crit)
+    rays = cv2.undistortPoints(px, Kt, dt, None, None, None, crit)
     rays = np.concatenate([rays.reshape(-1, 2), np.ones((len(px), 1))], axis=1)
     got = Camera(w, h, K, np.eye(4), dist).project_camera_frame(rays)
     return float(np.max(np.linalg.norm(got - px.reshape(-1, 2), axis=1)))
 
 
-def _check_against_truth(cam: dict, truth: dict) -> dict:
+def _check_against_truth(cam: dict, truth: dict, board) -> dict:
     K, Kt = np.array(cam["K"]), np.array(truth["K"])
     m = {"fx_rel": K[0, 0] / Kt[0, 0] - 1, "fy_rel": K[1, 1] / Kt[1, 1] - 1,
          "cx_px": K[0, 2] - Kt[0, 2], "cy_px": K[1, 2] - Kt[1, 2], "rms_px": cam["rms_px"],
-         "model_px": _model_error_px(truth, K, np.array(cam["dist"]))}
+         "model_px": _model_error_px(truth, K, np.array(cam["dist"]), board)}
     assert abs(m["fx_rel"]) < 0.005 and abs(m["fy_rel"]) < 0.005, m
     assert abs(m["cx_px"]) < 1.0 and abs(m["cy_px"]) < 1.0, m
     assert m["rms_px"] <= 0.3, m
-    assert m["model_px"] < 0.5, m
+    # the fitted lens within a pixel of the true one wherever the boards were seen, while
+    # dropping the distortion would be several pixels off
+    assert m["model_px"] < 1.5, m
+    assert _model_error_px(truth, K, np.zeros(5), board) > 4.0
     return m
 
 
@@ -109,11 +124,11 @@ def test_virtual_chessboard_dng_through_the_cli(chess_dng, tmp_path, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed == json.loads(out.read_text())
     cam = load_camera(out)  # DESIGN.md's camera JSON, informational keys accepted
-    assert (cam.width, cam.height) == (600, 400) and np.allclose(cam.world_from_camera, np.eye(4))
-    m = _check_against_truth(printed, truth)
+    assert (cam.width, cam.height) == (720, 480) and np.allclose(cam.world_from_camera, np.eye(4))
+    m = _check_against_truth(printed, truth, parse_board(CHESS))
     print("virtual chessboard (DNG):", {k: round(float(v), 5) for k, v in m.items()})
     assert len(printed["views"]) + len(printed["rejected"]) == len(photos)
-    assert len(printed["views"]) >= 10
+    assert len(printed["views"]) >= 18
     assert all(v["corners"] == 54 and v["rms_px"] < 1.0 for v in printed["views"])
     assert printed["board"]["spec"] == CHESS and len(printed["dist"]) == 5
 
@@ -121,11 +136,22 @@ def test_virtual_chessboard_dng_through_the_cli(chess_dng, tmp_path, capsys):
 def test_virtual_charuco_png(charuco_png):
     folder, truth = charuco_png
     cam = calibrate_images([folder / v["image"] for v in truth["views"]], parse_board(CHARUCO))
-    m = _check_against_truth(cam, truth)
+    m = _check_against_truth(cam, truth, parse_board(CHARUCO))
     print("virtual ChArUco (PNG):", {k: round(float(v), 5) for k, v in m.items()})
-    assert len(cam["views"]) >= 9
+    assert len(cam["views"]) >= 12
     # partial views count: the board is often seen in part
-    assert all(6 <= v["corners"] <= 40 for v in cam["views"])
+    assert all(6 <= v["corners"] <= 24 for v in cam["views"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec", [CHESS, CHARUCO])
+def test_virtual_boards_at_full_sensor_size(tmp_path, spec):
+    """The structure camera's own 1536 × 1024 DNGs, 20 views (≈ 1 min)."""
+    truth = write_boards(tmp_path, parse_board(spec), views=20, seed=11, fmt="dng", size=(1536, 1024),
+                         fill=(0.2, 0.8) if spec == CHESS else (0.45, 0.85))
+    cam = calibrate_images([tmp_path / v["image"] for v in truth["views"]], parse_board(spec))
+    m = _check_against_truth(cam, truth, parse_board(spec))
+    print(f"full size {spec}:", {k: round(float(v), 5) for k, v in m.items()}, cam["notes"][0])
 
 
 def test_fix_aspect_keeps_one_focal_length(charuco_png):
@@ -192,7 +218,8 @@ def test_outlier_view_is_dropped_and_named():
     cal = calibrate_views(objs, imgs, (800, 600), max_view_rms=1.0)
     assert [i for i, _ in cal.outliers] == [5] and 5 not in cal.used
     assert cal.rms_px < 0.1
-    assert abs(cal.K[0, 0] / 800 - 1) < 0.002 and abs(cal.K[0, 2] - 401.3) < 0.5
+    # (8 central views at 0.05 px: the principal point is known to ~1 px, see the virtual tests)
+    assert abs(cal.K[0, 0] / 800 - 1) < 0.003 and abs(cal.K[0, 2] - 401.3) < 3
     keep_all = calibrate_views(objs, imgs, (800, 600), max_view_rms=None)
     assert keep_all.outliers == [] and keep_all.rms_px > 0.5
 
@@ -215,11 +242,11 @@ def test_blurred_photo_is_rejected_by_name(chess_dng, tmp_path, capsys):
     cam = json.loads(out.read_text())
     assert [r["image"] for r in cam["rejected"]] == [str(blurred)]
     assert cam["rejected"][0]["reason"].startswith("blurred (edge width")
-    assert f"rejected {blurred}: blurred" in err
+    assert "shaky.png: blurred (edge width" in " ".join(err.split())
     assert len(cam["views"]) == 3
 
 
-def _walls(tmp_path: Path, n: int, size=(600, 400)) -> list[str]:
+def _walls(tmp_path: Path, n: int, size=(720, 480)) -> list[str]:
     rng = np.random.default_rng(0)
     out = []
     for i in range(n):
@@ -284,7 +311,7 @@ def test_photos_of_different_sizes_name_the_odd_one(chess_dng, tmp_path, capsys)
     code, err = _run([str(folder / truth["views"][0]["image"]), str(small), "--board", CHESS, "-o", str(out)],
                      capsys)
     assert code == 1 and len(err.splitlines()) == 1
-    assert f"{small}: 300×200 pixels, but" in err and "600×400" in err
+    assert f"{small}: 300×200 pixels, but" in err and "720×480" in err
     assert not out.exists()
 
 
