@@ -26,6 +26,7 @@ Public objects
   ``charuco:5x7:0.04:0.02:DICT_6X6_250``), :class:`BoardSpecError` (a bad spec: exit 2)
 - :func:`load_grey` — a photo (JPEG/PNG/TIFF or RAW/DNG) → (H, W) uint8 grey, full grid
 - :func:`detect_board` → :class:`Detection`; :func:`refine_corners`, :func:`edge_width_px`
+- :func:`blur_hint` (variance of the Laplacian, for a photo with no board)
 - :func:`calibrate_views` → :class:`Calibration` (the numeric core, arrays in and out)
 - :func:`calibrate_images` — files in, the camera JSON dict out
 - :class:`IntrinsicsError`

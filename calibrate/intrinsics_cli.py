@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         result = calibrate_images(args.images, board, fix_aspect=args.fix_aspect,
                                   max_view_rms=args.max_view_rms, max_edge_px=args.max_edge_px,
                                   progress=lambda name: prog.update(task, advance=1, name=Path(name).name))
+    out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out, result)
     if args.json:
         print(json.dumps(result, indent=2))

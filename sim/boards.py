@@ -19,8 +19,9 @@ Poses: the board is tilted by up to 45° about a random axis in its plane, turne
 ±25° in its plane, and placed so that it spans 20–80 % of the frame's width or height, over
 the whole frame (stratified over a 3 × 3 grid), wholly inside the (distorted) frame — a
 ChArUco board may leave it by up to a quarter on each side, as it is found in part.
-``truth.json`` records the camera (K, dist, size), the board, and per view the board → camera pose (``camera_from_board`` 4×4 and OpenCV rvec/tvec), the
-tilt and the fill. The board frame is :class:`~calibrate.intrinsics.BoardSpec`'s: origin at
+``truth.json`` records the camera (K, dist, size), the board, and per view the board →
+camera pose (``camera_from_board`` 4×4 and OpenCV rvec/tvec), the tilt and the fill. The
+board frame is :class:`~calibrate.intrinsics.BoardSpec`'s: origin at
 the top-left outer corner of the square grid, x along a row, y down, z into the board.
 
 Public objects
