@@ -1,4 +1,4 @@
-"""``unlight calibrate …``: hdr and session (HDR merge code), lighting (probe code), intrinsics (boards)."""
+"""``unlight calibrate …``: hdr and session (HDR merge code), lighting (probe code)."""
 
 from __future__ import annotations
 
