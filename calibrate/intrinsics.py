@@ -343,12 +343,13 @@ def refine_corners(grey: np.ndarray, corners: np.ndarray, ids: np.ndarray, cols:
 
 
 def edge_width_px(grey: np.ndarray, corners: np.ndarray, ids: np.ndarray, cols: int, *,
-                  rise: float = 0.8) -> float | None:
+                  rise: float = 0.8, reach: float = 0.3) -> float | None:
     """The board's sharpness: median 10–90 % rise distance of its edges, in pixels.
 
     Between each pair of adjacent inner corners lies one black–white edge of the board; the
-    grey level is sampled across it (bilinear, 0.25 px steps, over ±0.3 of the corner
-    spacing, averaged along the middle 30 % of the edge), normalised from its dark to its light
+    grey level is sampled across it (bilinear, 0.25 px steps, over ±``reach`` of the corner
+    spacing — less on a ChArUco board, whose markers sit that close to the edge — averaged
+    along the middle 30 % of the edge), normalised from its dark to its light
     plateau, and the distance between the 10 % and 90 % crossings is that edge's width
     (``rise`` = 0.8), as OpenCV's ``estimateChessboardSharpness`` measures it (it advises
     below ≈ 3 px for a calibration photo). A Gaussian blur of σ px gives ≈ 2.56 σ.
@@ -379,7 +380,7 @@ def edge_width_px(grey: np.ndarray, corners: np.ndarray, ids: np.ndarray, cols: 
                 continue
             d /= length
             n = np.array([-d[1], d[0]])
-            half = 0.3 * length
+            half = reach * length
             t = np.arange(-half, half + 1e-9, 0.25)
             s = np.linspace(-0.15, 0.15, 7) * length
             mid = (a + b) / 2
@@ -464,7 +465,10 @@ def detect_board(grey: np.ndarray, board: BoardSpec, *, max_edge_px: float = 4.0
             return Detection(pts, ids, method=method,
                              reason=f"too few corners ({n} of {board.n_corners}, need {MIN_CHARUCO_CORNERS} "
                                     f"not in one line)")
-    edge = edge_width_px(grey, pts, ids, cols)
+    # on a ChArUco board the white squares hold markers: stay within 80 % of their margin
+    reach = 0.3 if board.kind == "chessboard" else \
+        min(0.3, 0.8 * (board.square_m - float(board.marker_m or 0)) / 2 / board.square_m)
+    edge = edge_width_px(grey, pts, ids, cols, reach=reach)
     if edge is not None and edge > max_edge_px:
         return Detection(pts, ids, edge, method,
                          reason=f"blurred (edge width {edge:.1f} px > {max_edge_px:g} px: refocus or "
