@@ -27,7 +27,7 @@ from unlight_cli import build_parser, main
 WRITING = [
     ("demo",), ("capture", "run"), ("capture", "shoot"), ("calibrate", "hdr"),
     ("calibrate", "session"), ("calibrate", "lighting"), ("solve",), ("relight",),
-    ("sim", "bracket"),
+    ("sim", "bracket"), ("scene", "unwrap"),
 ]
 
 

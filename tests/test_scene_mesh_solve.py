@@ -18,10 +18,18 @@ docs/conventions.md "Textures"), where the solve's confidence is > 0. Two number
 - ``point``: recovered vs truth texel — includes what the atlas's coarser texels cannot hold;
 - ``solver``: recovered vs the truth averaged over each texel of the solved atlas (4×4
   samples per texel through :func:`sim.building.rasterize_atlas`) — the solve's own error,
-  the number comparable with tests/test_solve_temple.py (whose solver texels are the truth's).
+  the number comparable with tests/test_solve_temple.py (whose solver texels are the truth's);
+- ``interior``: the same on texels wholly inside their chart. A chart's border texels are
+  shared with the padding and see only part of a pixel's worth of surface: with xatlas's
+  479 charts at a 0.4 m texel, 45 % of the points seen fall on them, and their error
+  (≈ 9 %) is what separates (a) from (b), whose atlas is the truth's own.
 
-Default: 3 views × 1 sunny lighting, 160×106 photos, truth 36 spp (≈ 60 s on 2 cores).
-Slow: 3 views × 3 lightings, 288×192 photos, 100 spp.
+The truth albedo is the world's texture at 64 texels (as in test_solve_temple), so (b)'s
+solve texels are the truth's texels.
+
+Default: 3 views × 1 sunny lighting, 160×106 photos, truth 36 spp, 4 iterations at 16 spp
+(≈ 45 s on 2 cores). Slow: 3 views × 3 lightings, 240×160 photos, truth 64 spp, 8
+iterations at 32 spp.
 """
 
 from __future__ import annotations
@@ -39,14 +47,15 @@ pytest.importorskip("trimesh")
 pytest.importorskip("xatlas")
 
 
-def write_world_photos(tmp: Path, *, size=(160, 106), spp=36, lightings=("sunny-afternoon",), views=3) -> dict:
+def write_world_photos(tmp: Path, *, size=(160, 106), spp=36, lightings=("sunny-afternoon",), views=3,
+                       texture=64) -> dict:
     """The world's photos and lighting under ``tmp`` (as tests/test_solve_temple.py does);
     returns {"world", "photos": scene.json photo entries (paths relative to tmp), "truth"}."""
     from calibrate.exr import write_exr
     from sim.render import RenderSettings
     from sim.world import VirtualWorld
 
-    st = RenderSettings(tuple(size), spp, (96, 72), 4, 16, 16, 256, (128, 64), "low")
+    st = RenderSettings(tuple(size), spp, (96, 72), 4, 16, 16, texture, (128, 64), "low")
     world = VirtualWorld(st, cache_dir=tmp / "cache", views=views, lightings=lightings)
     gt = world.write_ground_truth(tmp / "truth")
     (tmp / "photos").mkdir(exist_ok=True)
@@ -100,7 +109,7 @@ def compare_albedo(truth_mesh_path: Path, truth_albedo: np.ndarray, solved_mesh_
     val = np.where(ok[..., None], truth_albedo[ti, tj], 0.0)
     cnt = ok.reshape(H, S, W, S).sum(axis=(1, 3))
     baked = val.reshape(H, S, W, S, 3).sum(axis=(1, 3)) / np.maximum(cnt, 1)[..., None]
-    point, solver, n_rays, n_used = [], [], 0, 0
+    point, solver, interior, n_rays, n_used = [], [], [], 0, 0
     for cam in cameras:
         a = cast_photo_rays(truth_mesh_path, cam, None, rays_per_axis=rays_per_axis, seed=7)
         b = cast_photo_rays(solved_mesh_path, cam, None, rays_per_axis=rays_per_axis, seed=7)
@@ -118,10 +127,14 @@ def compare_albedo(truth_mesh_path: Path, truth_albedo: np.ndarray, solved_mesh_
         point.append((np.abs(r - t) / t).ravel())
         has = cnt[i1, j1][seen] > 0
         bk = baked[i1, j1][seen][has]
-        solver.append((np.abs(r[has] - bk) / bk).ravel())
-    point_e, solver_e = np.concatenate(point), np.concatenate(solver)
+        e = np.abs(r[has] - bk) / bk
+        solver.append(e.ravel())
+        # texels wholly inside their chart (all S² samples on it): no chart border shares them
+        interior.append(e[cnt[i1, j1][seen][has] == S * S].ravel())
+    point_e, solver_e, inner_e = np.concatenate(point), np.concatenate(solver), np.concatenate(interior)
     return {"point_median": float(np.median(point_e)), "point_p90": float(np.percentile(point_e, 90)),
             "solver_median": float(np.median(solver_e)), "solver_p90": float(np.percentile(solver_e, 90)),
+            "interior_median": float(np.median(inner_e)), "interior_fraction": inner_e.size / max(solver_e.size, 1),
             "seen_fraction": n_used / max(n_rays, 1), "texture": [W, H]}
 
 
@@ -179,10 +192,10 @@ def small_world(tmp_path_factory, mitsuba_variant):
 
 def test_mesh_without_uvs_unwrapped_and_solved(small_world, capsys):
     tmp, wp = small_world
-    r = _no_uv_case(tmp, wp, "0.6", 4, 16, capsys)
+    r = _no_uv_case(tmp, wp, "0.4", 4, 16, capsys)
     print(f"no-UV scan → unwrap → solve: {r}")
     assert r["seen_fraction"] > 0.9
-    assert r["solver_median"] < 0.06 and r["point_median"] < 0.08, r
+    assert r["point_median"] < 0.08 and r["solver_median"] < 0.07 and r["interior_median"] < 0.045, r
 
 
 def test_mesh_with_per_face_uvs_mm_z_up_solved(small_world, capsys):
@@ -190,16 +203,18 @@ def test_mesh_with_per_face_uvs_mm_z_up_solved(small_world, capsys):
     r = _face_uv_case(tmp, wp, 64, 4, 16, capsys)
     print(f"per-face-UV OBJ (mm, Z-up) → solve: {r}")
     assert r["seen_fraction"] > 0.9
-    assert r["solver_median"] < 0.06 and r["point_median"] < 0.08, r
+    # the truth's own atlas: as good as the solve on the truth mesh (tests/test_solve_temple.py)
+    assert r["point_median"] < 0.03 and r["solver_median"] < 0.03 and r["interior_median"] < 0.03, r
 
 
 @pytest.mark.slow
 def test_field_meshes_solve_slow(tmp_path, mitsuba_variant, capsys):
-    wp = write_world_photos(tmp_path, size=(288, 192), spp=100,
+    wp = write_world_photos(tmp_path, size=(240, 160), spp=64,
                             lightings=("sunny-morning", "sunny-afternoon", "overcast"))
-    a = _no_uv_case(tmp_path, wp, "0.4", 8, 32, capsys)
-    b = _face_uv_case(tmp_path, wp, 96, 8, 32, capsys)
+    a = _no_uv_case(tmp_path, wp, "0.3", 8, 32, capsys)
+    b = _face_uv_case(tmp_path, wp, 64, 8, 32, capsys)
     print(f"slow: no-UV {a}\nslow: per-face UV {b}")
     for r in (a, b):
         assert r["seen_fraction"] > 0.9
-        assert r["solver_median"] < 0.04 and r["point_median"] < 0.06, r
+    assert a["point_median"] < 0.07 and a["solver_median"] < 0.06 and a["interior_median"] < 0.035, a
+    assert b["point_median"] < 0.025 and b["solver_median"] < 0.025, b
