@@ -29,7 +29,7 @@ solve texels are the truth's texels.
 
 Default: 3 views × 1 sunny lighting, 160×106 photos, truth 36 spp, 4 iterations at 16 spp
 (≈ 45 s on 2 cores). Slow: 3 views × 3 lightings, 240×160 photos, truth 64 spp, 8
-iterations at 32 spp.
+iterations at 32 spp (≈ 18 min on 2 shared cores).
 """
 
 from __future__ import annotations
@@ -216,5 +216,6 @@ def test_field_meshes_solve_slow(tmp_path, mitsuba_variant, capsys):
     print(f"slow: no-UV {a}\nslow: per-face UV {b}")
     for r in (a, b):
         assert r["seen_fraction"] > 0.9
-    assert a["point_median"] < 0.07 and a["solver_median"] < 0.06 and a["interior_median"] < 0.035, a
-    assert b["point_median"] < 0.025 and b["solver_median"] < 0.025, b
+    # measured: (a) 2.3 %, 1.8 %, 1.5 %; (b) 0.44 % (a 323 × 323 atlas at 0.3 m; 18 min on 2 shared cores)
+    assert a["point_median"] < 0.04 and a["solver_median"] < 0.03 and a["interior_median"] < 0.025, a
+    assert b["point_median"] < 0.012 and b["solver_median"] < 0.012, b
