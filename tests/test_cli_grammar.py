@@ -27,8 +27,9 @@ from unlight_cli import build_parser, main
 WRITING = [
     ("demo",), ("capture", "run"), ("capture", "shoot"), ("calibrate", "hdr"),
     ("calibrate", "session"), ("calibrate", "lighting"), ("solve",), ("relight",),
-    ("sim", "bracket"),
-    ("calibrate", "intrinsics"), ("sim", "boards"),
+    ("sim", "bracket"), ("sim", "boards"), ("sim", "gcp"),
+    ("calibrate", "intrinsics"), ("calibrate", "colour"),
+    ("scene", "unwrap"), ("scene", "build"),
 ]
 
 
