@@ -13,7 +13,7 @@ anything is written:
    journal recorded for a frame (``IMG_0042`` for ``IMG_0042.CR2``; the name the photos had
    on the card, which is what an SfM tool run on a copy of the card sees). A stem that
    matches nothing, or two shots, is refused by name;
-3. **the mesh** — :func:`_import_mesh` (a PLY/OBJ with UVs the solver accepts, finite
+3. **the mesh** — :func:`_import_mesh` (:func:`scene.mesh.load_mesh`: PLY/OBJ/GLB, units, up axis, with UVs, finite
    vertices) → ``SCENE/mesh.<ext>``;
 4. **alignment** — poses in the world frame (``poses.json`` ``"frame": "world"``) are used as
    they are; poses in a reconstruction's frame are aligned with ``--gcp`` (:mod:`scene.align`),
@@ -58,7 +58,6 @@ from scene.similarity import Similarity
 
 BUILD_REPORT = "build.json"
 DEFAULT_MAX_REPROJECTION_PX = 3.0
-MESH_EXTENSIONS = (".ply", ".obj")
 
 
 class BuildError(UnlightError):
@@ -139,47 +138,35 @@ class ImportedMesh:
 
 
 def _import_mesh(path: str | os.PathLike[str], out_dir: Path, **opts: Any) -> ImportedMesh:
-    """Copy a PLY/OBJ the solver accepts into ``out_dir`` (``mesh.ply`` / ``mesh.obj``).
+    """Import the field mesh with :func:`scene.mesh.load_mesh` and write it for the solver.
 
-    The stand-in for :mod:`scene.mesh` (units, up axis, per-face UVs, GLB): until it lands,
-    the mesh must already be in the world frame (metres, +Y up) with per-vertex UVs.
+    ``opts`` are :func:`scene.mesh.load_mesh`'s keywords (``units``, ``up``, ``double_sided``,
+    ``merge_pages``). The mesh is written as ``out_dir/mesh.ply`` (world frame, per-vertex
+    UVs: :func:`scene.mesh.write_mesh_ply`). ``to_world`` is the rotation of the file's up
+    axis: the GCPs, given in the mesh file's frame, are moved with it (their unit is
+    converted by :func:`scene.gcp.read_gcp_csv`).
 
     Raises
     ------
     BuildError
-        Not .ply/.obj, no faces or UVs (the solver's header check), unreadable, or
-        non-finite vertices.
+        The loader's one line (unreadable, NaN vertices, no faces, bad UVs, several pages…),
+        or a mesh without UVs (``scene unwrap`` first).
     """
-    import trimesh
+    from scene.mesh import Z_UP_TO_Y_UP, MeshError, load_mesh, write_mesh_ply
 
     src = Path(path)
-    ext = src.suffix.lower()
-    if ext not in MESH_EXTENSIONS:
-        raise BuildError(f"{src}: mesh must be .ply or .obj with per-vertex UVs, got {src.suffix or 'no extension'!r} "
-                         f"(GLB and other formats: convert first)")
-    if not src.is_file():
-        raise BuildError(f"{src}: no such mesh file")
     try:
-        tm = trimesh.load(str(src), process=False, force="mesh")
-    except Exception as exc:  # noqa: BLE001 - trimesh raises anything from its parsers
-        raise BuildError(f"{src}: cannot read the mesh ({type(exc).__name__}: {exc})") from None
-    V = np.asarray(tm.vertices, np.float64)
-    F = np.asarray(tm.faces, np.int64)
-    if len(F) == 0:
-        raise BuildError(f"{src}: the mesh has no faces")
-    bad = ~np.all(np.isfinite(V), axis=1)
-    if bad.any():
-        raise BuildError(f"{src}: {int(bad.sum())} of {len(V)} vertices are NaN or infinite "
-                         f"(first: vertex {int(np.flatnonzero(bad)[0])})")
-    uv = getattr(tm.visual, "uv", None)
-    if uv is None or len(uv) != len(V):
-        raise BuildError(f"{src}: the mesh has no per-vertex UVs (the solver needs a texture atlas): "
+        mesh = load_mesh(src, **opts)
+    except MeshError as exc:
+        raise BuildError(str(exc)) from None
+    if mesh.uv is None:
+        raise BuildError(f"{src}: the mesh has no UVs (the solver needs a texture atlas): "
                          f"run 'unlight scene unwrap {src} -o MESH_UV.ply --texel-size M' first")
-    uv = np.asarray(uv, np.float64)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dst = out_dir / f"mesh{ext}"
-    shutil.copyfile(src, dst)
-    return ImportedMesh(dst, V, F, uv, Similarity.identity())
+    dst = write_mesh_ply(mesh, out_dir / "mesh.ply",
+                         comments=(f"unlight scene build from {src.name}",))
+    R = Z_UP_TO_Y_UP if opts.get("up", "y") == "z" else np.eye(3)
+    return ImportedMesh(Path(dst), mesh.vertices, mesh.faces, mesh.uv, Similarity(1.0, R, np.zeros(3)))
 
 
 def _run_solve_check(kind: str, p: Path) -> None:

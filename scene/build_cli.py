@@ -15,6 +15,7 @@ import math
 import sys
 
 from rigs.errors import UsageError
+from scene.mesh import add_mesh_options, mesh_options
 
 
 class BuildUsageError(UsageError):
@@ -62,14 +63,15 @@ def register(sub) -> None:
                        "and sun in the world frame, and validate the result with the solver's "
                        "loader (docs/field-guide.md).")
     p.add_argument("session", metavar="SESSION", help="the capture session folder (session.json, journal.jsonl)")
-    p.add_argument("--mesh", required=True, metavar="MESH", help="the mesh: PLY or OBJ with per-vertex UVs, "
-                   "world frame (metres, +Y up)")
+    p.add_argument("--mesh", required=True, metavar="MESH", help="the mesh: PLY, OBJ or GLB with UVs "
+                   "('scene unwrap' makes them); --units and --up say its frame")
     p.add_argument("--poses", required=True, metavar="DIR", help="the poses folder (POSES/<photo stem>.json, "
                    "poses.json, points.ply) from 'scene poses' or 'scene import'")
     p.add_argument("--gcp", metavar="F", help="ground control points, gcp.csv (name, X, Y, Z, then photo, u, v "
                    "picks): aligns poses in a reconstruction's frame to the mesh")
-    p.add_argument("--gcp-units", choices=("m", "cm", "mm"), default="m",
-                   help="the unit of the GCPs' X, Y, Z (default m)")
+    p.add_argument("--gcp-units", choices=("m", "cm", "mm"), default=None,
+                   help="the unit of the GCPs' X, Y, Z (default: the mesh's --units); they are in the "
+                   "mesh file's frame (its --up axis)")
     p.add_argument("--icp", action="store_true", help="refine the GCP alignment by ICP of the sparse points "
                    "(POSES/points.ply) onto the mesh")
     p.add_argument("--texture", type=_texture, metavar="N", help="texture size N×N texels (default: from the "
@@ -84,6 +86,7 @@ def register(sub) -> None:
     p.add_argument("-o", "--out", required=True, metavar="SCENE", help="output folder (scene.json, photos/, "
                    "cameras/, lighting/, build.json); replaced only once the new scene is valid")
     p.add_argument("--json", action="store_true", help="print build.json on stdout")
+    add_mesh_options(p)
     p.set_defaults(func=cmd_build)
 
 
@@ -100,7 +103,8 @@ def cmd_build(args: argparse.Namespace) -> int:
             bar.update(task, description=label, completed=done, total=total)
 
         rep = build_scene(args.session, mesh=args.mesh, poses=args.poses, out=args.out, gcp=args.gcp,
-                          gcp_units=args.gcp_units, icp=args.icp, texture=args.texture,
+                          gcp_units=args.gcp_units or args.units, mesh_options=mesh_options(args),
+                          icp=args.icp, texture=args.texture,
                           calibrated=args.calibrated, masks=args.masks,
                           max_reprojection_px=args.max_reprojection_px, probe_yaw_deg=args.probe_yaw,
                           progress=progress)

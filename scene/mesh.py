@@ -264,8 +264,10 @@ def _check_array(path: Path, what: str, a: np.ndarray) -> None:
     bad = ~np.isfinite(a)
     if bad.any():
         i = int(np.flatnonzero(bad.any(axis=1))[0])
-        raise MeshError(f"{path}: {what} {i} is not finite ({a[i].tolist()}): "
-                        f"{int(bad.any(axis=1).sum())} {what}s have NaN or infinite coordinates")
+        n = int(bad.any(axis=1).sum())
+        plural = {"vertex": "vertices"}.get(what, what + "s")
+        raise MeshError(f"{path}: {n} of {len(a)} {plural if len(a) != 1 else what} are NaN or infinite "
+                        f"(first: {what} {i}, {a[i].tolist()})")
 
 
 def pack_pages(parts: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], dict[str, Any]]:

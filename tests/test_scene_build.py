@@ -345,7 +345,7 @@ def test_bad_mesh_with_nan_vertices(small_session, tmp_path):
     poses = _poses(tmp_path, {f"{k:04d}": c for k, c in cams.items()})
     out = tmp_path / "SCENE"
     r = _cli("scene", "build", S, "--mesh", bad, "--poses", poses, "--texture", 64, "-o", out)
-    _fails(r, r"nan\.ply: 1 of \d+ vertices are NaN or infinite \(first: vertex 7\)", out)
+    _fails(r, r"nan\.ply: 1 of \d+ vertices are NaN or infinite \(first: vertex 7\b", out)
 
 
 def test_bad_session_not_calibrated(small_session, tmp_path):

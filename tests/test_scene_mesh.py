@@ -302,8 +302,8 @@ _GOOD_PLY_HEAD = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\npr
 
 
 @pytest.mark.parametrize("name,text,reason", [
-    ("nan.ply", _GOOD_PLY_HEAD.format(nf=1) + "0 0 0\nnan 0 0\n0 1 0\n3 0 1 2\n", "vertex 1 is not finite"),
-    ("inf.obj", "v 0 0 0\nv inf 0 0\nv 0 1 0\nf 1 2 3\n", "vertex 1 is not finite"),
+    ("nan.ply", _GOOD_PLY_HEAD.format(nf=1) + "0 0 0\nnan 0 0\n0 1 0\n3 0 1 2\n", "NaN or infinite (first: vertex 1"),
+    ("inf.obj", "v 0 0 0\nv inf 0 0\nv 0 1 0\nf 1 2 3\n", "NaN or infinite (first: vertex 1"),
     ("empty.ply", _GOOD_PLY_HEAD.format(nf=0) + "0 0 0\n1 0 0\n0 1 0\n", "has no faces"),
     ("points.obj", "v 0 0 0\nv 1 0 0\n", "has no faces"),
     ("flat.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\nf 1 1 2\n", "all 2 faces are degenerate"),
