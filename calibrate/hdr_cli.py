@@ -10,6 +10,7 @@ list (``--exposure 1/125 1/30``) or by repeating the option (``--exposure 1/125 
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -35,10 +36,12 @@ def _check_number(option: str, value: float | None, *, low: float, strict: bool)
 
 
 def register(s):
-    p = s.add_parser("hdr", help="merge one RAW bracket into a linear HDR EXR",
-                     description="Merge one exposure bracket of RAW files (any order) into a "
-                     "linear, scene-referred Rec.709 OpenEXR in HDR units (docs/hdr.md).")
-    p.add_argument("raw", nargs="+", metavar="RAW", help="RAW files of one bracket (DNG, CR2, NEF, …)")
+    p = s.add_parser("hdr", help="merge one RAW or JPEG/TIFF bracket into a linear HDR EXR",
+                     description="Merge one exposure bracket of RAW files, or of JPEG/TIFF frames "
+                     "(camera response recovered or given), in any order, into a linear, "
+                     "scene-referred Rec.709 OpenEXR in HDR units (docs/hdr.md).")
+    p.add_argument("raw", nargs="+", metavar="RAW", help="files of one bracket: RAW (DNG, CR2, NEF, …) "
+                   "or LDR (JPEG, 8/16-bit TIFF, PNG), detected from the files")
     p.add_argument("-o", "--out", required=True, metavar="OUT.exr", help="output EXR")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--half", action="store_true", help="write half floats (previews only)")
@@ -59,6 +62,17 @@ def register(s):
                    help="RAW frames of a flat field (vignetting correction; repeat the option or "
                    "list the files)")
     p.add_argument("--camera", metavar="CAM.json", help="camera JSON with 'dist': remove lens distortion")
+    p.add_argument("--response", metavar="sRGB|linear|FILE.json",
+                   help="LDR frames: the camera's inverse response (sRGB decoding, linear, or a "
+                   "file from --save-response) instead of recovering it from the bracket")
+    p.add_argument("--response-method", choices=("debevec", "robertson"), default="debevec",
+                   help="LDR frames: how the response is recovered: Debevec-Malik 1997 (default) "
+                   "or Robertson 2003")
+    p.add_argument("--save-response", metavar="F.json",
+                   help="LDR frames: write the response used (e.g. the recovered one) for reuse")
+    p.add_argument("--align", action=argparse.BooleanOptionalAction, default=None,
+                   help="LDR frames: align hand-held frames with median-threshold bitmaps "
+                   "(default: on for LDR; RAW brackets are not aligned)")
     p.set_defaults(func=cmd_hdr)
 
     q = s.add_parser("session", help="every shot of a session → HDR + lighting",
@@ -125,6 +139,12 @@ def cmd_hdr(args) -> int:
             ov["nd_transmittance"] = 10.0 ** (-d)
         overrides.append(ov)
     kw = {"ratio_tolerance": args.ratio_tolerance, "check_ratios": not args.no_ratio_check}
+    if _bracket_kind(args.raw) == "ldr":
+        return _cmd_hdr_ldr(args, overrides, kw)
+    for opt, val in (("--response", args.response), ("--save-response", args.save_response),
+                     ("--align", args.align)):
+        if val is not None:
+            raise HdrCliError(f"{opt}: only for LDR (JPEG/TIFF) brackets; these are RAW files")
     if args.flat:
         kw["flat"] = flat_field_from_files(args.flat)
     if args.camera:
@@ -148,6 +168,50 @@ def cmd_hdr(args) -> int:
             print(f"  note: {note}", file=sys.stderr)
         for w in res.get("warnings", []):
             print(f"  warning: {w}", file=sys.stderr)
+    return 0
+
+
+def _bracket_kind(paths) -> str:
+    """"ldr" or "raw" for the whole bracket; one line when RAW and LDR frames are mixed."""
+    from calibrate.ldr import LdrError, is_ldr_file
+
+    kinds = [is_ldr_file(p) for p in paths]
+    if all(kinds):
+        return "ldr"
+    if any(kinds):
+        a = next(p for p, k in zip(paths, kinds) if k)
+        b = next(p for p, k in zip(paths, kinds) if not k)
+        raise LdrError(f"mixed RAW and LDR frames in one bracket: {a} is a JPEG/TIFF/PNG, {b} is not "
+                       f"(merge RAW and JPEG brackets separately)")
+    return "raw"
+
+
+def _cmd_hdr_ldr(args, overrides: list[dict], kw: dict) -> int:
+    from calibrate.ldr import ldr_hdr_from_files
+
+    if args.flat:
+        raise HdrCliError("--flat: only for RAW brackets (the flat field is a RAW mosaic)")
+    if args.camera:
+        from rigs.camera import load_camera
+
+        kw["camera"] = load_camera(args.camera)
+    kw["align"] = True if args.align is None else bool(args.align)
+    kw["method"] = args.response_method
+    n = len(args.raw)
+    with _progress() as prog:
+        task = prog.add_task("reading", total=n)
+        res = ldr_hdr_from_files(args.raw, args.out, overrides=overrides, half=args.half,
+                                 response=args.response, save_response=args.save_response,
+                                 progress=lambda k: prog.advance(task, k), **kw)
+    if args.json:
+        print(json.dumps(res, indent=2, default=str))
+        return 0
+    r = res["response"]
+    print(f"{res['output']}: {res['width']}×{res['height']}, {n} {res['format']} frames, "
+          f"clipped {res['clipped_fraction'] * 100:.3f}%; response: {r['name']} ({r['source']})"
+          + (f", saved to {r['saved']}" if r["saved"] else ""))
+    for note in res["notes"]:
+        print(f"  warning: {note}", file=sys.stderr)
     return 0
 
 

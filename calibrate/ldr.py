@@ -458,6 +458,9 @@ def merge_ldr(frames: Sequence[LdrFrame], response: Response | None = None, *, m
         "exposureRatiosMeasured": [float(v) if np.isfinite(v) else -1.0 for v in measured],
         "clippedFraction": cf, "weights": weights, "sourceFiles": [Path(fr.path).name for fr in frames],
     }
+    for key in ("exposureRatiosMetadata", "exposureRatiosMeasured"):
+        if not attrs[key]:  # one frame: no ratios (OpenEXR cannot type an empty list)
+            del attrs[key]
     if alignment is not None:
         attrs["alignment"] = alignment.to_dict()
     if f0.datetime:
@@ -537,7 +540,7 @@ def ldr_hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLik
                     "nd_transmittance": fr.nd_transmittance, "scale": float(s)}
                    for fr, s in zip(frames, hdr.attributes["exposureScales"])],
         "exposure_ratios": {"order": [int(i) for i in order],
-                            "metadata": hdr.attributes["exposureRatiosMetadata"],
+                            "metadata": hdr.attributes.get("exposureRatiosMetadata", []),
                             "measured": [float(v) for v in hdr.measured_ratios]},  # type: ignore[attr-defined]
         "alignment": al.to_dict() if al is not None else None,
         "clipped_fraction": hdr.merge.clipped_fraction,

@@ -224,12 +224,14 @@ def jpeg_bracket(radiance: np.ndarray, plan: Sequence[dict] | None = None, *, se
 
 def write_jpeg_bracket(world, role: str, shot: int, out: str | Path, *, curve: str = "srgb-shoulder",
                        hand_held_px: float = 0.0, auto_iso: bool = True, seed: int | None = None,
-                       ev: Sequence[float] = (-4, -2, 0, 2, 4)) -> dict[str, Any]:
+                       ev: Sequence[float] = (-4, -2, 0, 2, 4), upsample: int = 1) -> dict[str, Any]:
     """Write a JPEG bracket of ``world``'s ``role`` camera at ``shot`` into ``out``.
 
     Files: frame_NN.jpg, radiance.exr (the scene radiance), truth.exr (K × radiance: the HDR
     a merge with the true response reproduces), response.json (the true inverse response,
     usable as ``--response``), camera.json, bracket.json (manifest). Returns the manifest.
+    ``upsample`` > 1 repeats each radiance pixel (a bigger image of a small render, for tests:
+    the camera JSON is then that of the render, not of the frames).
     """
     from calibrate.exr import write_exr
     from calibrate.response import Response
@@ -241,6 +243,8 @@ def write_jpeg_bracket(world, role: str, shot: int, out: str | Path, *, curve: s
     s = world.shots[shot]
     cam = world.camera(role, shot)
     radiance = world.radiance(role, shot)
+    if upsample > 1:
+        radiance = np.repeat(np.repeat(radiance, int(upsample), 0), int(upsample), 1)
     plan = jpeg_plan(ev, auto_iso=auto_iso)
     res = jpeg_bracket(radiance, plan, seed=world.seed if seed is None else seed, curve=curve,
                        hand_held_px=hand_held_px, start=world.frame_time(shot, 0))
@@ -259,7 +263,7 @@ def write_jpeg_bracket(world, role: str, shot: int, out: str | Path, *, curve: s
         "camera": role, "shot": shot, "view": s.view, "lighting": s.lighting, "format": "jpeg",
         "quality": world.quality, "seed": world.seed, "tone_curve": curve, "metering_constant": k,
         "radiance": "radiance.exr", "truth": "truth.exr", "response": "response.json",
-        "camera_json": "camera.json", "hand_held_px": hand_held_px, "auto_iso": auto_iso,
+        "camera_json": "camera.json", "hand_held_px": hand_held_px, "auto_iso": auto_iso, "upsample": upsample,
         "frames": []}
     for i, (st, blob) in enumerate(res["frames"]):
         name = f"frame_{i:02d}.jpg"
