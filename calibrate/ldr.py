@@ -259,11 +259,15 @@ def align_mtb(stack: np.ndarray, order: Sequence[int], *, max_bits: int = 6,
         return (g >> 8).astype(np.uint8) if g.dtype == np.uint16 else g
 
     grays = [gray8(stack[i]) for i in range(f)]
+    # the pyramid's coarsest level must keep ≥ 8 pixels on the short side
+    max_bits = int(max(1, min(max_bits, np.floor(np.log2(max(2, min(h, w) / 8))))))
     mtb = cv2.createAlignMTB(max_bits, 4, True)
     rb, re_ = _mtb(grays[ref])
     shifts: list[tuple[int, int]] = []
     mism: list[float] = []
     notes: list[str] = []
+    big: list[str] = []
+    failed: list[str] = []
     valid = np.ones((h, w), bool)
     lim = max_shift_fraction * min(h, w)
     for i in range(f):
@@ -271,7 +275,12 @@ def align_mtb(stack: np.ndarray, order: Sequence[int], *, max_bits: int = 6,
             shifts.append((0, 0))
             mism.append(0.0)
             continue
-        sh = mtb.calculateShift(grays[ref], grays[i])
+        try:
+            sh = mtb.calculateShift(grays[ref], grays[i])
+        except cv2.error as exc:
+            notes.append(f"alignment: frame {i} could not be aligned (OpenCV: {str(exc).splitlines()[-1][:80]}): "
+                         f"merged unaligned")
+            sh = (0, 0)
         dx, dy = int(sh[0]), int(sh[1])
         shifts.append((dx, dy))
         b, e = _mtb(_shift(grays[i], dx, dy))
@@ -281,12 +290,15 @@ def align_mtb(stack: np.ndarray, order: Sequence[int], *, max_bits: int = 6,
         mm = float(np.count_nonzero((b != rb) & both) / max(1, np.count_nonzero(both)))
         mism.append(mm)
         if max(abs(dx), abs(dy)) > lim:
-            notes.append(f"alignment: frame {i} shifted by ({dx}, {dy}) px, more than "
-                         f"{max_shift_fraction * 100:.0f}% of the image: check the result")
+            big.append(f"{i} ({dx:+d}, {dy:+d})")
         if mm > 0.2:
-            notes.append(f"alignment: frame {i} still disagrees with the reference on {mm * 100:.0f}% of "
-                         f"its threshold bits after alignment: alignment failed (rotation, moving "
-                         f"subject or too little texture)")
+            failed.append(f"{i} ({mm * 100:.0f}%)")
+    if big:
+        notes.append(f"alignment: frame(s) {', '.join(big)} px shifted by more than "
+                     f"{max_shift_fraction * 100:.0f}% of the image against frame {ref}: check the result")
+    if failed:
+        notes.append(f"alignment failed for frame(s) {', '.join(failed)} of threshold bits still differing "
+                     f"from frame {ref} after alignment (rotation, moving subject or too little texture)")
     return Alignment(shifts, ref, mism, valid, notes)
 
 

@@ -481,13 +481,13 @@ def recover_Robertson2003(stack: np.ndarray, exposures: Sequence[float], *, max_
     for c in range(3):
         z = flat[:, pix, c].astype(np.int64)  # (F, P)
         wz = w[z]
-        I = np.arange(levels, dtype=np.float64) / (levels - 1) + 1e-6
-        I *= 1.0 / I[m0]
+        cur = np.arange(levels, dtype=np.float64) / (levels - 1) + 1e-6
+        cur *= 1.0 / cur[m0]
         counts = np.bincount(z.reshape(-1), minlength=levels)
         seen = counts > 0
         it, delta = 0, np.inf
         for it in range(1, max_iterations + 1):
-            num = (wz * s[:, None] * I[z]).sum(0)
+            num = (wz * s[:, None] * cur[z]).sum(0)
             den = (wz * (s ** 2)[:, None]).sum(0)
             E = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
             ok = np.isfinite(E)
@@ -495,7 +495,7 @@ def recover_Robertson2003(stack: np.ndarray, exposures: Sequence[float], *, max_
             zs = z[:, ok].reshape(-1)
             sums = np.bincount(zs, weights=es[:, ok].reshape(-1), minlength=levels)
             cnt = np.bincount(zs, minlength=levels)
-            new = I.copy()
+            new = cur.copy()
             have = cnt > 0
             new[have] = sums[have] / cnt[have]
             if have.sum() >= 2:
@@ -507,13 +507,13 @@ def recover_Robertson2003(stack: np.ndarray, exposures: Sequence[float], *, max_
             if smoothness > 0:
                 new = _smooth_log(new, np.bincount(z.reshape(-1), weights=wz.reshape(-1),
                                                    minlength=levels), smoothness)
-            delta = float(np.max(np.abs(new[seen] - I[seen]) / np.maximum(I[seen], 1e-9)))
-            I = new
+            delta = float(np.max(np.abs(new[seen] - cur[seen]) / np.maximum(cur[seen], 1e-9)))
+            cur = new
             if delta < tolerance:
                 break
         iters.append(it)
         change.append(delta)
-        inv[c] = I
+        inv[c] = cur
     inv, moved = _monotone(inv)
     inv = _normalise(inv, levels)
     return Response(inv, "Robertson 2003", "recovered from the bracket",

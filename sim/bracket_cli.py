@@ -9,6 +9,9 @@ Writes into ``-o/--out``::
     bracket.json                  manifest: shot, lighting, camera, per-frame file, sha256,
                                   exposure (exact rational), f-number, ISO, ND transmittance
 
+With ``--format jpeg`` the frames are frame_NN.jpg through sim.ldr's known tone curve, plus
+truth.exr and response.json (the true inverse response); see sim/ldr.py.
+
 Renders are cached (``--cache``, default ``~/.cache/unlight/sim``), so a second bracket of
 the same shot only re-exposes.
 """
@@ -48,6 +51,11 @@ def register(s):
     p.add_argument("--rig", default=None, help="rig TOML (default: rigs/virtual.toml)")
     p.add_argument("--cache", default=None, help="render cache directory")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    p.add_argument("--format", choices=("dng", "jpeg"), default="dng",
+                   help="dng (default: the rig's RAW bracket) or jpeg (a phone-like JPEG bracket "
+                        "through a known tone curve, with auto ISO: sim.ldr)")
+    p.add_argument("--hand-held", type=int, default=0, metavar="PX",
+                   help="jpeg: shift each frame by up to PX pixels (default 0)")
     p.set_defaults(func=run)
 
 
@@ -84,7 +92,14 @@ def run(args: argparse.Namespace) -> int:
     with Progress(console=console, transient=True) as prog:
         prog.add_task(f"rendering the {args.camera} view (shot {shot}, {s.lighting}, {quality})", total=None)
         world.radiance(args.camera, shot)
-    manifest = write_bracket(world, args.camera, shot, out)
+    if args.format == "jpeg":
+        from sim.ldr import write_jpeg_bracket
+
+        if args.hand_held < 0:
+            raise BracketCliError(f"--hand-held: must be >= 0, got {args.hand_held}")
+        manifest = write_jpeg_bracket(world, args.camera, shot, out, hand_held_px=args.hand_held)
+    else:
+        manifest = write_bracket(world, args.camera, shot, out)
     manifest.update({"quality": quality, "seed": args.seed})
     from rigs.atomic import atomic_write_json
 
@@ -92,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(manifest, indent=2))
     else:
-        console.print(f"{len(manifest['frames'])} DNG frames of the {args.camera} camera (shot {shot}, "
+        console.print(f"{len(manifest['frames'])} {args.format.upper()} frames of the {args.camera} camera "
+                      f"(shot {shot}, "
                       f"{s.lighting}) → {out}", highlight=False)
     return 0
 

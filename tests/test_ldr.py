@@ -13,8 +13,6 @@ which has no unknown scale, must give the constant 1 ± 1 %).
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -235,12 +233,26 @@ def test_real_brackets_merge_with_their_exif_exposures(name, tmp_path):
 
 
 # ------------------------------------------------------------------------------ the CLI
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "unlight_cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd or ROOT)
+class _Run:
+    def __init__(self, returncode: int, stdout: str, stderr: str):
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
 
 
-def test_cli_jpeg_bracket_and_response_reuse(sim_bracket, tmp_path):
+@pytest.fixture
+def _cli(capsys):
+    """``unlight …`` in-process (the real parser and error handling), like test_hdr_cli."""
+    from unlight_cli import main
+
+    def run(*args):
+        capsys.readouterr()
+        code = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return _Run(code, out.out, out.err)
+
+    return run
+
+
+def test_cli_jpeg_bracket_and_response_reuse(sim_bracket, tmp_path, _cli):
     out, manifest = sim_bracket
     paths = [out / f["file"] for f in manifest["frames"]]
     r = _cli("calibrate", "hdr", *paths, "-o", tmp_path / "a.exr", "--save-response", tmp_path / "r.json")
@@ -268,7 +280,7 @@ def _one_line_error(r, *needles):
         assert n in lines[0], lines[0]
 
 
-def test_cli_bad_inputs(sim_bracket, tmp_path):
+def test_cli_bad_inputs(sim_bracket, tmp_path, _cli):
     from PIL import Image
 
     out, manifest = sim_bracket
