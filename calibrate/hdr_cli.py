@@ -5,7 +5,9 @@ missing exposure time, no usable photosite) and exit 2 on a bad option value
 (:class:`HdrCliError`, a :class:`rigs.errors.UsageError`); progress bars are drawn with rich
 on stderr. Repeated values (``--exposure``, ``--nd``, ``--flat``) may be given either as one
 list (``--exposure 1/125 1/30``) or by repeating the option (``--exposure 1/125 --exposure
-1/30``), as ``capture shoot`` takes them. See docs/hdr.md.
+1/30``), as ``capture shoot`` takes them. JPEG/TIFF/PNG brackets are detected from the
+files and go to :mod:`calibrate.ldr` (``--response``, ``--response-method``,
+``--save-response``, ``--align``); RAW and LDR frames mixed are one error line. See docs/hdr.md.
 """
 
 from __future__ import annotations

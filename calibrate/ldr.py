@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -561,6 +561,3 @@ def ldr_hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLik
         "timings": timings,
     }
 
-
-def with_(frame: LdrFrame, **kw) -> LdrFrame:
-    return replace(frame, **kw)

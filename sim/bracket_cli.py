@@ -1,4 +1,4 @@
-"""``unlight sim bracket``: one bracket of DNG files of the virtual world.
+"""``unlight sim bracket``: one bracket of DNG (``--format jpeg``: JPEG) files of the virtual world.
 
 Writes into ``-o/--out``::
 

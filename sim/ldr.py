@@ -60,9 +60,9 @@ def tone_curve(x: np.ndarray, curve: str = "srgb-shoulder") -> np.ndarray:
     """The camera's tone curve: sensor fraction x ∈ [0, 1] → encoded y ∈ [0, 1] (float64).
 
     ``srgb-shoulder``: ``h(x) = g x (1 + x/g) / (1 + g x)`` (an extended-Reinhard shoulder,
-    g = 4, h(1) = 1), then the sRGB encoding. ``filmic``: a log-domain sigmoid
-    ``y = u^1.6 / (u^1.6 + 0.18^1.6·(1 − …))`` normalised so y(1) = 1, with u = 8x.
-    Both are strictly increasing with y(0) = 0.
+    g = 4, h(1) = 1), then the sRGB encoding. ``filmic``: a sigmoid in log exposure,
+    ``y = u^p / (u^p + c^p)`` with u = 8x, p = 1.6, c = 0.18, divided by its value at x = 1
+    (so y(1) = 1). Both are strictly increasing with y(0) = 0.
     """
     x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
     if curve == "srgb-shoulder":

@@ -91,6 +91,16 @@ def test_sim_plan_has_auto_iso_and_exif(sim_bracket):
     assert frames[4].scale() / frames[3].scale() == pytest.approx(4.0)
 
 
+@pytest.mark.parametrize("curve", ["srgb-shoulder", "filmic"])
+def test_tone_curves_are_invertible(curve):
+    from sim.ldr import inverse_tone_curve, tone_curve
+
+    x = np.geomspace(1e-5, 1.0, 400)
+    y = tone_curve(x, curve)
+    assert np.all(np.diff(y) > 0) and tone_curve(0.0, curve) == 0 and tone_curve(1.0, curve) == pytest.approx(1)
+    assert np.allclose(inverse_tone_curve(y, curve), x, rtol=1e-3)
+
+
 def test_debevec_recovers_the_true_curve(sim_bracket):
     stack, s = _stack(*sim_bracket)
     true = true_inverse_response()
