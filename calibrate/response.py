@@ -351,7 +351,7 @@ def _to_full(table: np.ndarray, nb: int, levels: int) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------- Debevec
 def recover_Debevec1997(stack: np.ndarray, exposures: Sequence[float], *, smoothness: float = 200.0,
-                        samples: int = 2000, valid: np.ndarray | None = None,
+                        samples: int = 3000, valid: np.ndarray | None = None,
                         rng: np.random.Generator | None = None) -> Response:
     """Recover the inverse response by Debevec & Malik 1997 (sparse least squares, per channel).
 

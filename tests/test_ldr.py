@@ -107,8 +107,7 @@ def test_debevec_recovers_the_true_curve(sim_bracket):
     r = recover_Debevec1997(stack, s)
     errs = [_scale_free_error(r.inverse[c], true) for c in range(3)]
     print(json.dumps({"debevec_max_rel_error_codes_32_224": errs}))
-    assert errs[1] < 0.02, errs  # green (luminance-dominant)
-    assert max(errs) < 0.03, errs  # R, B: JPEG chroma errors at the dark end
+    assert max(errs) < 0.02, errs
     # normalisation: the middle code maps to its sRGB decoding in every channel
     assert np.allclose(r.inverse[:, 128], 0.21586, rtol=1e-4)
 
@@ -144,7 +143,7 @@ def test_colour_hdri_cross_check_and_full_render(sim_bracket_quick):
     e_ch = [_scale_free_error(np.maximum(crf[:, c], 1e-12), deb.inverse[c]) for c in range(3)]
     print(json.dumps({"debevec_vs_truth_quick_render": e_deb, "colour_hdri_vs_ours": e_ch}))
     assert e_deb[1] < 0.02 and max(e_deb) < 0.03, e_deb
-    assert max(e_ch) < 0.15, e_ch
+    assert max(e_ch) < 0.06, e_ch
 
 
 def _colour_hdri_crf(stack, s, fn):
