@@ -357,3 +357,15 @@ def test_sixteen_bit_tiff(tmp_path):
     assert r.levels == 65536
     with pytest.raises(LdrError, match="one frame"):
         ldr_hdr_from_files(paths[:1], tmp_path / "p.exr", overrides=ov[:1])
+
+
+def test_alignment_failure_is_one_warning(sim_bracket):
+    from calibrate.ldr import align_mtb
+
+    stack, s = _stack(*sim_bracket)
+    st = stack[:3].copy()
+    st[0] = np.random.default_rng(0).integers(0, 256, st[0].shape, dtype=np.uint8)  # not the same scene
+    al = align_mtb(st, [0, 1, 2])
+    fails = [n for n in al.notes if "alignment failed" in n]
+    assert len(fails) == 1 and "frame(s) 0" in fails[0], al.notes
+    assert al.mismatch[0] > 0.2 and al.mismatch[2] < 0.05
