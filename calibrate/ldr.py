@@ -428,7 +428,7 @@ def merge_ldr(frames: Sequence[LdrFrame], response: Response | None = None, *, m
             continue
         zc = stack[..., c]
         is_clip = np.all((zc >= clip_code) | ~inside, axis=0) & none
-        longest = next((j for j in order[::-1]), order[-1])
+        longest = order[-1]
         lb = float(response.inverse[c, top]) / scale[order[0]]
         out[..., c] = np.where(is_clip, lb, out[..., c])
         dark = none & ~is_clip
