@@ -34,7 +34,7 @@ STAGES = (
 # top-level modules of the optional extras (pyproject.toml) → the extra that installs them
 OPTIONAL_MODULES = {
     "scipy": "calibrate", "exifread": "calibrate", "cv2": "calibrate", "OpenEXR": "calibrate",
-    "matplotlib": "calibrate", "colour": "calibrate", "mitsuba": "solve", "drjit": "solve",
+    "matplotlib": "calibrate", "colour": "calibrate", "PIL": "calibrate", "mitsuba": "solve", "drjit": "solve",
     "trimesh": "scene", "xatlas": "scene", "pycolmap": "scene",
 }
 

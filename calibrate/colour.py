@@ -802,7 +802,7 @@ class ColourCorrection:
                          f"applied to {cam!r}")
         if self.input_encoding != "linear":
             notes.append(f"colour correction {Path(self.source).name} was fitted on sRGB-decoded "
-                         f"values, applied to a linear RAW HDR")
+                         f"values, applied to a linear HDR")
         self.apply_planes(hdr.planes)
         a.update(self.header())
         return notes
