@@ -5,7 +5,7 @@ from __future__ import annotations
 import importlib
 
 # the modules that own a sub-command each, in the order `unlight scene --help` lists them
-OWNERS: tuple[str, ...] = ()
+OWNERS: tuple[str, ...] = ("scene.poses_cli",)
 
 
 def register(sub):
