@@ -161,7 +161,7 @@ Stage = Callable[[str, int, int], None]
 
 def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intrinsics: bool = False,
             max_reprojection_px: float | None = None, matcher: str = "exhaustive",
-            max_features: int = 8192, threads: int = -1, progress: Stage | None = None,
+            max_features: int = 8192, threads: int = -1, overlap: int = 10, progress: Stage | None = None,
             workdir: str | os.PathLike[str] | None = None, seed: int = 0) -> SfmResult:
     """Structure-from-motion of ``photos`` taken with ``camera`` (its intrinsics; pose ignored).
 
@@ -172,7 +172,9 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
     refine_intrinsics : bool — let bundle adjustment refine focal, principal point, distortion
     max_reprojection_px : float, optional — refuse photos whose mean reprojection error is larger
     matcher : ``"exhaustive"`` (every pair; best up to ~200 photos) or ``"sequential"`` (photos
-        in the order given, each with its 10 successors; for walks around a building)
+        in the order given, each with its ``overlap`` successors; for walks around a building, and
+        for symmetric buildings whose opposite faces look alike)
+    overlap : successors each photo is matched with (sequential matcher)
     max_features : SIFT features per image
     threads : CPU threads (-1 = all)
     progress : callable(stage, done, total), optional — called as each stage starts and ends
@@ -269,6 +271,8 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
             pycolmap.match_exhaustive(db, matching_options=mo, verification_options=vo, device=pycolmap.Device.cpu)
         else:
             po = pycolmap.SequentialPairingOptions()
+            po.overlap = int(overlap)
+            po.quadratic_overlap = False
             pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, verification_options=vo,
                                       device=pycolmap.Device.cpu)
         say("matching", 1, 1)
