@@ -205,7 +205,7 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
         if not p.is_file():
             raise SfmError(f"{p}: no such photo")
         if p.stem in stems:
-            raise SfmError(f"{stems[p.stem]} and {p}: two photos with the file stem {p.stem!r} (the camera files "
+            raise SfmError(f"{stems[p.stem]} and {p}: two photos with the same file stem {p.stem!r} (the camera files "
                            "are named <stem>.json): rename one")
         stems[p.stem] = p
     say = progress or (lambda stage, done, total: None)
