@@ -638,7 +638,8 @@ def read_opensfm(path: str | os.PathLike[str]) -> Reconstruction:
                 rv = np.array(sh["rotation"], np.float64).reshape(3)
                 tv = np.array(sh["translation"], np.float64).reshape(3)
             except (KeyError, TypeError, ValueError):
-                raise ReconstructionError(f"{src}: {where}: 'rotation' and 'translation' must be 3 numbers each") from None
+                raise ReconstructionError(f"{src}: {where}: 'rotation' and 'translation' must be 3 numbers "
+                                          "each") from None
             w, h, K, dist, kind = cams[cid]
             if not (np.all(np.isfinite(rv)) and np.all(np.isfinite(tv))):
                 raise ReconstructionError(f"{src}: {where}: the pose is not finite (NaN or inf)")

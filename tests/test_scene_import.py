@@ -111,7 +111,8 @@ def _truth_cameras(n=5, w=800, h=600):
         az = 2 * math.pi * i / n
         eye = np.array([6 * math.sin(az), 1.5 + 0.2 * i, -6 * math.cos(az)])
         K = np.array([[700.0 + i, 0, 401.3], [0, 702.0 + i, 297.8], [0, 0, 1]])
-        cams[f"IMG_{i:04d}"] = Camera(w, h, K, look_at(eye, np.zeros(3)), np.array([-0.08, 0.02, 0.001, -0.0015, 0.004]))
+        dist = np.array([-0.08, 0.02, 0.001, -0.0015, 0.004])
+        cams[f"IMG_{i:04d}"] = Camera(w, h, K, look_at(eye, np.zeros(3)), dist)
     return cams
 
 
@@ -132,7 +133,8 @@ def test_opensfm_brown_and_perspective(tmp_path):
                        "focal": c.fx / s, "k1": c.dist[0], "k2": c.dist[1]}
         else:
             cam_def = {"projection_type": "brown", "width": c.width, "height": c.height, "focal_x": c.fx / s,
-                       "focal_y": c.fy / s, "c_x": (c.cx + 0.5 - c.width / 2) / s, "c_y": (c.cy + 0.5 - c.height / 2) / s,
+                       "focal_y": c.fy / s, "c_x": (c.cx + 0.5 - c.width / 2) / s,
+                       "c_y": (c.cy + 0.5 - c.height / 2) / s,
                        "k1": c.dist[0], "k2": c.dist[1], "p1": c.dist[2], "p2": c.dist[3], "k3": c.dist[4]}
         rec["cameras"][f"v{k}"] = cam_def
         cfw = np.linalg.inv(c.world_from_camera)
@@ -205,7 +207,8 @@ def _metashape_xml(cams, chunk_scale=2.0, disabled=(), unaligned=()):
 def test_metashape_xml_with_chunk_transform(tmp_path):
     base = _truth_cameras()
     first = next(iter(base.values()))
-    cams = {s: Camera(c.width, c.height, first.K.copy(), c.world_from_camera, first.dist.copy()) for s, c in base.items()}
+    cams = {s: Camera(c.width, c.height, first.K.copy(), c.world_from_camera, first.dist.copy())
+            for s, c in base.items()}
     xml, S = _metashape_xml(cams, disabled=("IMG_0003",), unaligned=("IMG_0004",))
     p = tmp_path / "cameras.xml"
     p.write_text(xml)

@@ -69,7 +69,8 @@ def test_poses_cli_mixed_formats_and_refusal(tmp_path, capsys):
     photos = _photos(tmp_path)
     cam = _camera_json(tmp_path)
     out = tmp_path / "poses"
-    assert main(["scene", "poses", *photos, "--camera", str(cam), "-o", str(out), "--json", "--threads", "2", "--max-features", "3000"]) == 0
+    assert main(["scene", "poses", *photos, "--camera", str(cam), "-o", str(out), "--json", "--threads", "2",
+                 "--max-features", "3000"]) == 0
     rep = json.loads(capsys.readouterr().out)
     cams = read_poses(out)
     assert set(cams) == set(VIEWS), rep["unregistered"]
