@@ -9,7 +9,8 @@ direct light only, a few samples per pixel — nearly noise-free, as a camera's 
 SIFT needs the structure, not converged inter-reflections; cached like every other render),
 and writes LDR photos as a camera's JPEG engine would: an exposure chosen from the render
 (its 99th luminance percentile near white) and the sRGB encoding, 8 bits
-(:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
+(:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check
+structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
 
 Public objects: :func:`render_sfm_views`, :func:`ring_cameras`.
 """
