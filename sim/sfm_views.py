@@ -3,13 +3,14 @@
 A photogrammetry campaign walks around the building with overlapping shots, about 15° of
 azimuth apart. :func:`render_sfm_views` places ``n`` viewpoints on one ring around the
 temple (two rings, the second higher up and looking down, when ``n`` > 24), renders each with
-the world's Mitsuba renderer (:func:`sim.render.render_structure`: the world's mesh and albedo, the
-first shot's sun as a ``directional`` emitter and a uniform sky of its env's mean radiance,
-direct light only, a few samples per pixel — nearly noise-free, as a camera's JPEG would be;
-SIFT needs the structure, not converged inter-reflections; cached like every other render),
+the world's Mitsuba renderer: the first shot's sun as a ``directional`` emitter, path traced
+direct light with hard shadows (:func:`sim.render.render_structure`), plus the sky as a fill
+light, the albedo (Mitsuba's ``aov`` integrator) times the env's mean radiance — no noise at a
+few samples per pixel, as a camera's JPEG would have next to path-traced sky light at low
+spp (SIFT needs the structure, not converged inter-reflections; both renders cached),
 and writes LDR photos as a camera's JPEG engine would: an exposure chosen from the render
-(its 99th luminance percentile near white) and the sRGB encoding, 8 bits
-(:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check
+and a global tone curve (median at 0.18, Reinhard's curve up to the 99.5th percentile), the
+sRGB encoding, 8 bits (:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check
 structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
 
 Public objects: :func:`render_sfm_views`, :func:`ring_cameras`.
@@ -27,7 +28,7 @@ from rigs.camera import Camera, intrinsics, look_at
 from rigs.errors import SimError
 
 #: ring radius (m), camera heights (m) and the point the cameras look at, per ring
-RINGS = ((19.0, 1.6, (0.0, 3.6, 0.0)), (17.0, 7.5, (0.0, 2.5, 0.0)))
+RINGS = ((24.0, 1.6, (0.0, 3.6, 0.0)), (20.0, 8.0, (0.0, 2.5, 0.0)))
 HFOV_DEG = 55.0
 
 
@@ -47,6 +48,29 @@ def ring_cameras(n: int, width: int, height: int, *, hfov_deg: float = HFOV_DEG,
             eye = np.array([radius * math.sin(az), h, -radius * math.cos(az)])
             cams.append(Camera(int(width), int(height), K.copy(), look_at(eye, np.asarray(target, np.float64))))
     return cams
+
+
+def _render_view(world, cam: Camera, sun, sky: np.ndarray, *, spp: int, max_depth: int, seed: int) -> np.ndarray:
+    """Sun (directional, path traced) + sky fill (albedo × the sky's mean radiance), cached."""
+    from solve.scene import load_scene, mesh_dict, render, scene_dict
+    from sim.render import RENDER_VERSION, render_structure
+    from solve.variant import use_variant
+
+    if sun is not None and max(sun.irradiance) > 0:
+        lit = render_structure(world.mesh_path, world.albedo, cam, None, sun, spp=spp, max_depth=max_depth,
+                               seed=seed, sun_as_disk=False, cache=world.cache)
+    else:
+        lit = np.zeros((cam.height, cam.width, 3), np.float32)
+    key = world.cache.key("sfm-albedo", RENDER_VERSION, use_variant(), world.mesh_path, world.albedo,
+                          cam.to_dict(), spp, seed)
+    alb = world.cache.get(key)
+    if alb is None:
+        d = scene_dict(shapes={"temple": mesh_dict(world.mesh_path, albedo=world.albedo, filter_type="nearest")},
+                       cameras=[cam], sun=sun, spp=spp, seed=seed,
+                       integrator={"type": "aov", "aovs": "albedo:albedo"})
+        alb = render(load_scene(d), sensor=0, spp=spp, seed=seed)
+        world.cache.put(key, alb, {"kind": "sfm-albedo", "spp": spp})
+    return lit + alb * sky[None, None, :]
 
 
 def render_sfm_views(world, n: int, *, width: int, height: int, out_dir: str | os.PathLike[str],
@@ -74,7 +98,6 @@ def render_sfm_views(world, n: int, *, width: int, height: int, out_dir: str | o
     import cv2
 
     from scene.sfm import to_srgb8
-    from sim.render import render_structure
 
     if fmt not in ("png", "jpg"):
         raise SimError(f"sfm views: fmt must be png or jpg, got {fmt!r}")
@@ -83,15 +106,12 @@ def render_sfm_views(world, n: int, *, width: int, height: int, out_dir: str | o
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     L = world.lighting_named(lighting) if lighting else world.lighting(0)
-    # a uniform sky of the env's mean radiance and a directional (delta) sun: at a few samples
-    # per pixel the photos are nearly noise-free, as a camera's JPEG would be
-    env = np.full((32, 64, 3), np.asarray(L.env, np.float32).reshape(-1, 3).mean(axis=0), np.float32)
+    sky = np.asarray(L.env, np.float32).reshape(-1, 3).mean(axis=0)
     cams = ring_cameras(n, width, height)
     truth: dict[str, Camera] = {}
     for i, cam in enumerate(cams):
         rc = cam.scaled(1.0 / upsample) if upsample > 1 else cam
-        img = render_structure(world.mesh_path, world.albedo, rc, env, L.sun, spp=spp, max_depth=max_depth,
-                               seed=i, sun_as_disk=False, cache=world.cache)
+        img = _render_view(world, rc, L.sun, sky, spp=spp, max_depth=max_depth, seed=i)
         if upsample > 1:
             img = cv2.resize(img, (width, height), interpolation=cv2.INTER_CUBIC)
         ldr = to_srgb8(img)
