@@ -15,8 +15,8 @@ serves computed and imported poses alike.
 Photos: JPEG and PNG are given to COLMAP as they are; 16-bit or float TIFF, RAW/DNG and EXR
 are turned into full-resolution 8-bit previews first (RAW: the visible mosaic through
 :func:`calibrate.raw.read_raw`, black/white levels, bilinear demosaic, the as-shot white
-balance; EXR/float: linear → a global tone curve (median at 0.18, Reinhard's curve with
-the white point at the 99.5th percentile), sRGB encoding). SIFT only needs the structure, not the colorimetry.
+balance; EXR/float: linear → an exposure that puts the 99th percentile of luminance at 0.9,
+sRGB encoding). SIFT only needs the structure, not the colorimetry.
 
 Each registered photo gets its mean reprojection error in pixels (over the sparse points it
 sees); a photo above ``max_reprojection_px`` is refused by name, like the photos the mapper
@@ -82,20 +82,15 @@ class SfmResult:
 
 
 def to_srgb8(linear: np.ndarray) -> np.ndarray:
-    """Linear RGB (≥ 0) → 8-bit sRGB through a global tone curve, as a camera's JPEG engine
-    would: exposure puts the median luminance at 0.18, then Reinhard's curve
-    ``x (1 + x / w²) / (1 + x)`` with the white point w at the 99.5th percentile keeps the
-    shadows' texture and the highlights' (SIFT needs contrast in both)."""
+    """Linear RGB (≥ 0) → 8-bit sRGB, exposed so the 99th percentile of luminance is ~0.9
+    (a robust white point: a dark background or a few specular pixels do not move it)."""
     x = np.nan_to_num(np.asarray(linear, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     x = np.maximum(x, 0)
     lum = x @ np.array([0.2126, 0.7152, 0.0722], np.float32) if x.ndim == 3 else x
     sample = lum[:: max(1, lum.shape[0] // 512), :: max(1, lum.shape[1] // 512)]
-    sample = sample[sample > 0]
-    if sample.size:
-        med = float(np.median(sample))
-        x *= np.float32(0.18 / med)
-        w2 = np.float32(max(float(np.percentile(sample, 99.5)) * 0.18 / med, 1.0) ** 2)
-        x = x * (1 + x / w2) / (1 + x)
+    p = float(np.percentile(sample, 99.0))
+    if p > 0:
+        x *= np.float32(0.9 / p)
     np.clip(x, 0, 1, out=x)
     enc = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4, dtype=np.float32) - 0.055)
     return np.round(enc * 255).astype(np.uint8)

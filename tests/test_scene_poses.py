@@ -69,8 +69,7 @@ def test_poses_cli_mixed_formats_and_refusal(tmp_path, capsys):
     photos = _photos(tmp_path)
     cam = _camera_json(tmp_path)
     out = tmp_path / "poses"
-    assert main(["scene", "poses", *photos, "--camera", str(cam), "-o", str(out), "--json", "--threads", "2",
-                 "--max-features", "3000"]) == 0
+    assert main(["scene", "poses", *photos, "--camera", str(cam), "-o", str(out), "--json", "--threads", "2"]) == 0
     rep = json.loads(capsys.readouterr().out)
     cams = read_poses(out)
     assert set(cams) == set(VIEWS), rep["unregistered"]
@@ -85,7 +84,7 @@ def test_poses_cli_mixed_formats_and_refusal(tmp_path, capsys):
     limit = (max(errs.values()) + min(errs.values())) / 2
     out2 = tmp_path / "poses2"
     assert main(["scene", "poses", *photos, "--camera", str(cam), "-o", str(out2), "--threads", "2",
-                 "--max-features", "3000", "--max-reprojection-px", f"{limit:.6f}"]) == 0
+                 "--max-reprojection-px", f"{limit:.6f}"]) == 0
     err = capsys.readouterr().err
     refused = read_report(out2)["refused"]
     assert any(Path(p).stem == worst for p in refused), refused
