@@ -9,8 +9,8 @@ light, the albedo (Mitsuba's ``aov`` integrator) times the env's mean radiance â
 few samples per pixel, as a camera's JPEG would have next to path-traced sky light at low
 spp (SIFT needs the structure, not converged inter-reflections; both renders cached),
 and writes LDR photos as a camera's JPEG engine would: an exposure chosen from the render
-(its 99th luminance percentile at 0.9) and the sRGB encoding, 8 bits (:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check
-structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
+(its 99th luminance percentile at 0.9) and the sRGB encoding, 8 bits
+(:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
 
 Public objects: :func:`render_sfm_views`, :func:`ring_cameras`.
 """
