@@ -2,17 +2,18 @@
 
 A photogrammetry campaign walks around the building with overlapping shots, about 15° of
 azimuth apart. :func:`render_sfm_views` places ``n`` viewpoints on one ring around the
-temple (two rings, the second higher up and looking down, when ``n`` > 24), renders each with
-the world's Mitsuba renderer: the first shot's sun as a ``directional`` emitter, path traced
-direct light with hard shadows (:func:`sim.render.render_structure`), plus the sky as a fill
-light, the albedo (Mitsuba's ``aov`` integrator) times the env's mean radiance — no noise at a
-few samples per pixel, as a camera's JPEG would have next to path-traced sky light at low
-spp (SIFT needs the structure, not converged inter-reflections; both renders cached),
-and writes LDR photos as a camera's JPEG engine would: an exposure chosen from the render
-(its 99th luminance percentile at 0.9) and the sRGB encoding, 8 bits
-(:func:`scene.sfm.to_srgb8`). It returns the true cameras, so tests can check structure-from-motion against them (``unlight demo --poses sfm`` uses it too).
+temple (two rings, the second higher up and looking down, when ``n`` > 24) and renders each
+with the world's Mitsuba renderer: the first shot's sun as a ``directional`` emitter, path
+traced direct light with hard shadows (:func:`sim.render.render_structure`), plus the sky as
+a fill light, the albedo (Mitsuba's ``aov`` integrator) times the env's mean radiance. That
+has no noise at a few samples per pixel, as a camera's JPEG would have none (SIFT needs the
+structure, not converged inter-reflections; both renders are cached). The LDR photos are
+what a camera's JPEG engine would write: an exposure chosen from the render (its 99th
+luminance percentile at 0.9), the sRGB encoding, 8 bits (:func:`scene.sfm.to_srgb8`). The
+true cameras are returned, so tests can check structure-from-motion against them
+(``unlight demo --poses sfm`` uses it too).
 
-Public objects: :func:`render_sfm_views`, :func:`ring_cameras`.
+Public objects: :func:`render_sfm_views`, :func:`ring_cameras`, :data:`RINGS`.
 """
 
 from __future__ import annotations
