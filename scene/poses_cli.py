@@ -39,7 +39,9 @@ def register(s) -> None:
                    help="refuse (by name) a photo whose mean reprojection error exceeds PX pixels")
     p.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                    help="which photo pairs are matched: every pair (default) or each photo with its "
-                   "next 10 in the order given (long walks)")
+                   "next --overlap photos in the order given (long walks, symmetric buildings)")
+    p.add_argument("--overlap", type=int, default=10, metavar="N",
+                   help="with --matcher sequential: how many following photos each is matched with (default 10)")
     p.add_argument("--max-features", type=int, default=8192, metavar="N",
                    help="SIFT features per photo (default 8192; more for textureless stone)")
     p.add_argument("--threads", type=int, default=-1, metavar="N", help="CPU threads (default: all)")
@@ -111,6 +113,8 @@ def cmd_poses(args) -> int:
         raise PosesCliError(f"--max-reprojection-px: expected a finite number > 0, got {args.max_reprojection_px!r}")
     if args.max_features < 100:
         raise PosesCliError(f"--max-features: expected at least 100, got {args.max_features}")
+    if args.overlap < 1:
+        raise PosesCliError(f"--overlap: expected at least 1, got {args.overlap}")
     if args.threads == 0 or args.threads < -1:
         raise PosesCliError(f"--threads: expected a positive number or -1 (all), got {args.threads}")
     out = _check_out(args.out)
@@ -126,7 +130,8 @@ def cmd_poses(args) -> int:
 
         res = run_sfm(args.photos, camera, refine_intrinsics=args.refine_intrinsics,
                       max_reprojection_px=args.max_reprojection_px, matcher=args.matcher,
-                      max_features=args.max_features, threads=args.threads, progress=cb)
+                      max_features=args.max_features, threads=args.threads, overlap=args.overlap,
+                      progress=cb)
     from scene.sfm import SfmError
 
     if not res.cameras:
@@ -135,7 +140,8 @@ def cmd_poses(args) -> int:
                        + ")")
     report: dict[str, Any] = {
         "source": "unlight scene poses", "frame": "sfm", "camera": str(args.camera),
-        "matcher": args.matcher, "refine_intrinsics": bool(args.refine_intrinsics),
+        "matcher": args.matcher, "overlap": args.overlap if args.matcher == "sequential" else None,
+        "refine_intrinsics": bool(args.refine_intrinsics),
         "registered": sorted(res.info[s]["image"] for s in res.cameras),
         "unregistered": res.unregistered, "refused": res.refused,
         "mean_reprojection_px": res.mean_reprojection_px,
