@@ -124,5 +124,6 @@ def test_poses_bad_input_one_line_nothing_written(tmp_path, capsys):
            1, "nope.json")
     _fails(capsys, ["scene", "poses", str(a), "--camera", str(cam), "-o", str(out), "--max-reprojection-px", "-1"],
            2, "--max-reprojection-px")
+    _fails(capsys, ["scene", "poses", str(a), "--camera", str(cam), "-o", str(out), "--overlap", "0"], 2, "--overlap")
     _fails(capsys, ["scene", "poses", str(a), "--camera", str(cam), "-o", str(out)], 1, "at least 2 photos")
     assert not out.exists()
