@@ -33,8 +33,8 @@ def register(s) -> None:
                    help="camera JSON with the intrinsics (from `unlight calibrate intrinsics`)")
     p.add_argument("-o", "--out", required=True, metavar="POSES", help="output poses folder")
     p.add_argument("--refine-intrinsics", action="store_true",
-                   help="let bundle adjustment refine focal length, principal point and distortion "
-                   "(default: keep the camera JSON's fixed)")
+                   help="let bundle adjustment refine the focal length(s) and distortion; the principal "
+                   "point stays (default: keep the camera JSON's intrinsics fixed)")
     p.add_argument("--max-reprojection-px", type=float, metavar="PX",
                    help="refuse (by name) a photo whose mean reprojection error exceeds PX pixels")
     p.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",

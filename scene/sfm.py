@@ -170,7 +170,8 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
     ----------
     photos : paths — JPEG/PNG/TIFF, RAW/DNG, EXR; file stems must be unique
     camera : Camera — intrinsics (K, dist) and the image size the photos must have
-    refine_intrinsics : bool — let bundle adjustment refine focal, principal point, distortion
+    refine_intrinsics : bool — let bundle adjustment refine focal length(s) and distortion (the
+        principal point stays: refining it on a ring of narrow views drifts)
     max_reprojection_px : float, optional — refuse photos whose mean reprojection error is larger
     matcher : ``"exhaustive"`` (every pair; best up to ~200 photos) or ``"sequential"`` (photos
         in the order given, each with its ``overlap`` successors; for walks around a building, and
@@ -248,6 +249,7 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
         if db.exists():
             db.unlink()
         model, params = colmap_camera_params(camera)
+        notes: list[str] = []
         ro = pycolmap.ImageReaderOptions()
         ro.camera_model = model
         ro.camera_params = ",".join(repr(float(v)) for v in params)
@@ -285,7 +287,7 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
         opts.min_model_size = 2
         opts.multiple_models = False
         opts.ba_refine_focal_length = refine_intrinsics
-        opts.ba_refine_principal_point = refine_intrinsics
+        opts.ba_refine_principal_point = False  # COLMAP's own advice: ill-conditioned, it drifts
         opts.ba_refine_extra_params = refine_intrinsics
         opts.mapper.abs_pose_refine_focal_length = refine_intrinsics
         opts.mapper.abs_pose_refine_extra_params = refine_intrinsics
@@ -333,7 +335,6 @@ def run_sfm(photos: list[str | os.PathLike[str]], camera: Camera, *, refine_intr
     registered = set(rec.cameras)
     unregistered = [p.name for p in paths if p.stem not in registered]
     errs = [v["reprojection_px"] for v in info.values() if "reprojection_px" in v]
-    notes = []
     if refine_intrinsics:
         notes.append("intrinsics refined by bundle adjustment (each camera file holds the refined K and dist)")
     return SfmResult(cameras, info, rec.points, rec.colors, unregistered, refused, timings, notes,

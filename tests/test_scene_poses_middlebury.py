@@ -91,3 +91,4 @@ def test_middlebury_ring_sfm_matches_gantry(tmp_path, capsys):
         assert np.abs(c.K - K).max() < 1e-9
     assert read_report(out)["frame"] == "sfm"
     assert 0 < rep["mean_reprojection_px"] < 1.0
+
