@@ -6,8 +6,9 @@ expected to fail today and marked so: the procedural temple is mirror-symmetric 
 and its two long sides alike, and SIFT at this size matches a view with the one opposite it,
 so the mapper folds part of the ring onto the other side (measured: 24/24 registered, 15 of
 them within 1.5°, the other 9 mirrored; 30 views on two rings at 480×360 fold too, while the
-benchmark's 30 views at 3000×2000 did not: 30/30, rotations within 3.2°). Real temples are not this symmetric once weathered,
-and field photos include their surroundings; docs/poses.md says what to do.
+benchmark's 30 views at 3000×2000 did not: 30/30, rotations within 3.2°). Real temples are
+not this symmetric once weathered, and field photos include their surroundings; docs/poses.md
+says what to do.
 """
 
 from __future__ import annotations
