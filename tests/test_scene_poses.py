@@ -127,3 +127,17 @@ def test_poses_bad_input_one_line_nothing_written(tmp_path, capsys):
     _fails(capsys, ["scene", "poses", str(a), "--camera", str(cam), "-o", str(out), "--overlap", "0"], 2, "--overlap")
     _fails(capsys, ["scene", "poses", str(a), "--camera", str(cam), "-o", str(out)], 1, "at least 2 photos")
     assert not out.exists()
+
+
+def test_previews_of_tiff_and_float_inputs(tmp_path):
+    from scene.sfm import load_preview, to_srgb8
+
+    ramp = (np.arange(64 * 48 * 3, dtype=np.float64).reshape(48, 64, 3) / (64 * 48 * 3))
+    t16 = tmp_path / "a.tif"
+    cv2.imwrite(str(t16), np.round(ramp * 65535).astype(np.uint16)[:, :, ::-1])
+    got = load_preview(t16)
+    assert got.shape == (48, 64, 3) and got.dtype == np.uint8
+    assert np.abs(got.astype(int) - np.round(ramp * 255).astype(int)).max() <= 1  # 16 → 8 bit, channel order kept
+    # linear → sRGB: the 99th percentile of luminance lands at 0.9 (sRGB code ≈ 243)
+    lin = np.full((10, 10, 3), 0.5, np.float32)
+    assert int(to_srgb8(lin)[0, 0, 0]) == round(255 * (1.055 * 0.9 ** (1 / 2.4) - 0.055))
