@@ -29,7 +29,7 @@ WRITING = [
     ("calibrate", "session"), ("calibrate", "lighting"), ("solve",), ("relight",),
     ("sim", "bracket"), ("sim", "boards"), ("sim", "gcp"),
     ("calibrate", "intrinsics"), ("calibrate", "colour"),
-    ("scene", "unwrap"), ("scene", "build"),
+    ("scene", "unwrap"), ("scene", "poses"), ("scene", "import"), ("scene", "build"),
 ]
 
 
