@@ -457,12 +457,16 @@ def _write_lighting(entry: dict[str, Any], dst: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------
 
 
-def texture_from_mesh(mesh: ImportedMesh, cameras: list[Camera], *, lo: int = 256, hi: int = 8192) -> int:
-    """A texture side at which a texel is about the photos' finest footprint on the building.
+def texture_from_mesh(mesh: ImportedMesh, cameras: list[Camera], *, lo: int = 256, hi: int = 8192,
+                      texels_per_footprint: float = 0.5) -> int:
+    """A texture side at which a texel is about twice the photos' finest footprint.
 
     The mesh's UV density (surface area per unit of UV area) and the median distance from
-    each camera to the mesh's vertices over its focal length give metres per pixel; the side
-    is rounded up to a multiple of 256 within [lo, hi].
+    each camera to the mesh's vertices over its focal length give metres per pixel; a texel
+    spans 1/``texels_per_footprint`` pixels (default 2: each texel seen head-on gathers about
+    four pixels, as docs/mesh.md advises — at one pixel per texel the least-squares update
+    is left with single noisy samples and many texels that no pixel centre reaches). The
+    side is rounded up to a multiple of 256 within [lo, hi].
     """
     if mesh.uv is None or len(mesh.uv) != len(mesh.vertices):
         return 4096
@@ -476,7 +480,7 @@ def texture_from_mesh(mesh: ImportedMesh, cameras: list[Camera], *, lo: int = 25
     rng = np.random.default_rng(0)
     V = mesh.vertices[rng.choice(len(mesh.vertices), size=min(len(mesh.vertices), 20000), replace=False)]
     gsd = min(float(np.median(np.linalg.norm(V - c.position, axis=1))) / c.fx for c in cameras)
-    side = math.sqrt(a3 / a2) / max(gsd, 1e-9)
+    side = texels_per_footprint * math.sqrt(a3 / a2) / max(gsd, 1e-9)
     return int(min(hi, max(lo, 256 * math.ceil(side / 256))))
 
 

@@ -13,6 +13,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 from rigs.errors import UsageError
 from scene.mesh import add_mesh_options, mesh_options
@@ -112,7 +113,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         json.dump(to_jsonable(rep), sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(f"{args.out}/scene.json: {rep['n_photos']} photos, texture {rep['texture'][0]}x{rep['texture'][1]}, "
+    tw, th = rep["texture"]
+    print(f"{Path(args.out) / 'scene.json'}: {rep['n_photos']} photos, texture {tw}x{th}, "
           f"mesh {rep['mesh_faces']} faces")
     al = rep.get("alignment")
     if al:
