@@ -14,6 +14,12 @@ Every number in the report is measured here, against :class:`sim.world.VirtualWo
   (:data:`sim.building.PART_NAMES`: ground, step, column, capital, cella, entablature, cornice,
   pediment, roof; the texels of each from :func:`sim.building.texel_labels`) — the steps, the
   columns and the cella are where inter-reflection matters most.
+- **Chart**: the ColorChecker hung on the temple (:mod:`sim.texture`, held out of every
+  calibration: nothing is fitted to it) in colour terms: per patch the median of the solved
+  albedo over the patch's interior texels seen (:func:`sim.building.chart_patches`), as CIE Lab
+  (linear Rec.709 → XYZ → Lab, D65, reflectance white Y = 1), its ΔE2000 (``colour.delta_E``,
+  CIE 2000) to the patch's true reflectance; mean and max over the patches seen
+  (:func:`chart_accuracy`). Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2).
 - **Relight**: the sunset render of the recovered albedo against the same render of the true
   albedo.
 
@@ -21,8 +27,9 @@ The verdicts are honest: ``ok`` is true only when every target is met (``targets
 how many of how many); the quick demo has its own targets (:data:`QUICK_TARGETS`, the reason
 in :data:`QUICK_TARGETS_NOTE`), stated in the report and demo.json.
 
-Public objects: :func:`measure`, :func:`albedo_accuracy`, :func:`targets_for`, :data:`TARGETS`,
-:data:`QUICK_TARGETS`, :data:`MIN_PART_TEXELS`.
+Public objects: :func:`measure`, :func:`albedo_accuracy`, :func:`chart_accuracy`,
+:func:`rec709_to_lab`, :func:`targets_for`, :data:`TARGETS`, :data:`QUICK_TARGETS`,
+:data:`MIN_PART_TEXELS`.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ from rigs.lighting import env_directions, load_sun, sample_env
 TARGETS = {
     "hdr_median": 0.01, "hdr_p95": 0.04, "sun_angle_deg": 0.25, "sun_irradiance": 0.03,
     "sky_median": 0.03, "albedo_median": 0.02, "albedo_p90": 0.08, "coverage": 0.90,
+    "chart_delta_e_mean": 2.0,  # FADGI 4-star (issue 14)
 }
 #: the quick demo's targets: the same, except where its size alone limits it (issue 15)
 QUICK_TARGETS = {**TARGETS, "albedo_median": 0.04}
@@ -110,6 +118,7 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
     m["overcast_no_sun"] = all(not r.get("sun_found") for r in m["shots"] if not r.get("sun_true"))
     m["sky_median_max"] = max((r["sky_median"] for r in m["shots"] if r.get("sky_median") is not None), default=None)
     m["albedo"] = _albedo_error(world, solve_dir, scene_info, out)
+    m["chart"] = _chart_error(world, solve_dir)
     m["relight"] = _relight_error(relight_dir)
     solve_json = solve_dir / "solve.json"
     m["solve"] = read_json(solve_json, error=DemoError, what="solve report") if solve_json.exists() else {}
@@ -280,6 +289,104 @@ def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarra
     return res
 
 
+def rec709_to_lab(rgb: np.ndarray) -> np.ndarray:
+    """CIE Lab (D65, white Y = 1) of linear Rec.709 reflectances (..., 3), with colour-science."""
+    import warnings
+
+    import colour
+
+    warnings.filterwarnings("ignore", module="colour")
+    xyz = colour.RGB_to_XYZ(np.asarray(rgb, np.float64), "ITU-R BT.709", apply_cctf_decoding=False)
+    d65 = colour.CCS_ILLUMINANTS["CIE 1931 2 Degree Standard Observer"]["D65"]
+    return np.asarray(colour.XYZ_to_Lab(xyz, d65), np.float64)
+
+
+def chart_accuracy(albedo: np.ndarray, confidence: np.ndarray, patches: np.ndarray,
+                   truth: np.ndarray, names=None) -> dict[str, Any]:
+    """The solved albedo on the ColorChecker, in colour terms.
+
+    Parameters
+    ----------
+    albedo : (H, W, 3) float
+        The solved texture (linear Rec.709 reflectance).
+    confidence : (H, W) float
+        The solver's confidence; a texel counts where it is > 0.
+    patches : (H, W) int
+        The patch (0…n−1) of each *interior* texel, −1 elsewhere
+        (:func:`sim.building.chart_patches` with ``interior=True``).
+    truth : (n, 3) float
+        Each patch's true linear Rec.709 reflectance (:data:`sim.texture.CHART_ALBEDO`).
+    names : sequence of str, optional
+        The patches' names.
+
+    Returns
+    -------
+    dict
+        ``patches``: one row per patch (``name``, ``texels`` seen, ``solved`` and ``true`` RGB,
+        ``lab_solved``, ``lab_true``, ``delta_e``; None where no interior texel is seen);
+        ``patches_seen``, ``patches_total``, ``delta_e_mean``, ``delta_e_max`` (None when no
+        patch is seen: not measured), ``worst`` (the worst patch's name).
+
+    Raises
+    ------
+    DemoError
+        The arrays' shapes disagree.
+    """
+    import colour
+
+    truth = np.asarray(truth, np.float64).reshape(-1, 3)
+    h, w = albedo.shape[:2]
+    if albedo.shape != (h, w, 3) or confidence.shape != (h, w) or patches.shape != (h, w):
+        raise DemoError(f"demo: chart: albedo {albedo.shape}, confidence {confidence.shape} and patch "
+                        f"labels {patches.shape} disagree")
+    names = list(names) if names is not None else [f"patch {i + 1}" for i in range(len(truth))]
+    lab_true = rec709_to_lab(truth)
+    rows, seen_rgb, seen_idx = [], [], []
+    for i in range(len(truth)):
+        sel = (patches == i) & (confidence > 0) & np.isfinite(albedo).all(axis=2)
+        n = int(sel.sum())
+        row: dict[str, Any] = {"name": names[i], "texels": n, "true": truth[i].tolist(),
+                               "lab_true": lab_true[i].tolist(), "solved": None, "lab_solved": None,
+                               "delta_e": None}
+        if n:
+            rgb = np.median(albedo[sel].astype(np.float64), axis=0)
+            row["solved"] = rgb.tolist()
+            seen_rgb.append(rgb)
+            seen_idx.append(i)
+        rows.append(row)
+    res: dict[str, Any] = {"patches": rows, "patches_seen": len(seen_idx), "patches_total": len(truth),
+                           "delta_e_mean": None, "delta_e_max": None, "worst": None}
+    if seen_idx:
+        lab = rec709_to_lab(np.array(seen_rgb))
+        de = np.asarray(colour.delta_E(lab, lab_true[seen_idx], method="CIE 2000"), np.float64).reshape(-1)
+        for i, L, d in zip(seen_idx, lab, de):
+            rows[i]["lab_solved"], rows[i]["delta_e"] = L.tolist(), float(d)
+        res["delta_e_mean"] = float(de.mean())
+        res["delta_e_max"] = float(de.max())
+        res["worst"] = names[seen_idx[int(np.argmax(de))]]
+    return res
+
+
+def _chart_error(world, solve_dir: Path) -> dict[str, Any]:
+    from rigs.errors import SimError
+    from sim.building import chart_patches
+    from sim.texture import CHART_ALBEDO, CHART_PATCH_NAMES
+
+    p = solve_dir / "albedo.exr"
+    if not p.exists():
+        return {"error": "no albedo.exr"}
+    albedo, _ = read_exr(p)
+    conf, _ = read_exr(solve_dir / "confidence.exr")
+    h, w = albedo.shape[:2]
+    try:
+        patches = chart_patches(world.mesh, w, h, interior=True)
+    except SimError as exc:
+        return {"error": str(exc)}
+    res = chart_accuracy(albedo, conf[..., 0], patches, CHART_ALBEDO, CHART_PATCH_NAMES)
+    res["_arrays"] = {"patches": patches}
+    return res
+
+
 def _visible_texels(scene_json: Path, w: int, h: int) -> np.ndarray:
     """Texels hit by at least one photo's rays (front faces): what 'coverage' is out of."""
     from rigs.camera import load_camera
@@ -334,5 +441,8 @@ def _verdicts(m: dict) -> list[tuple[str, str, float | None, float, bool | None]
     add("albedo: coverage of visible texels", "", a.get("coverage"), targets["coverage"], lower_is_better=False)
     add("albedo (confidence ≥ 1 px): median error", "", a.get("median_firm"), targets["albedo_median"])
     add("albedo (confidence ≥ 1 px): p90 error", "", a.get("p90_firm"), targets["albedo_p90"])
+    c = m.get("chart") or {}
+    add("held-out chart: mean ΔE2000", "ΔE", c.get("delta_e_mean"),
+        targets.get("chart_delta_e_mean", TARGETS["chart_delta_e_mean"]))
     rows.append(("overcast: no sun reported", "", None, float("nan"), m["overcast_no_sun"]))
     return rows

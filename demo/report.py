@@ -3,10 +3,12 @@
 The page (``DIR/report.html``, images under ``DIR/report_files``): the accuracy table against
 the targets, timings and the commands run; the structure photographs; the recovered skies
 with the sun marked and the diffuse-sphere check; the albedo recovered vs the truth with its
-error map, the whole texture's and each part's errors; the convergence plot; the relit
+error map, the whole texture's and each part's errors; the held-out ColorChecker's solved vs
+true swatches and its ΔE2000 per patch (:func:`chart_section`); the convergence plot; the relit
 building beside the same render of the true albedo.
 
-Public objects: :func:`write_report`, :func:`print_summary`.
+Public objects: :func:`write_report`, :func:`print_summary`, :func:`chart_section`,
+:func:`chart_rows`, :func:`chart_swatches`.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ def _fmt(v, unit="") -> str:
     if v is None:
         return "—"
     if isinstance(v, float):
+        if unit == "ΔE":
+            return f"{v:.2f}"
         if unit == "°":
             return f"{v:.3f}°"
         if abs(v) < 1:
@@ -142,6 +146,8 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
         if a.get("parts"):
             r.table(["part", "texels seen", "median error", "p90 error"], part_rows(a["parts"]),
                     caption="per part of the temple (steps, columns and cella inter-reflect most)")
+    if m.get("chart"):
+        chart_section(r, m["chart"], a, assets)
     conv = _convergence_plot(m.get("solve", {}), assets / "convergence.png")
     if conv:
         r.figures([(conv, "per iteration: photo-vs-render residual and relative albedo change")], width=560)
@@ -167,6 +173,64 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
            "the solver sees only what the pipeline recovered: the calibrated HDR photographs, the recovered "
            "skies and suns, and the known camera poses. Texels no photograph sees are reported, not counted.")
     return r.write()
+
+
+def chart_rows(chart: dict[str, Any]) -> list[list[Any]]:
+    """The chart table's rows: patch, interior texels seen, true and solved linear RGB, ΔE2000."""
+    def rgb(v):
+        return "—" if v is None else " ".join(f"{x:.3f}" for x in v)
+
+    return [[i + 1, p["name"], p["texels"], rgb(p["true"]), rgb(p["solved"]), _fmt(p["delta_e"], "ΔE")]
+            for i, p in enumerate(chart.get("patches", []))]
+
+
+def chart_swatches(chart: dict[str, Any], cell: int = 48) -> np.ndarray:
+    """(4·cell, 6·cell, 3) uint8 sRGB: each patch's true colour (left half) beside its solved
+    colour (right half), in the chart's layout; a patch not seen shows a dark grey right half
+    with a cross."""
+    from calibrate.preview import srgb_encode
+
+    rows, cols = 4, 6
+    img = np.full((rows * cell, cols * cell, 3), 0.035, np.float64)
+    g = max(1, cell // 12)
+    for i, p in enumerate(chart.get("patches", [])[:rows * cols]):
+        r, c = divmod(i, cols)
+        y0, x0 = r * cell + g, c * cell + g
+        y1, x1, xm = (r + 1) * cell - g, (c + 1) * cell - g, c * cell + cell // 2
+        img[y0:y1, x0:xm] = np.clip(p["true"], 0, 1)
+        if p["solved"] is not None:
+            img[y0:y1, xm:x1] = np.clip(p["solved"], 0, 1)
+        else:
+            img[y0:y1, xm:x1] = 0.02
+            d = np.arange(min(y1 - y0, x1 - xm))
+            img[y0 + d, xm + d] = img[y0 + d, x1 - 1 - d] = 0.5
+    return (srgb_encode(np.clip(img, 0, 1)) * 255 + 0.5).astype(np.uint8)
+
+
+def chart_section(r, chart: dict[str, Any], albedo: dict[str, Any], assets: Path) -> None:
+    """The held-out ColorChecker on the report page: swatches, ΔE2000 per patch, beside the
+    relative texel error on the chart's texels."""
+    r.section("3b · The held-out ColorChecker: solved albedo in colour terms")
+    if chart.get("error"):
+        r.text(f"Not measured: {chart['error']}.")
+        return
+    part = (albedo.get("parts") or {}).get("chart") or {}
+    r.figures([(write_png(assets / "chart_swatches.png", chart_swatches(chart)),
+                "each patch: true reflectance (left) | solved albedo (right), sRGB; crossed: not seen")],
+              width=432)
+    if chart.get("delta_e_mean") is None:
+        r.text(f"No patch of the chart was seen by a photo (0 of {chart.get('patches_total', 24)}): "
+               "ΔE2000 not measured.")
+    else:
+        r.text(f"Mean ΔE2000 {_fmt(chart['delta_e_mean'], 'ΔE')}, max {_fmt(chart['delta_e_max'], 'ΔE')} "
+               f"({chart['worst']}), over {chart['patches_seen']} of {chart['patches_total']} patches seen; "
+               f"the relative texel error on the chart's texels: median {_fmt(part.get('median'))}, p90 "
+               f"{_fmt(part.get('p90'))}. Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2). "
+               "The chart is held out: no calibration fits to it; each patch is the median of the solved "
+               "albedo over its interior texels (those at the patch borders dropped), as CIE Lab (D65, "
+               "white Y = 1) against its true reflectance (colour-science's BabelColor spectra under D65).")
+    r.table(["#", "patch", "texels seen", "true RGB (linear)", "solved RGB (linear)", "ΔE2000"],
+            chart_rows(chart))
 
 
 def targets_line(m: dict) -> str:

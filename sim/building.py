@@ -10,6 +10,9 @@ scaled-down peripteral Doric temple in the manner of the Parthenon, its long axi
 - a closed cella inside the colonnade;
 - the entablature (architrave + frieze) with a projecting cornice;
 - a pitched roof (13°) whose east and west ends are the triangular pediments;
+- a ColorChecker board (part "chart", 2.04 m × 1.40 m, 2 cm proud of the north frieze and
+  architrave, seen head-on by the 20° view; its own atlas chart at 6× the building's texel
+  density): :mod:`sim.texture` paints the 24 patches, :func:`chart_patches` finds them;
 - ground around it, 50 m × 50 m.
 
 Every face group is its own chart (planar faces: a planar projection; column shafts and
@@ -33,6 +36,8 @@ Public objects
   ``chart`` labels in a ``<name>.labels.npz`` sidecar, :func:`labels_path`)
 - :func:`rasterize_atlas` — which triangle covers each texel centre (texture baking, tests)
 - :func:`texel_labels` — which part of the building each texel of a texture belongs to
+- :func:`chart_patches`, :func:`chart_coords`, :func:`chart_patch_index` — the ColorChecker
+  board's patches in a texture, on the board
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ import numpy as np
 from rigs.errors import SimError
 
 PART_NAMES = ("ground", "step", "column", "capital", "cella", "entablature", "cornice",
-              "pediment", "roof")
+              "pediment", "roof", "chart")
 DETAIL_LEVELS = {"low": 1, "default": 4, "high": 12, "ultra": 24}
 
 # the temple's proportions (metres)
@@ -59,7 +64,20 @@ DIMENSIONS = {
     "architrave_height": 0.75, "frieze_height": 0.70, "cornice_height": 0.25,
     "cornice_overhang": 0.18, "roof_pitch_deg": 13.0, "roof_thickness": 0.22,
     "roof_overhang": 0.10, "cella_margin": 1.45, "ground_half": 25.0,
+    # the ColorChecker board hung on the north entablature (sim.texture paints it): its
+    # centre x, height, stand-off from the face, and its atlas texel density (linear,
+    # relative to the building) so that each patch gets several texels at small textures
+    "chart_x": 2.0, "chart_height": 1.40, "chart_offset": 0.02, "chart_density": 6.0,
 }
+
+
+#: the ColorChecker Classic's patch field with its black border (sim.chart's layout: 40 mm
+#: patches on a 46 mm pitch, a 12 mm border), in units of the board's height
+CHART_PATCH_MM, CHART_PITCH_MM, CHART_BORDER_MM = 40.0, 46.0, 12.0
+CHART_COLS, CHART_ROWS = 6, 4
+_CHART_W_MM = CHART_COLS * CHART_PITCH_MM - (CHART_PITCH_MM - CHART_PATCH_MM) + 2 * CHART_BORDER_MM
+_CHART_H_MM = CHART_ROWS * CHART_PITCH_MM - (CHART_PITCH_MM - CHART_PATCH_MM) + 2 * CHART_BORDER_MM
+CHART_ASPECT = _CHART_W_MM / _CHART_H_MM
 
 
 class BuildingError(SimError):
@@ -352,12 +370,20 @@ def build_temple(detail: int | str = "default", seed: int = 0, *, atlas_px: int 
     # the pediment floor: the cornice's top in front of each tympanum
     b.quad("cornice", (xp, y_co, zc), (xc - xp, 0, 0), (0, 0, -2 * zc), cell)
     b.quad("cornice", (-xc, y_co, zc), (xc - xp, 0, 0), (0, 0, -2 * zc), cell)
+    # the ColorChecker board on the north entablature face (normal −Z): s runs east → west
+    # (left → right seen from the north), t upward
+    ch = D["chart_height"]
+    cw = ch * CHART_ASPECT
+    c_origin = (D["chart_x"] + cw / 2, y_cap + (y_fr - y_cap - ch) / 2, -ez0 - D["chart_offset"])
+    c_eu, c_ev = (-cw, 0.0, 0.0), (0.0, ch, 0.0)
+    b.quad("chart", c_origin, c_eu, c_ev, cell, density=D["chart_density"])
     mesh = _assemble(b, atlas_px, gutter_px)
     mesh.info.update({"detail": k, "seed": seed, "dimensions": dict(D), "n_columns": len(positions),
                       "ridge_height_m": ridge, "stylobate_height_m": y_sty,
                       "entablature_bottom_m": y_cap, "frieze_bottom_m": y_cap + D["architrave_height"],
                       "frieze_top_m": y_fr, "cornice_top_m": y_co, "tympanum_x_m": xp,
                       "footprint_half_m": (xr, zr),
+                      "chart_board_m": {"origin": list(c_origin), "eu": list(c_eu), "ev": list(c_ev)},
                       "column_positions": [(float(x), float(z)) for x, z in positions]})
     return mesh
 
@@ -693,3 +719,65 @@ def texel_labels(mesh: Mesh, width: int, height: int) -> dict[str, np.ndarray]:
     tri, _ = rasterize_atlas(mesh, int(width), int(height))
     part = np.where(tri >= 0, mesh.face_part[np.maximum(tri, 0)].astype(np.int16), -1)
     return {name: part == k for k, name in enumerate(PART_NAMES)}
+
+
+def chart_coords(mesh: Mesh, points: np.ndarray) -> np.ndarray:
+    """(N, 2) position of world points on the ColorChecker board, in millimetres of the
+    ColorChecker layout: x from the board's left edge (seen from the front), y down from its
+    top edge (the patch field with its border spans ``[0, W] × [0, H]`` mm)."""
+    board = mesh.info.get("chart_board_m")
+    if board is None:
+        raise BuildingError("chart: this mesh has no ColorChecker board (a temple from build_temple has)")
+    o, eu, ev = (np.asarray(board[k], np.float64) for k in ("origin", "eu", "ev"))
+    d = np.asarray(points, np.float64) - o
+    s = d @ eu / (eu @ eu)
+    t = d @ ev / (ev @ ev)
+    return np.stack([s * _CHART_W_MM, (1.0 - t) * _CHART_H_MM], axis=1)
+
+
+def chart_patch_index(xy_mm: np.ndarray) -> np.ndarray:
+    """(N,) patch index 0…23 (row-major from the top left, colour-science's order: dark skin,
+    light skin, …, black) of board positions in mm (:func:`chart_coords`); −1 on the border
+    and between patches."""
+    xy = np.asarray(xy_mm, np.float64).reshape(-1, 2)
+    gap = CHART_PITCH_MM - CHART_PATCH_MM
+    fx = (xy[:, 0] - CHART_BORDER_MM) / CHART_PITCH_MM
+    fy = (xy[:, 1] - CHART_BORDER_MM) / CHART_PITCH_MM
+    col, row = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    inside = ((col >= 0) & (col < CHART_COLS) & (row >= 0) & (row < CHART_ROWS)
+              & ((fx - col) * CHART_PITCH_MM < CHART_PITCH_MM - gap)
+              & ((fy - row) * CHART_PITCH_MM < CHART_PITCH_MM - gap))
+    return np.where(inside, row * CHART_COLS + col, -1)
+
+
+def chart_patches(mesh: Mesh, width: int, height: int, *, interior: bool = False) -> np.ndarray:
+    """(height, width) int: the ColorChecker patch (0…23) each texel's centre lies on, −1
+    elsewhere (the board's border, the rest of the building, gutters).
+
+    With ``interior``, only texels whose 8 neighbours lie on the same patch are kept (a
+    texel's whole footprint inside the patch: no mixing with the border or a neighbour).
+
+    Raises
+    ------
+    BuildingError
+        A size is not a positive integer; the mesh has no board.
+    """
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise BuildingError(f"chart_patches: {name} must be a positive integer, got {v!r}")
+    tri, bary = rasterize_atlas(mesh, int(width), int(height))
+    out = np.full((int(height), int(width)), -1, np.int64)
+    sel = tri >= 0
+    sel[sel] = mesh.face_part[tri[sel]] == PART_NAMES.index("chart")
+    if sel.any():
+        f = mesh.faces[tri[sel]]
+        P = np.einsum("nk,nkd->nd", bary[sel], mesh.vertices[f])
+        out[sel] = chart_patch_index(chart_coords(mesh, P))
+    if interior:
+        pad = np.pad(out, 1, constant_values=-1)
+        same = np.ones(out.shape, bool)
+        for di in (0, 1, 2):
+            for dj in (0, 1, 2):
+                same &= pad[di:di + out.shape[0], dj:dj + out.shape[1]] == out
+        out = np.where(same, out, -1)
+    return out

@@ -11,9 +11,15 @@ its part, so patterns run continuously across chart seams:
   below the cornice, black crusts in sheltered places and dirt rising from the ground;
 - paint: the frieze's dark blue triglyphs and faded red metopes, a faded blue tympanum, red
   and blue blocks along the cornice, a dark doorway in the cella's east wall;
-- terracotta roof tiles, dusty soil around the temple.
+- terracotta roof tiles, dusty soil around the temple;
+- a ColorChecker Classic on the board hung on the north entablature (part "chart",
+  :func:`sim.building.chart_patches`): the 24 patches' linear Rec.709 reflectance under D65
+  (:data:`CHART_REC709`, from colour-science's "BabelColor Average" spectra, the same as
+  :mod:`sim.chart`; the cyan patch's red, −0.029, is outside Rec.709 and clipped to 0 in
+  :data:`CHART_ALBEDO`) in a black frame of reflectance :data:`CHART_FRAME`. The chart is
+  held out of every calibration: the demo only measures the solved albedo on it (ΔE2000).
 
-Values span ≈ 0.04 … 0.86 (linear Rec.709 reflectance). Gutter texels (covered by no chart)
+Values span ≈ 0.04 … 0.86 (linear Rec.709 reflectance; the chart 0 … 0.92). Gutter texels (covered by no chart)
 are filled with their nearest chart texel (a full dilation), so bilinear and mip lookups at
 chart borders do not bleed black.
 
@@ -21,6 +27,8 @@ Public objects
 --------------
 - :func:`albedo_texture` → ``(H, W, 3) float32``; :func:`albedo_and_mask`
 - :func:`value_noise`, :func:`fbm` (seeded 3-D value noise, vectorised)
+- :data:`CHART_REC709`, :data:`CHART_ALBEDO`, :data:`CHART_PATCH_NAMES`, :data:`CHART_FRAME`;
+  :func:`chart_rec709_from_colour_science` (what the constants are, recomputed)
 
 References
 ----------
@@ -33,9 +41,33 @@ from __future__ import annotations
 import numpy as np
 
 from rigs.errors import SimError
-from sim.building import PART_NAMES, Mesh, rasterize_atlas
+from sim.building import PART_NAMES, Mesh, chart_coords, chart_patch_index, rasterize_atlas
 
 ALBEDO_MIN, ALBEDO_MAX = 0.04, 0.86
+
+#: colour-science's ColorChecker spectra the chart is painted with (as in sim.chart)
+CHART_SPECTRA = "BabelColor Average"
+CHART_PATCH_NAMES = ("dark skin", "light skin", "blue sky", "foliage", "blue flower", "bluish green",
+                     "orange", "purplish blue", "moderate red", "purple", "yellow green", "orange yellow",
+                     "blue", "green", "red", "yellow", "magenta", "cyan", "white 9.5 (.05 D)",
+                     "neutral 8 (.23 D)", "neutral 6.5 (.44 D)", "neutral 5 (.70 D)", "neutral 3.5 (1.05 D)",
+                     "black 2 (1.5 D)")
+#: the 24 patches' linear Rec.709 reflectance under D65 (CIE 1931 2°, perfect reflector Y = 1):
+#: :func:`chart_rec709_from_colour_science` computed once (colour-science takes seconds to import;
+#: tests/test_sim_chart_texel.py checks these against it)
+CHART_REC709 = np.array([
+    [0.17251, 0.08374, 0.05757], [0.54820, 0.29847, 0.21695], [0.11029, 0.19675, 0.33586],
+    [0.10385, 0.15022, 0.05211], [0.22444, 0.21772, 0.43018], [0.12321, 0.51902, 0.40440],
+    [0.71689, 0.19897, 0.02713], [0.06499, 0.10625, 0.39243], [0.54176, 0.08830, 0.12026],
+    [0.10423, 0.04381, 0.13958], [0.35472, 0.50780, 0.04823], [0.78055, 0.35399, 0.02149],
+    [0.02340, 0.04917, 0.29155], [0.06529, 0.30187, 0.06450], [0.42942, 0.03188, 0.04017],
+    [0.85693, 0.57528, 0.00783], [0.50323, 0.08887, 0.30551], [-0.02856, 0.24896, 0.38296],
+    [0.91649, 0.91538, 0.87043], [0.58202, 0.59106, 0.58389], [0.35528, 0.36092, 0.35892],
+    [0.18760, 0.19234, 0.19173], [0.08708, 0.09006, 0.09083], [0.03207, 0.03193, 0.03259]])
+#: what the texture holds: CHART_REC709 clipped into [0, 1] (an albedo cannot be negative)
+CHART_ALBEDO = np.clip(CHART_REC709, 0.0, 1.0)
+#: the chart's black frame (sim.chart.FRAME_REFLECTANCE)
+CHART_FRAME = 0.035
 
 
 class TextureError(SimError):
@@ -116,7 +148,8 @@ def albedo_and_mask(mesh: Mesh, width: int = 1024, height: int | None = None, *,
 
     Returns
     -------
-    albedo : (H, W, 3) float32, linear Rec.709 reflectance in [0.04, 0.86]
+    albedo : (H, W, 3) float32, linear Rec.709 reflectance in [0.04, 0.86] (the chart's
+        patches in [0, 0.92])
     mask : (H, W) bool
     """
     height = width if height is None else height
@@ -133,7 +166,7 @@ def albedo_and_mask(mesh: Mesh, width: int = 1024, height: int | None = None, *,
     N = np.einsum("nk,nkd->nd", w, mesh.normals[f])
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
     part = mesh.face_part[t]
-    rgb = _albedo_at(P, N, part, mesh.info, seed)
+    rgb = _albedo_at(P, N, part, mesh.info, seed, mesh)
     out = np.zeros((height, width, 3), np.float32)
     out[mask] = rgb
     if dilate and not mask.all():
@@ -149,7 +182,8 @@ def albedo_texture(mesh: Mesh, width: int = 1024, height: int | None = None, *, 
     return albedo_and_mask(mesh, width, height, seed=seed)[0]
 
 
-def _albedo_at(P: np.ndarray, N: np.ndarray, part: np.ndarray, info: dict, seed: int) -> np.ndarray:
+def _albedo_at(P: np.ndarray, N: np.ndarray, part: np.ndarray, info: dict, seed: int,
+               mesh: Mesh | None = None) -> np.ndarray:
     code = {name: i for i, name in enumerate(PART_NAMES)}
     n = len(P)
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
@@ -248,4 +282,27 @@ def _albedo_at(P: np.ndarray, N: np.ndarray, part: np.ndarray, info: dict, seed:
         stones = _smooth(0.72, 0.76, fbm(Pg * 3.5, seed + 15, 3))
         soil = _mix(soil, np.array([0.55, 0.52, 0.46]), stones)
         out[gr] = soil
-    return np.clip(out, ALBEDO_MIN, ALBEDO_MAX).astype(np.float32)
+    out = np.clip(out, ALBEDO_MIN, ALBEDO_MAX)
+
+    # --- the ColorChecker board (after the clip: the chart's own values, 0 … 0.92)
+    board = part == code["chart"]
+    if board.any() and mesh is not None:
+        k = chart_patch_index(chart_coords(mesh, P[board]))
+        out[board] = np.where((k >= 0)[:, None], CHART_ALBEDO[np.maximum(k, 0)], CHART_FRAME)
+    return out.astype(np.float32)
+
+
+def chart_rec709_from_colour_science(spectra: str = CHART_SPECTRA) -> np.ndarray:
+    """(24, 3) linear Rec.709 reflectance of colour-science's ColorChecker ``spectra`` under
+    D65 (``colour.sd_to_XYZ`` with the CIE 1931 2° observer / 100, ``colour.XYZ_to_RGB`` to
+    ITU-R BT.709 without encoding): what :data:`CHART_REC709` holds (imports colour-science)."""
+    import warnings
+
+    import colour
+
+    warnings.filterwarnings("ignore", module="colour")
+    sds = colour.SDS_COLOURCHECKERS[spectra]
+    cmfs = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"]
+    d65 = colour.SDS_ILLUMINANTS["D65"]
+    xyz = np.array([colour.sd_to_XYZ(sds[k], cmfs, d65) / 100.0 for k in sds])
+    return np.asarray(colour.XYZ_to_RGB(xyz, "ITU-R BT.709", apply_cctf_encoding=False), np.float64)

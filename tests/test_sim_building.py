@@ -141,11 +141,13 @@ def test_rasterize_barycentrics_reconstruct_uv(low):
 def test_albedo_texture(low):
     tex, mask = albedo_and_mask(low, 256, seed=3)
     assert tex.dtype == np.float32 and tex.shape == (256, 256, 3)
-    assert tex.min() >= ALBEDO_MIN - 1e-6 and tex.max() <= ALBEDO_MAX + 1e-6
+    rest = mask & ~texel_labels(low, 256, 256)["chart"]  # the ColorChecker has its own values
+    assert tex[rest].min() >= ALBEDO_MIN - 1e-6 and tex[rest].max() <= ALBEDO_MAX + 1e-6
+    assert tex.min() >= 0.0 and tex.max() <= 0.92
     inside = tex[mask]
     assert np.percentile(inside, 1) < 0.12 and np.percentile(inside, 99) > 0.7  # real range
     # gutters are dilated (no black texels), painted areas exist (red metopes, blue)
-    assert (tex.max(axis=2) >= ALBEDO_MIN).all()
+    assert (tex.max(axis=2) >= 0.03).all()  # the chart's black patch and frame ≈ 0.032 … 0.035
     assert ((inside[:, 0] > 1.8 * inside[:, 2]) & (inside[:, 0] > 0.3)).any()
     assert ((inside[:, 2] > 1.5 * inside[:, 0]) & (inside[:, 2] > 0.2)).any()
     tex2, _ = albedo_and_mask(low, 256, seed=3)
