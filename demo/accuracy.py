@@ -12,14 +12,16 @@ Every number in the report is measured here, against :class:`sim.world.VirtualWo
   over texels with confidence > 0 (median and p90 of the per-texel relative error, mean over
   channels), the coverage of the texels the photos see, and the same per part of the temple
   (:data:`sim.building.PART_NAMES`: ground, step, column, capital, cella, entablature, cornice,
-  pediment, roof; the texels of each from :func:`sim.building.texel_labels`) — the steps, the
-  columns and the cella are where inter-reflection matters most.
+  pediment, roof, chart; the texels of each from :func:`sim.building.texel_labels`) — the steps,
+  the columns and the cella are where inter-reflection matters most. The ColorChecker's texels
+  (:data:`HELD_OUT_PARTS`) are left out of the whole-texture numbers and kept in their part row.
 - **Chart**: the ColorChecker hung on the temple (:mod:`sim.texture`, held out of every
   calibration: nothing is fitted to it) in colour terms: per patch the median of the solved
   albedo over the patch's interior texels seen (:func:`sim.building.chart_patches`), as CIE Lab
   (linear Rec.709 → XYZ → Lab, D65, reflectance white Y = 1), its ΔE2000 (``colour.delta_E``,
   CIE 2000) to the patch's true reflectance; mean and max over the patches seen
-  (:func:`chart_accuracy`). Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2).
+  (:func:`chart_accuracy`). Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2);
+  the target is 2 for both demos (:data:`CHART_NOTE` says what limits the quick one).
 - **Relight**: the sunset render of the recovered albedo against the same render of the true
   albedo.
 
@@ -29,7 +31,7 @@ in :data:`QUICK_TARGETS_NOTE`), stated in the report and demo.json.
 
 Public objects: :func:`measure`, :func:`albedo_accuracy`, :func:`chart_accuracy`,
 :func:`rec709_to_lab`, :func:`targets_for`, :data:`TARGETS`, :data:`QUICK_TARGETS`,
-:data:`MIN_PART_TEXELS`.
+:data:`MIN_PART_TEXELS`, :data:`HELD_OUT_PARTS`, :data:`CHART_NOTE`.
 """
 
 from __future__ import annotations
@@ -58,8 +60,17 @@ QUICK_TARGETS_NOTE = (
     "texture with 4 iterations: each texel is seen by fewer, larger pixels, the texture sits nearer the "
     "sensor's Nyquist rate and more texels are sub-pixel or grazing, so its albedo median target is 4 % "
     "(issue 15) instead of 2 %. Every other target is the full demo's.")
+#: what limits the chart's ΔE2000 in the quick demo (measured, not a changed target)
+CHART_NOTE = (
+    "In the quick demo's 192×128 photographs each ColorChecker patch is ≈ 3.7 pixels across: the Bayer "
+    "sensor's demosaicing mixes neighbouring patches, so the calibrated HDR itself is off by ≈ 10 % per "
+    "channel (median) at the patch centres before any solve; the full demo's photos give ≈ 12 pixels per "
+    "patch. The ΔE2000 target (2, FADGI 4-star) is the same for both.")
 #: a part's median and p90 are reported only over at least this many seen texels
 MIN_PART_TEXELS = 20
+#: parts held out of the whole-texture numbers (median, p90, coverage): the ColorChecker is
+#: measured on its own, in ΔE2000 (:func:`chart_accuracy`), and keeps its row in ``parts``
+HELD_OUT_PARTS = ("chart",)
 
 
 def targets_for(profile: dict) -> tuple[dict[str, float], str | None]:
@@ -227,7 +238,9 @@ def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarra
 
     The error of a texel is its relative error ``|a − t| / max(t, 0.02)``, mean over the three
     channels; a texel counts as *seen* where ``confidence > 0`` and *firm* where
-    ``confidence ≥ 1`` (at least a pixel's worth of evidence).
+    ``confidence ≥ 1`` (at least a pixel's worth of evidence). The texels of
+    :data:`HELD_OUT_PARTS` (the ColorChecker) are left out of the whole-texture numbers; they
+    keep their row in ``parts``.
 
     Parameters
     ----------
@@ -259,8 +272,14 @@ def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarra
     if truth.shape != albedo.shape or confidence.shape != (h, w) or visible.shape != (h, w):
         raise DemoError(f"demo: albedo {albedo.shape}, truth {truth.shape}, confidence "
                         f"{confidence.shape} and visibility {visible.shape} disagree")
-    seen = confidence > 0
-    firm = confidence >= 1.0
+    held = np.zeros((h, w), bool)
+    for name in HELD_OUT_PARTS:
+        if name in parts and parts[name].shape == (h, w):
+            held |= parts[name]
+    all_seen = confidence > 0
+    seen = all_seen & ~held
+    firm = (confidence >= 1.0) & ~held
+    visible = visible & ~held
     err = _rel(albedo, truth, 0.02).mean(axis=2)
     res: dict[str, Any] = {
         "texture": [w, h],
@@ -277,7 +296,7 @@ def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarra
     for name, mask in parts.items():
         if mask.shape != (h, w):
             raise DemoError(f"demo: part {name!r} labels are {mask.shape}, the albedo {(h, w)}")
-        sel = seen & mask
+        sel = all_seen & mask
         n = int(sel.sum())
         if n == 0:
             continue
@@ -285,7 +304,7 @@ def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarra
         res["parts"][name] = {"texels": n,
                               "median": float(np.median(err[sel])) if enough else None,
                               "p90": float(np.percentile(err[sel], 90)) if enough else None}
-    res["_arrays"] = {"albedo": albedo, "truth": truth, "err": np.where(seen, err, np.nan), "seen": seen}
+    res["_arrays"] = {"albedo": albedo, "truth": truth, "err": np.where(all_seen, err, np.nan), "seen": all_seen}
     return res
 
 
@@ -383,6 +402,7 @@ def _chart_error(world, solve_dir: Path) -> dict[str, Any]:
     except SimError as exc:
         return {"error": str(exc)}
     res = chart_accuracy(albedo, conf[..., 0], patches, CHART_ALBEDO, CHART_PATCH_NAMES)
+    res["note"] = CHART_NOTE
     res["_arrays"] = {"patches": patches}
     return res
 

@@ -231,6 +231,9 @@ def chart_section(r, chart: dict[str, Any], albedo: dict[str, Any], assets: Path
                "white Y = 1) against its true reflectance (colour-science's BabelColor spectra under D65).")
     r.table(["#", "patch", "texels seen", "true RGB (linear)", "solved RGB (linear)", "ΔE2000"],
             chart_rows(chart))
+    if chart.get("note"):
+        r.text(chart["note"] + " The chart's texels are left out of the whole-texture albedo numbers above "
+               "(they keep their row, 'chart', in the per-part table).")
 
 
 def targets_line(m: dict) -> str:

@@ -182,3 +182,18 @@ def test_verdict_row_and_not_measured():
     assert rows["held-out chart: mean ΔE2000"][2:] == (1.5, 2.0, True)
     rows = {r[0]: r for r in _verdicts({**base, "chart": {"delta_e_mean": None}})}
     assert rows["held-out chart: mean ΔE2000"][4] is None  # n/a, not a failure or a crash
+
+
+def test_the_chart_is_held_out_of_the_whole_texture_numbers():
+    from demo.accuracy import albedo_accuracy
+
+    h = w = 8
+    truth = np.full((h, w, 3), 0.5, np.float32)
+    albedo = truth.copy()
+    chart = np.zeros((h, w), bool)
+    chart[:, :4] = True
+    albedo[chart] = 0.1  # badly solved chart texels
+    parts = {"cella": ~chart, "chart": chart}
+    a = albedo_accuracy(albedo, np.ones((h, w), np.float32), truth, np.ones((h, w), bool), parts)
+    assert a["median"] == 0 and a["p90"] == 0 and a["seen_texels"] == 32 and a["coverage"] == 1.0
+    assert a["parts"]["chart"]["texels"] == 32 and a["parts"]["chart"]["median"] == pytest.approx(0.8)
