@@ -197,3 +197,18 @@ def test_the_chart_is_held_out_of_the_whole_texture_numbers():
     a = albedo_accuracy(albedo, np.ones((h, w), np.float32), truth, np.ones((h, w), bool), parts)
     assert a["median"] == 0 and a["p90"] == 0 and a["seen_texels"] == 32 and a["coverage"] == 1.0
     assert a["parts"]["chart"]["texels"] == 32 and a["parts"]["chart"]["median"] == pytest.approx(0.8)
+
+
+def test_no_calibration_or_solve_code_sees_the_chart():
+    """Held out: nothing in calibrate/, scene/ or solve/ (nor the demo's pipeline) reads the
+    chart's labels or reflectances; only demo/accuracy.py and the report measure it."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    names = ("chart_patches", "CHART_ALBEDO", "CHART_REC709", "chart_board_m", "chart_coords")
+    files = [*(root / "calibrate").rglob("*.py"), *(root / "scene").rglob("*.py"),
+             *(root / "solve").rglob("*.py"), root / "demo" / "pipeline.py"]
+    assert files
+    for f in files:
+        text = f.read_text(encoding="utf-8")
+        assert not any(n in text for n in names), f
