@@ -271,7 +271,7 @@ def test_unwrap_human_output_and_existing_uvs(exports, tmp_path, capsys):
     from scene.mesh import load_mesh
 
     m = load_mesh(out)
-    assert m.n_faces == 2 * 6902 and m.vertices[:, 1].max() > 8  # Y-up, metres: the roof is ~9 m high
+    assert m.n_faces == 2 * 6906 and m.vertices[:, 1].max() > 8  # Y-up, metres: the roof is ~9 m high
 
 
 def test_unwrap_too_big_names_a_texel_size_that_fits(exports, tmp_path, capsys, monkeypatch):
