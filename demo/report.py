@@ -215,6 +215,10 @@ def chart_section(r, chart: dict[str, Any], albedo: dict[str, Any], assets: Path
         r.text(f"Not measured: {chart['error']}.")
         return
     part = (albedo.get("parts") or {}).get("chart") or {}
+
+    def pct(v):
+        return "—" if v is None else f"{100 * v:.1f} %"
+
     r.figures([(write_png(assets / "chart_swatches.png", chart_swatches(chart)),
                 "each patch: true reflectance (left) | solved albedo (right), sRGB; crossed: not seen")],
               width=432)
@@ -224,8 +228,8 @@ def chart_section(r, chart: dict[str, Any], albedo: dict[str, Any], assets: Path
     else:
         r.text(f"Mean ΔE2000 {_fmt(chart['delta_e_mean'], 'ΔE')}, max {_fmt(chart['delta_e_max'], 'ΔE')} "
                f"({chart['worst']}), over {chart['patches_seen']} of {chart['patches_total']} patches seen; "
-               f"the relative texel error on the chart's texels: median {_fmt(part.get('median'))}, p90 "
-               f"{_fmt(part.get('p90'))}. Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2). "
+               f"the relative texel error on the chart's texels (frame included): median {pct(part.get('median'))}, "
+               f"p90 {pct(part.get('p90'))}. Heritage imaging grades colour by mean ΔE2000 (FADGI 4-star: < 2). "
                "The chart is held out: no calibration fits to it; each patch is the median of the solved "
                "albedo over its interior texels (those at the patch borders dropped), as CIE Lab (D65, "
                "white Y = 1) against its true reflectance (colour-science's BabelColor spectra under D65).")
