@@ -124,10 +124,12 @@ def compare_albedo(truth_mesh_path: Path, truth_albedo: np.ndarray, solved_mesh_
         seen = conf[i1, j1] > 0
         n_used += int(seen.sum())
         t, r = truth_albedo[i0, j0][seen], rec[i1, j1][seen]
-        point.append((np.abs(r - t) / t).ravel())
+        # the held-out chart has a patch channel of 0 (cyan's red): a floor under the
+        # building's darkest albedo (0.04) keeps the relative error finite
+        point.append((np.abs(r - t) / np.maximum(t, 0.02)).ravel())
         has = cnt[i1, j1][seen] > 0
         bk = baked[i1, j1][seen][has]
-        e = np.abs(r[has] - bk) / bk
+        e = np.abs(r[has] - bk) / np.maximum(bk, 0.02)
         solver.append(e.ravel())
         # texels wholly inside their chart (all S² samples on it): no chart border shares them
         interior.append(e[cnt[i1, j1][seen][has] == S * S].ravel())
