@@ -19,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="do not load the report in headless Chromium at the end")
     p.add_argument("--budget", action="store_true",
                    help="also solve the error budget's stages (true/recovered radiance × lighting) and report them")
+    p.add_argument("--poses", choices=("true", "sfm"), default="true",
+                   help="true: solve with the rig's known poses (default); sfm: also solve with poses from "
+                   "structure-from-motion (pycolmap on the virtual photos, aligned by GCPs) and report both "
+                   "albedo errors and the SfM pose errors")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when any accuracy target is not met (default: exit 0 whenever the pipeline ran)")
     p.set_defaults(func=cmd_demo)
@@ -28,7 +32,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from demo.pipeline import run_demo
 
     summary = run_demo(Path(args.out), quick=args.quick, seed=args.seed, keep=args.keep,
-                       browser_check=not args.no_browser_check, budget=args.budget)
+                       browser_check=not args.no_browser_check, budget=args.budget,
+                       poses=args.poses)
     if not summary.get("pipeline_ok", True):
         return 1
     return 1 if args.strict and not summary["ok"] else 0

@@ -54,9 +54,11 @@ PROFILES: dict[str, dict[str, Any]] = {
 #: or aligned by scene build's --gcp); ``sfm`` (pycolmap on the virtual photos, aligned by
 #: sim.gcp's targets) plugs in here
 POSES: dict[str, Any] = {}
+#: refine the SfM run's GCP alignment by ICP of the sparse points onto the mesh
+SFM_ICP = True
 
 
-def true_poses(session: Path, out: Path, world) -> dict[str, Any]:
+def true_poses(session: Path, out: Path, world, **_: Any) -> dict[str, Any]:
     """The virtual rig's known structure poses (the session's shot records) as a poses folder.
 
     Returns ``{"poses": out, "gcp": None}`` (``scene build`` arguments: these poses are in
@@ -85,6 +87,16 @@ def true_poses(session: Path, out: Path, world) -> dict[str, Any]:
 
 
 POSES["true"] = true_poses
+
+
+def sfm_poses(session: Path, out: Path, world, **kw: Any) -> dict[str, Any]:
+    """pycolmap on the virtual photos (:func:`demo.sfm.sfm_poses`): ``{"poses", "gcp", …}``."""
+    from demo.sfm import sfm_poses as run
+
+    return run(session, out, world, **kw)
+
+
+POSES["sfm"] = sfm_poses
 
 
 # --------------------------------------------------------------------------------------
@@ -147,7 +159,7 @@ def _quote(a: str) -> str:
 
 
 def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = False,
-             browser_check: bool = True, budget: bool = False) -> dict[str, Any]:
+             browser_check: bool = True, budget: bool = False, poses: str = "true") -> dict[str, Any]:
     """Run the whole pipeline into ``out``; returns the summary written to ``out/demo.json``.
 
     Parameters
@@ -164,6 +176,10 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
         Load the report in headless Chromium at the end (:func:`demo.html.check_in_browser`).
     budget : bool
         Also solve the error budget's stages (:func:`demo.budget.run_budget`).
+    poses : str
+        ``"true"`` (the rig's known poses) or ``"sfm"``: also solve with poses from pycolmap
+        on the virtual photos, aligned by GCPs (:func:`_sfm_run`), and report both albedo
+        errors and the SfM run's pose errors (``metrics["sfm"]``).
 
     Returns
     -------
@@ -185,6 +201,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     from sim.render import renderer_missing
     from sim.world import VirtualWorld
 
+    if poses not in POSES:
+        raise DemoError(f"demo: --poses must be one of {', '.join(POSES)}, got {poses!r}")
     missing = renderer_missing()
     if missing:
         verb = "are" if " and " in missing else "is"
@@ -236,6 +254,9 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
         from demo.budget import run_budget
 
         budget_res = run_budget(out, world, scene_path, solve_dir, st, profile)
+    sfm_run = None
+    if poses == "sfm":
+        sfm_run = _sfm_run(out, world, session, calibrated, Path(truth["mesh"]), tw, st, profile)
     # 4. relight under a sunset: the recovered albedo, and (for comparison) the truth -------
     relight_dir = out / "relight"
     relight_dir.mkdir(exist_ok=True)
@@ -261,6 +282,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
 
         metrics = measure(out, world, session, calibrated, solve_dir, relight_dir, scene_info, profile)
         metrics["budget"] = budget_res
+        if sfm_run is not None:
+            metrics["sfm"] = _sfm_metrics(out, world, sfm_run, scene_info, metrics)
         st.timings["total"] = time.perf_counter() - t_start
         report_path = write_report(out, world, metrics, st.timings, st.commands, profile, quick=quick)
     check = None
@@ -275,10 +298,42 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     summary = {"ok": bool(metrics.get("ok")), "pipeline_ok": browser_ok, "targets_met": metrics.get("targets_met"),
                "report": str(report_path), "metrics": metrics, "timings": st.timings,
                "commands": [c for _, c in st.commands], "browser_check": check,
-               "profile": profile, "seed": seed, "shots": n_shots}
+               "profile": profile, "seed": seed, "shots": n_shots, "poses": poses}
     atomic_write_json(out / "demo.json", to_jsonable(_without_arrays(summary)))
     print_summary(con, metrics, st.timings, report_path, check)
     return summary
+
+
+def _sfm_run(out: Path, world, session: Path, calibrated: Path, mesh: Path, tw: int, st: _Stages,
+             profile: dict[str, Any]) -> dict[str, Any]:
+    """The second run: poses from pycolmap (``out/sfm``), ``scene build --gcp``, ``solve``."""
+    from rigs.jsonio import read_json
+
+    d = out / "sfm"
+    if d.exists():
+        shutil.rmtree(d)
+    p = POSES["sfm"](session, d, world, stages=st, calibrated=calibrated)
+    st.run("sfm scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(mesh),
+                         "--poses", str(p["poses"]), "--gcp", str(p["gcp"]), *(["--icp"] if SFM_ICP else []),
+                         "--texture", str(tw), "-o", str(d / "scene")])
+    st.run("sfm solve", ["solve", str(d / "scene" / "scene.json"), "-o", str(d / "solve"), "--iterations",
+                         str(profile["iterations"]), "--spp", str(profile["spp"])])
+    p["build"] = read_json(d / "scene" / "build.json", error=DemoError, what="SfM scene build report")
+    return p
+
+
+def _sfm_metrics(out: Path, world, run: dict[str, Any], scene_info: dict[str, Any],
+                 metrics: dict[str, Any]) -> dict[str, Any]:
+    """The SfM run's albedo error (coverage out of the texels the true-pose photos see, so both
+    runs share a denominator) beside the true-pose run's, and its pose errors."""
+    from demo.accuracy import _albedo_error
+    from demo.sfm import sfm_pose_report
+
+    a = _albedo_error(world, out / "sfm" / "solve", scene_info, out)
+    keys = ("median", "p90", "coverage", "median_firm", "p90_firm", "seen_texels")
+    t = metrics.get("albedo") or {}
+    return {"albedo": {k: a.get(k) for k in keys}, "albedo_true_poses": {k: t.get(k) for k in keys},
+            "n_photos": int(run["build"].get("n_photos", 0)), "poses": sfm_pose_report(run, run["build"])}
 
 
 def _scene_info(scene_dir: Path, calibrated: Path) -> dict[str, Any]:

@@ -73,6 +73,8 @@ def write_report(out: Path, world, m: dict, timings: dict, commands, profile, *,
         r.text("Why the quick demo's targets differ: " + m["targets_note"])
     if m.get("budget"):
         budget_section(r, m["budget"])
+    if m.get("sfm"):
+        sfm_section(r, m["sfm"])
     r.section("Timings")
     r.table(["stage", "seconds"], [[k, round(v, 1)] for k, v in timings.items()])
     r.html("<p class='note'>Commands run:</p><pre>" + "\n".join(c for _, c in commands) + "</pre>")
@@ -197,6 +199,62 @@ def budget_section(r, budget: dict) -> None:
         r.text(" ".join(budget["notes"]))
 
 
+def sfm_albedo_rows(sfm: dict) -> list[list[Any]]:
+    """The albedo error with the true poses and with the SfM poses: run, photos, median, p90,
+    coverage, and the same on texels with ≥ 1 px of evidence."""
+    rows = []
+    for label, a, n in (("true poses (the rig's)", sfm.get("albedo_true_poses") or {}, None),
+                        ("SfM poses (pycolmap + GCPs)", sfm.get("albedo") or {}, sfm.get("n_photos"))):
+        rows.append([label, "—" if n is None else n, _fmt(a.get("median")), _fmt(a.get("p90")),
+                     _fmt(a.get("coverage")), _fmt(a.get("median_firm")), _fmt(a.get("p90_firm"))])
+    return rows
+
+
+def sfm_pose_rows(sfm: dict) -> list[list[Any]]:
+    """The SfM pose errors after alignment: photo set, registered, folded, rotation and centre errors."""
+    p = sfm.get("poses") or {}
+    rows = []
+    for label, e, n in (("every SfM photo", p.get("all") or {}, p.get("photos")),
+                        ("the structure photos", p.get("structure") or {}, None)):
+        reg = e.get("n")
+        folded = e.get("folded") or []
+        rows.append([label, f"{reg}/{n if n is not None else reg + len(e.get('missing') or [])}", len(folded),
+                     _fmt(e.get("rotation_deg_median"), "°"), _fmt(e.get("rotation_deg_max"), "°"),
+                     "—" if e.get("centre_m_median") is None else f"{1000 * e['centre_m_median']:.0f} mm",
+                     "—" if e.get("centre_m_max") is None else f"{1000 * e['centre_m_max']:.0f} mm"])
+    return rows
+
+
+def sfm_text(sfm: dict) -> str:
+    """One paragraph: how the SfM poses were made and what scene build refused."""
+    p = sfm.get("poses") or {}
+    ref = p.get("refused") or {}
+    folded = (p.get("all") or {}).get("folded_deg")
+    parts = [f"{p.get('photos')} photos ({p.get('views')} ring views and the session's structure photos, "
+             f"{p.get('size', ['?', '?'])[0]}×{p.get('size', ['?', '?'])[1]}) went to `unlight scene poses` "
+             f"(sequential matching in walking order, overlap {p.get('overlap')}); the structure photos' poses were "
+             f"aligned by `scene build --gcp` ({'then ICP' if p.get('similarity_from') == 'icp' else 'no ICP'}) "
+             f"and solved like the true-pose run. Errors are after that alignment; a photo more than "
+             f"{folded}° off is counted as folded (mirrored by the temple's symmetry) and left out of the medians."]
+    if ref:
+        parts.append("scene build refused " + "; ".join(f"{k}: {v}" for k, v in sorted(ref.items())) + ".")
+    else:
+        parts.append("scene build refused no photo.")
+    if p.get("unregistered"):
+        parts.append(f"Not registered by SfM: {', '.join(p['unregistered'])}.")
+    return " ".join(parts)
+
+
+def sfm_section(r, sfm: dict) -> None:
+    """The true-pose vs SfM-pose comparison on the report page."""
+    r.section("Poses from structure-from-motion: the albedo with poses nobody gave")
+    r.table(["run", "photos solved", "median error", "p90 error", "coverage", "median (≥ 1 px)", "p90 (≥ 1 px)"],
+            sfm_albedo_rows(sfm), caption="the same session, calibration, mesh, solve command and settings")
+    r.table(["photos", "registered", "folded", "rotation median", "rotation max", "centre median", "centre max"],
+            sfm_pose_rows(sfm), caption="SfM cameras after the GCP alignment, against the true ones")
+    r.text(sfm_text(sfm))
+
+
 def part_rows(parts: dict[str, dict[str, Any]]) -> list[list[Any]]:
     """The per-part table's rows: part, seen texels, median and p90 relative error."""
     return [[k, v["texels"], _fmt(v["median"]), _fmt(v["p90"])] for k, v in parts.items()]
@@ -247,6 +305,20 @@ def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None)
         for row in budget_rows(m["budget"]):
             bt.add_row(*[str(v) for v in row])
         con.print(bt)
+    if m.get("sfm"):
+        st = Table(title="albedo error: true poses vs structure-from-motion poses")
+        for c in ("run", "photos", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"):
+            st.add_column(c)
+        for row in sfm_albedo_rows(m["sfm"]):
+            st.add_row(*[str(v) for v in row])
+        con.print(st)
+        pt = Table(title="SfM pose errors after alignment")
+        for c in ("photos", "registered", "folded", "rot median", "rot max", "centre median", "centre max"):
+            pt.add_column(c)
+        for row in sfm_pose_rows(m["sfm"]):
+            pt.add_row(*[str(v) for v in row])
+        con.print(pt)
+        con.print(sfm_text(m["sfm"]), highlight=False)
     tt = Table(title="timings (s)")
     tt.add_column("stage")
     tt.add_column("seconds", justify="right")
