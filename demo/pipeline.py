@@ -13,6 +13,10 @@
    ``scene/scene.json`` — the command a field team runs on its own poses (docs/field-guide.md);
 4. **solve** — ``unlight solve`` recovers the albedo; ``unlight relight`` renders it under a
    sunset.
+   With ``--poses sfm`` (:func:`_sfm_run`, :mod:`demo.sfm`) the scene is built and solved a
+   second time into ``DIR/sfm/``, with poses from ``unlight scene poses`` (pycolmap on a ring
+   of virtual photos and the structure photos) aligned by ``scene build --gcp --icp`` (the
+   targets of ``unlight sim gcp``); both albedo errors and the SfM pose errors are reported.
 5. **report** — ``DIR/report.html``: photos, recovered skies with the sun marked, the
    diffuse sphere observed vs predicted, the albedo recovered vs truth and its error map, the
    convergence plot, the relit building, accuracies and timings — checked against the
@@ -235,14 +239,14 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     # 3. scene.json from the calibrated session and the known poses, then solve --------------
     with st.timed("ground truth"):
         truth = world.write_ground_truth(out / "truth")
-    poses = POSES["true"](session, out / "poses", world)
+    known = POSES["true"](session, out / "poses", world)
     tw = max(8, int(round(world.albedo.shape[1] * profile["texture_scale"])))
     th = max(8, int(round(world.albedo.shape[0] * profile["texture_scale"])))
     if tw != th:
         raise DemoError(f"demo: the ground-truth albedo is not square ({tw}x{th} at the profile's scale)")
     st.run("scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(truth["mesh"]),
-                     "--poses", str(poses["poses"]),
-                     *(["--gcp", str(poses["gcp"])] if poses.get("gcp") else []),
+                     "--poses", str(known["poses"]),
+                     *(["--gcp", str(known["gcp"])] if known.get("gcp") else []),
                      "--texture", str(tw), "-o", str(out / "scene")])
     scene_path = out / "scene" / "scene.json"
     scene_info = _scene_info(out / "scene", calibrated)
@@ -333,7 +337,8 @@ def _sfm_metrics(out: Path, world, run: dict[str, Any], scene_info: dict[str, An
     keys = ("median", "p90", "coverage", "median_firm", "p90_firm", "seen_texels")
     t = metrics.get("albedo") or {}
     return {"albedo": {k: a.get(k) for k in keys}, "albedo_true_poses": {k: t.get(k) for k in keys},
-            "n_photos": int(run["build"].get("n_photos", 0)), "poses": sfm_pose_report(run, run["build"])}
+            "n_photos": int(run["build"].get("n_photos", 0)), "n_photos_true": int(scene_info["photos"]),
+            "poses": sfm_pose_report(run, run["build"])}
 
 
 def _scene_info(scene_dir: Path, calibrated: Path) -> dict[str, Any]:

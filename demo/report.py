@@ -203,8 +203,8 @@ def sfm_albedo_rows(sfm: dict) -> list[list[Any]]:
     """The albedo error with the true poses and with the SfM poses: run, photos, median, p90,
     coverage, and the same on texels with ≥ 1 px of evidence."""
     rows = []
-    for label, a, n in (("true poses (the rig's)", sfm.get("albedo_true_poses") or {}, None),
-                        ("SfM poses (pycolmap + GCPs)", sfm.get("albedo") or {}, sfm.get("n_photos"))):
+    for label, a, n in (("true poses", sfm.get("albedo_true_poses") or {}, sfm.get("n_photos_true")),
+                        ("SfM poses", sfm.get("albedo") or {}, sfm.get("n_photos"))):
         rows.append([label, "—" if n is None else n, _fmt(a.get("median")), _fmt(a.get("p90")),
                      _fmt(a.get("coverage")), _fmt(a.get("median_firm")), _fmt(a.get("p90_firm"))])
     return rows
@@ -214,8 +214,8 @@ def sfm_pose_rows(sfm: dict) -> list[list[Any]]:
     """The SfM pose errors after alignment: photo set, registered, folded, rotation and centre errors."""
     p = sfm.get("poses") or {}
     rows = []
-    for label, e, n in (("every SfM photo", p.get("all") or {}, p.get("photos")),
-                        ("the structure photos", p.get("structure") or {}, None)):
+    for label, e, n in (("all SfM photos", p.get("all") or {}, p.get("photos")),
+                        ("structure photos", p.get("structure") or {}, None)):
         reg = e.get("n")
         folded = e.get("folded") or []
         rows.append([label, f"{reg}/{n if n is not None else reg + len(e.get('missing') or [])}", len(folded),
@@ -313,7 +313,7 @@ def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None)
             st.add_row(*[str(v) for v in row])
         con.print(st)
         pt = Table(title="SfM pose errors after alignment")
-        for c in ("photos", "registered", "folded", "rot median", "rot max", "centre median", "centre max"):
+        for c in ("photos", "registered", "folded", "rot median", "rot max", "centre med", "centre max"):
             pt.add_column(c)
         for row in sfm_pose_rows(m["sfm"]):
             pt.add_row(*[str(v) for v in row])

@@ -143,7 +143,7 @@ def test_pose_report_through_a_known_similarity(tmp_path):
 def test_report_rows_put_both_albedo_errors_side_by_side():
     from demo.report import sfm_albedo_rows, sfm_pose_rows, sfm_text
 
-    sfm = {"albedo": {"median": 0.12, "p90": 0.5, "coverage": 0.8}, "n_photos": 7,
+    sfm = {"albedo": {"median": 0.12, "p90": 0.5, "coverage": 0.8}, "n_photos": 7, "n_photos_true": 9,
            "albedo_true_poses": {"median": 0.1, "p90": 0.4, "coverage": 0.85},
            "poses": {"photos": 33, "views": 24, "size": [576, 384], "overlap": 12, "similarity_from": "icp",
                      "all": {"n": 33, "folded": [], "folded_deg": 10.0, "missing": [], "rotation_deg_median": 1.5,
@@ -152,7 +152,7 @@ def test_report_rows_put_both_albedo_errors_side_by_side():
                                    "rotation_deg_max": 2.0, "centre_m_median": 0.2, "centre_m_max": 0.4},
                      "refused": {"0001": "GCP reprojection RMS 4 px"}, "unregistered": []}}
     rows = sfm_albedo_rows(sfm)
-    assert rows[0][2] == "10.00 %" and rows[1][2] == "12.00 %" and rows[1][1] == 7
+    assert rows[0][2] == "10.00 %" and rows[1][2] == "12.00 %" and rows[1][1] == 7 and rows[0][1] == 9
     prow = sfm_pose_rows(sfm)
     assert prow[0][1] == "33/33" and prow[1][1] == "9/9" and prow[0][6] == "900 mm"
     assert "0001: GCP" in sfm_text(sfm)
