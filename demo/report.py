@@ -313,7 +313,7 @@ def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None)
             st.add_row(*[str(v) for v in row])
         con.print(st)
         pt = Table(title="SfM pose errors after alignment")
-        for c in ("photos", "registered", "folded", "rot median", "rot max", "centre med", "centre max"):
+        for c in ("photos", "posed", "folded", "rot median", "rot max", "centre med", "centre max"):
             pt.add_column(c)
         for row in sfm_pose_rows(m["sfm"]):
             pt.add_row(*[str(v) for v in row])
