@@ -128,8 +128,9 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
                                       default=None)
     m["overcast_no_sun"] = all(not r.get("sun_found") for r in m["shots"] if not r.get("sun_true"))
     m["sky_median_max"] = max((r["sky_median"] for r in m["shots"] if r.get("sky_median") is not None), default=None)
-    m["albedo"] = _albedo_error(world, solve_dir, scene_info, out)
-    m["chart"] = _chart_error(world, solve_dir)
+    solution = read_solution(solve_dir)
+    m["albedo"] = albedo_error(world, solve_dir, out, solution=solution)
+    m["chart"] = _chart_error(world, solve_dir, solution=solution)
     m["relight"] = _relight_error(relight_dir)
     solve_json = solve_dir / "solve.json"
     m["solve"] = read_json(solve_json, error=DemoError, what="solve report") if solve_json.exists() else {}
@@ -218,18 +219,29 @@ def _box_down(img: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def _albedo_error(world, solve_dir: Path, scene_info: dict, out: Path) -> dict[str, Any]:
-    from sim.building import texel_labels
-
+def read_solution(solve_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """A solve's ``albedo.exr`` (H, W, 3) and confidence (H, W), read once; None when it wrote none."""
     p = solve_dir / "albedo.exr"
     if not p.exists():
-        return {"error": "no albedo.exr"}
+        return None
     albedo, _ = read_exr(p)
     conf, _ = read_exr(solve_dir / "confidence.exr")
+    return albedo, conf[..., 0]
+
+
+def albedo_error(world, solve_dir: Path, out: Path, *, solution=None) -> dict[str, Any]:
+    """The solved albedo against the truth (:func:`albedo_accuracy`), coverage out of the texels
+    ``out/scene/scene.json``'s photos see; ``solution``: :func:`read_solution`'s, if read already."""
+    from sim.building import texel_labels
+
+    solution = read_solution(solve_dir) if solution is None else solution
+    if solution is None:
+        return {"error": "no albedo.exr"}
+    albedo, conf = solution
     h, w = albedo.shape[:2]
     truth = _box_down(world.albedo.astype(np.float32), w, h)
     visible = _visible_texels(out / "scene" / "scene.json", w, h)
-    return albedo_accuracy(albedo, conf[..., 0], truth, visible, texel_labels(world.mesh, w, h))
+    return albedo_accuracy(albedo, conf, truth, visible, texel_labels(world.mesh, w, h))
 
 
 def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarray,
@@ -386,22 +398,21 @@ def chart_accuracy(albedo: np.ndarray, confidence: np.ndarray, patches: np.ndarr
     return res
 
 
-def _chart_error(world, solve_dir: Path) -> dict[str, Any]:
+def _chart_error(world, solve_dir: Path, *, solution=None) -> dict[str, Any]:
     from rigs.errors import SimError
     from sim.building import chart_patches
     from sim.texture import CHART_ALBEDO, CHART_PATCH_NAMES
 
-    p = solve_dir / "albedo.exr"
-    if not p.exists():
+    solution = read_solution(solve_dir) if solution is None else solution
+    if solution is None:
         return {"error": "no albedo.exr"}
-    albedo, _ = read_exr(p)
-    conf, _ = read_exr(solve_dir / "confidence.exr")
+    albedo, conf = solution
     h, w = albedo.shape[:2]
     try:
         patches = chart_patches(world.mesh, w, h, interior=True)
     except SimError as exc:
         return {"error": str(exc)}
-    res = chart_accuracy(albedo, conf[..., 0], patches, CHART_ALBEDO, CHART_PATCH_NAMES)
+    res = chart_accuracy(albedo, conf, patches, CHART_ALBEDO, CHART_PATCH_NAMES)
     res["note"] = CHART_NOTE
     res["_arrays"] = {"patches": patches}
     return res

@@ -330,10 +330,10 @@ def _sfm_metrics(out: Path, world, run: dict[str, Any], scene_info: dict[str, An
                  metrics: dict[str, Any]) -> dict[str, Any]:
     """The SfM run's albedo error (coverage out of the texels the true-pose photos see, so both
     runs share a denominator) beside the true-pose run's, and its pose errors."""
-    from demo.accuracy import _albedo_error
+    from demo.accuracy import albedo_error
     from demo.sfm import sfm_pose_report
 
-    a = _albedo_error(world, out / "sfm" / "solve", scene_info, out)
+    a = albedo_error(world, out / "sfm" / "solve", out)
     keys = ("median", "p90", "coverage", "median_firm", "p90_firm", "seen_texels")
     t = metrics.get("albedo") or {}
     return {"albedo": {k: a.get(k) for k in keys}, "albedo_true_poses": {k: t.get(k) for k in keys},

@@ -356,6 +356,18 @@ def _convergence_plot(solve: dict, path: Path) -> Path | None:
     return path
 
 
+def _print_table(con, title: str, columns, rows) -> None:
+    """A rich table of ``rows`` (each cell printed with str) under ``title``."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    for c in columns:
+        t.add_column(c)
+    for row in rows:
+        t.add_row(*[str(v) for v in row])
+    con.print(t)
+
+
 def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None) -> None:
     """Print the accuracy and timing tables and the report's path on a rich console."""
     from rich.table import Table
@@ -370,25 +382,16 @@ def print_summary(con, m: dict, timings: dict, report: Path, check: dict | None)
     con.print(t)
     con.print(targets_line(m))
     if m.get("budget"):
-        bt = Table(title="error budget: albedo error per stage")
-        for c in ("stage", "the solver is given", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"):
-            bt.add_column(c)
-        for row in budget_rows(m["budget"]):
-            bt.add_row(*[str(v) for v in row])
-        con.print(bt)
+        _print_table(con, "error budget: albedo error per stage",
+                     ("stage", "the solver is given", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"),
+                     budget_rows(m["budget"]))
     if m.get("sfm"):
-        st = Table(title="albedo error: true poses vs structure-from-motion poses")
-        for c in ("run", "photos", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"):
-            st.add_column(c)
-        for row in sfm_albedo_rows(m["sfm"]):
-            st.add_row(*[str(v) for v in row])
-        con.print(st)
-        pt = Table(title="SfM pose errors after alignment")
-        for c in ("photos", "posed", "folded", "rot median", "rot max", "centre med", "centre max"):
-            pt.add_column(c)
-        for row in sfm_pose_rows(m["sfm"]):
-            pt.add_row(*[str(v) for v in row])
-        con.print(pt)
+        _print_table(con, "albedo error: true poses vs structure-from-motion poses",
+                     ("run", "photos", "median", "p90", "coverage", "median ≥1px", "p90 ≥1px"),
+                     sfm_albedo_rows(m["sfm"]))
+        _print_table(con, "SfM pose errors after alignment",
+                     ("photos", "posed", "folded", "rot median", "rot max", "centre med", "centre max"),
+                     sfm_pose_rows(m["sfm"]))
         con.print(sfm_text(m["sfm"]), highlight=False)
     tt = Table(title="timings (s)")
     tt.add_column("stage")

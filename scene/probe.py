@@ -82,15 +82,11 @@ def shot_time(shot_rec: dict[str, Any], *, utc_offset_h: float | None = None,
     """The UTC-aware time of a shot: the shot record's ``time``/``time_utc``/``datetime`` (ISO
     with a UTC offset), else an EXIF ``DateTimeOriginal`` (``YYYY:MM:DD HH:MM:SS``, local) with
     the rig site's ``utc_offset_h``; None when neither is known."""
-    for key in ("time", "time_utc", "datetime"):
-        v = shot_rec.get(key)
-        if isinstance(v, str):
-            try:
-                t = _dt.datetime.fromisoformat(v)
-            except ValueError:
-                continue
-            if t.tzinfo is not None:
-                return t
+    from calibrate.session import shot_time as journal_time
+
+    t, key = journal_time(shot_rec)
+    if t is not None and key != "started":  # the laptop's clock is not the camera's shot time
+        return t
     if exif_datetime and utc_offset_h is not None:
         try:
             t = _dt.datetime.strptime(exif_datetime.strip()[:19], "%Y:%m:%d %H:%M:%S")
