@@ -124,9 +124,11 @@ def rig_file(transport: str, workdir: Path) -> Path:
         text = src.read_text(encoding="utf-8")
         text = text.replace('transport = "usb"', 'transport = "memory"')
         text = text.replace('transport = "ptpip"', 'transport = "memory"')
-        tmp = p.with_suffix(".tmp")
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, p)
+        # campaign workers call this concurrently: a unique temporary per writer (one shared
+        # "rig-memory.tmp" was renamed away under a second writer: FileNotFoundError)
+        from rigs.atomic import atomic_write_text
+
+        atomic_write_text(p, text)
     return p
 
 
