@@ -79,8 +79,8 @@ from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.fill import push_pull_fill
 from solve.io import PhotoInput, SolveInput
-from solve.raycast import (RayHits, back_face_message, cast_photo_rays, crop_sensor_dict, geometry_scene,
-                           padded_window, photo_tiles)
+from solve.raycast import (RayHits, back_face_message, cast_photo_rays, geometry_scene, padded_window,
+                           photo_tiles, render_window, tile_sensor_dict)
 from solve.splat import Footprint, TexelGeometry, build_footprints, concat_footprints, build_footprint
 from solve.weights import WeightSettings, photo_valid, ray_weights, render_valid
 
@@ -331,8 +331,11 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings, *
     full = np.zeros((H, W), dtype=bool)
     n_back = n_hit = 0
     hits = maps = None
+    # every tile's rays are cast through one window size (one compiled kernel for the photo)
+    pads = [padded_window(wn, halo, W, H) for wn in tiles]
+    size = (max(p[2] for p in pads), max(p[3] for p in pads))
     for t, win in enumerate(tiles):
-        pw = win if whole else padded_window(win, halo, W, H)
+        pw = win if whole else render_window(pads[t], size, W, H)
         # one seed per tile (seam rays are cast twice, with different jitter: harmless)
         tseed = seed if whole else (seed + MAX_SEED * (t + 1)) % 2**31
         hits = cast_photo_rays(inp.mesh_path, cam, photo.lighting.sun, rays_per_axis=S, seed=tseed,
@@ -396,9 +399,9 @@ def _response(settings: SolveSettings):
 class _Renderer:
     """One Mitsuba scene per distinct lighting, all photos of that lighting as sensors; the
     albedo bitmap is updated in place through ``mi.traverse`` each iteration. A photo larger
-    than a tile is rendered tile by tile, each tile through its own sensor (the photo's
-    sensor with a film crop window, made once and reused: Mitsuba compiles one kernel per
-    tile, on the first iteration).
+    than a tile is rendered tile by tile, each tile through its own sensor (a tile camera of
+    one size for all the photo's tiles, :func:`solve.raycast.tile_sensor_dict`: made once and
+    reused, and all of them share one compiled kernel).
 
     With non-Lambertian materials (scene.json ``bsdf``/``materials``, :mod:`solve.brdf`) the
     BSDF is albedo × lobe and the lobe stays inside the render: a pixel is still linear in the
@@ -463,16 +466,17 @@ class _Renderer:
         if len(tiles) == 1:
             return msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes)
         out = np.empty((cam.height, cam.width, 3), dtype=np.float32)
+        size = (max(w for _, _, w, _ in tiles), max(h for _, _, _, h in tiles))
         for t, (x0, y0, w, h) in enumerate(tiles):
+            rx, ry, _, _ = rw = render_window((x0, y0, w, h), size, cam.width, cam.height)
             sensor = self.tile_sensors.get((k, t))
-            if sensor is None:
-                sensor = self.mi.load_dict(crop_sensor_dict(cam, (x0, y0, w, h), spp=self.spp0,
-                                                            seed=self.seed0))
+            if sensor is None:  # one size per photo: one compiled kernel for all its tiles
+                sensor = self.mi.load_dict(tile_sensor_dict(cam, rw, spp=self.spp0, seed=self.seed0))
                 self.tile_sensors[(k, t)] = sensor
             # an independent seed per tile: the same seed would repeat one noise pattern
             tseed = seed + MAX_SEED * (t + 1)
-            out[y0:y0 + h, x0:x0 + w] = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed,
-                                                   passes=passes)
+            img = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed, passes=passes)
+            out[y0:y0 + h, x0:x0 + w] = img[y0 - ry:y0 - ry + h, x0 - rx:x0 - rx + w]
         return out
 
 

@@ -17,16 +17,22 @@ the position, not from ``si.t``; back-facing hits (n·d ≥ 0) are dropped (docs
 
 **Tiles** (issue 19: 24-MP photos). The pass over a big photo is cut into image tiles
 (:func:`photo_tiles`): :func:`geometry_scene` loads the mesh once per photo, and each tile is
-one render of the same sensor with a film crop window (``crop_offset_x/y``,
-``crop_width/height`` of ``hdrfilm``), so the rays are the same rays as in the whole-photo
-pass and memory is bounded by the tile (≈ 50 bytes per sub-ray while a tile is in flight).
-:func:`padded_window` grows a tile by a halo so that the boundary falloffs of
-:mod:`solve.weights`, which look a few pixels around each ray, are the same at tile seams.
+one render of a *tile camera* (:func:`tile_camera`, :func:`tile_sensor_dict`: the photo's
+camera with its principal point moved to the tile, a film of the tile's size), so the rays
+are the same rays as in the whole-photo pass and memory is bounded by the tile (≈ 50 bytes
+per sub-ray while a tile is in flight). A film crop window would cast the same rays, but
+Mitsuba bakes the crop offset into the kernel as a literal and compiles one kernel per tile
+(1–5 s each); the principal point and the pose are opaque kernel inputs, so all tiles of one
+size share one kernel: :func:`photo_tiles` cuts equal tiles and :func:`render_window` gives
+every tile of a photo the same render size. :func:`padded_window` grows a tile by a halo so
+that the boundary falloffs of :mod:`solve.weights`, which look a few pixels around each ray,
+are the same at tile seams.
 
 Public objects
 --------------
 - :class:`RayHits`, :func:`cast_photo_rays`, :func:`grid_neighbours`
-- :func:`geometry_scene`, :func:`photo_tiles`, :func:`padded_window`, :func:`crop_sensor_dict`
+- :func:`geometry_scene`, :func:`photo_tiles`, :func:`padded_window`, :func:`render_window`
+- :func:`tile_camera`, :func:`tile_sensor_dict` (one kernel per tile size), :func:`crop_sensor_dict`
 """
 
 from __future__ import annotations
@@ -97,16 +103,30 @@ class RayHits:
 Window = tuple[int, int, int, int]  # (x0, y0, width, height) in photo pixels
 
 
+def _split(n: int, parts: int) -> list[tuple[int, int]]:
+    """``parts`` near-equal (start, length) spans of [0, n) (lengths differ by at most 1)."""
+    q, r = divmod(n, parts)
+    out, a = [], 0
+    for i in range(parts):
+        ln = q + (1 if i < r else 0)
+        out.append((a, ln))
+        a += ln
+    return out
+
+
 def photo_tiles(width: int, height: int, tile: int | None) -> list[Window]:
     """Cut a ``width`` × ``height`` photo into tiles of at most ``tile`` × ``tile`` pixels,
-    row-major (None or a tile ≥ the photo: one window, the whole photo)."""
+    row-major (None or a tile ≥ the photo: one window, the whole photo). The tiles of a row
+    (column) are as equal as the photo allows — their sizes differ by at most one pixel — so
+    that every tile renders through one compiled kernel (:func:`tile_sensor_dict`)."""
     if tile is None or (tile >= width and tile >= height):
         return [(0, 0, int(width), int(height))]
     t = int(tile)
     if t < 1:
         raise msc.SceneError(f"tile must be a positive number of pixels, got {tile!r}")
-    return [(x, y, min(t, width - x), min(t, height - y))
-            for y in range(0, height, t) for x in range(0, width, t)]
+    xs = _split(int(width), -(-int(width) // t))
+    ys = _split(int(height), -(-int(height) // t))
+    return [(x, y, w, h) for y, h in ys for x, w in xs]
 
 
 def padded_window(window: Window, halo: int, width: int, height: int) -> Window:
@@ -116,18 +136,60 @@ def padded_window(window: Window, halo: int, width: int, height: int) -> Window:
     return a, b, min(width, x0 + w + halo) - a, min(height, y0 + h + halo) - b
 
 
+def render_window(window: Window, size: tuple[int, int], width: int, height: int) -> Window:
+    """A window of ``size`` (w, h) that contains ``window``, moved to lie inside the
+    ``width`` × ``height`` photo where it fits (an axis longer than the photo is the photo's).
+    Rendering every tile of a photo through one such size lets them share one kernel."""
+    x0, y0, w, h = (int(v) for v in window)
+    uw, uh = min(int(size[0]), int(width)), min(int(size[1]), int(height))
+    if uw < w or uh < h:
+        raise msc.SceneError(f"render size {size} is smaller than the tile {window}")
+    a = min(max(x0 + w - uw, 0), x0, width - uw)
+    b = min(max(y0 + h - uh, 0), y0, height - uh)
+    return max(a, 0), max(b, 0), uw, uh
+
+
+def tile_camera(camera: Camera, window: Window) -> Camera:
+    """The pinhole camera whose image is ``window`` (x0, y0, w, h) of ``camera``'s image:
+    the same pose and focal length, the principal point moved by (−x0, −y0), a w × h image.
+    Its pixel (i, j) is the photo's pixel (y0 + i, x0 + j), ray for ray; the window may reach
+    beyond the photo (those pixels are rays outside the photo's field of view)."""
+    x0, y0, w, h = (int(v) for v in window)
+    if w < 1 or h < 1:
+        raise msc.SceneError(f"tile {window} has no pixels")
+    K = np.array(camera.K, dtype=np.float64)
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return Camera(w, h, K, np.array(camera.world_from_camera, dtype=np.float64), np.array(camera.dist))
+
+
+def tile_sensor_dict(camera: Camera, window: Window | None, *, spp: int, seed: int,
+                     sampler: str = "multijitter") -> dict:
+    """A Mitsuba sensor dict that renders only ``window`` (x0, y0, w, h) of ``camera``'s photo,
+    for one compiled kernel per tile *size* (issue 19).
+
+    It is :func:`solve.scene.sensor_dict` of :func:`tile_camera`: the window's place is in the
+    principal point offset and the pose, which Mitsuba keeps as opaque (non-literal) kernel
+    inputs, where an ``hdrfilm`` crop window (``crop_offset_x/y``) is a literal that makes
+    Mitsuba compile a new kernel for every tile. Two such sensors of the same size — tiles of
+    one photo, or crops of different photos — reuse one kernel of the same scene (Dr.Jit's
+    kernel cache; tests/test_solve_tiles.py checks it with ``dr.kernel_history``). The rays
+    are the crop window's rays. None or the whole photo: the photo's own sensor."""
+    if window is None or (int(window[2]), int(window[3]), int(window[0]), int(window[1])) == \
+            (camera.width, camera.height, 0, 0):
+        return msc.sensor_dict(camera, spp=spp, seed=seed, sampler=sampler)
+    return msc.sensor_dict(tile_camera(camera, window), spp=spp, seed=seed, sampler=sampler)
+
+
 def crop_sensor_dict(camera: Camera, window: Window | None, *, spp: int, seed: int,
                      sampler: str = "multijitter") -> dict:
-    """:func:`solve.scene.sensor_dict` of ``camera`` whose film renders only ``window``
-    (``hdrfilm`` crop window: the same rays as the whole film, over the window's pixels)."""
-    d = msc.sensor_dict(camera, spp=spp, seed=seed, sampler=sampler)
+    """:func:`tile_sensor_dict` of a ``window`` that must lie inside the photo."""
     if window is not None and (window[2], window[3]) != (camera.width, camera.height):
         x0, y0, w, h = (int(v) for v in window)
         if not (0 <= x0 and 0 <= y0 and w >= 1 and h >= 1 and x0 + w <= camera.width
                 and y0 + h <= camera.height):
             raise msc.SceneError(f"tile {window} does not lie inside the {camera.width}×{camera.height} photo")
-        d["film"].update(crop_offset_x=x0, crop_offset_y=y0, crop_width=w, crop_height=h)
-    return d
+    return tile_sensor_dict(camera, window, spp=spp, seed=seed, sampler=sampler)
 
 
 def grid_neighbours() -> tuple[tuple[tuple[slice, slice], tuple[slice, slice]], ...]:
@@ -203,7 +265,7 @@ def cast_photo_rays(mesh_path: str | Path, camera: Camera, sun: Sun | None, *,
         assert window is not None
         cam = camera.scaled(S) if S > 1 else camera
         x0, y0, w, h = window
-        sd = crop_sensor_dict(cam, (x0 * S, y0 * S, w * S, h * S), spp=1, seed=seed)
+        sd = tile_sensor_dict(cam, (x0 * S, y0 * S, w * S, h * S), spp=1, seed=seed)
         sd["sampler"] = {"type": "independent", "sample_count": 1, "seed": int(seed)}
         sensor = mi.load_dict(sd)
         img = np.array(mi.render(sc, sensor=sensor, spp=1, seed=int(seed)), dtype=np.float32)

@@ -55,6 +55,8 @@ def test_photo_tiles_partition_the_photo():
 
 
 def test_tiled_footprint_equals_whole(scene, passes):
+    from solve.raycast import photo_tiles
+
     corner, inp, _ = scene
     _, whole, _, tiled = passes
     n_tex = corner.tex_w * corner.tex_h
@@ -75,14 +77,17 @@ def test_tiled_footprint_equals_whole(scene, passes):
             assert abs(tb.sum() / ta.sum() - 1) < 0.01
             for f in range(len(corner.face_names)):
                 sa, sb = ta[face == f].sum(), tb[face == f].sum()
-                if sa > 20:
-                    assert abs(sb / sa - 1) < 0.06, (corner.face_names[f], sa, sb)  # seed to seed: ≤ 6 %
+                if sa > 20:  # seed to seed of the whole photo: up to 6.5 % (the 'top' sliver's coverage)
+                    assert abs(sb / sa - 1) < 0.08, (corner.face_names[f], sa, sb)
         # the falloff weights at the seams (photo rows/columns next to a tile border)
         wa = np.bincount(a.footprint.pixel, weights=a.footprint.weight, minlength=W * H).reshape(H, W)
         wb = np.bincount(b.footprint.pixel, weights=b.footprint.weight, minlength=W * H).reshape(H, W)
         seam = np.zeros((H, W), bool)
-        seam[:, TILE - 3:TILE + 3] = True
-        seam[TILE - 3:TILE + 3, :] = True
+        for x0, y0, _, _ in photo_tiles(W, H, TILE):
+            if x0:
+                seam[:, x0 - 3:x0 + 3] = True
+            if y0:
+                seam[y0 - 3:y0 + 3, :] = True
         assert abs(wb[seam].sum() / wa[seam].sum() - 1) < 0.04  # a doubled or lost halo: > 10 %
         assert ta.shape == (n_tex,)
 
@@ -103,6 +108,7 @@ def test_streamed_surface_pairs_equal_the_rays(scene, passes):
 
 def test_tiled_render_has_no_seams(scene):
     from solve.iterate import SolveSettings, _Renderer
+    from solve.raycast import photo_tiles
 
     corner, inp, _ = scene
     alb = np.full((corner.tex_h, corner.tex_w, 3), 0.5, np.float32)
@@ -110,11 +116,10 @@ def test_tiled_render_has_no_seams(scene):
     Rt = _Renderer(inp, SolveSettings(spp=64, tile=TILE), alb).render(0, 64, 5, 1)
     assert Rt.shape == Rw.shape == (H, W, 3) and np.all(np.isfinite(Rt))
     # each tile's mean equals the whole render's mean over it (no offset, flip or seam)
-    for y0 in (0, TILE):
-        for x0 in (0, TILE):
-            a = Rw[y0:y0 + TILE, x0:x0 + TILE].mean()
-            b = Rt[y0:y0 + TILE, x0:x0 + TILE].mean()
-            assert abs(b / a - 1) < 0.03
+    for x0, y0, w, h in photo_tiles(W, H, TILE):
+        a = Rw[y0:y0 + h, x0:x0 + w].mean()
+        b = Rt[y0:y0 + h, x0:x0 + w].mean()
+        assert abs(b / a - 1) < 0.03
     # and pixel by pixel within the render noise: an image shifted by one pixel is not
     lum_w, lum_t = Rw.mean(axis=2), Rt.mean(axis=2)
     err = np.median(np.abs(lum_t - lum_w) / np.maximum(lum_w, 1e-6))
