@@ -279,11 +279,12 @@ def cast_photo_rays(mesh_path: str | Path, camera: Camera, sun: Sun | None, *,
     depth = img[..., off + 8]
     centre = camera.position.astype(np.float32)
     v = p - centre
-    dist = np.linalg.norm(v, axis=-1)
+    dist = np.sqrt(np.einsum("...k,...k->...", v, v))
     hit = depth > 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        d_unit = v / dist[..., None]
-        cosv = -np.sum(n * d_unit, axis=-1)
+        cosv = -np.einsum("...k,...k->...", n, v)
+        cosv /= dist
+    del v
     front = hit & (cosv > 1e-6) & np.isfinite(cosv)
     dist = np.where(hit, dist, np.inf).astype(np.float32)
     cosv = np.where(front, cosv, 0).astype(np.float32)

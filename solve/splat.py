@@ -128,6 +128,21 @@ class Footprint:
         return int(self.pixel.nbytes + self.texel.nbytes + self.weight.nbytes)
 
 
+def _coalesce(key: np.ndarray, weights: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The sorted distinct keys and, per weight array, its sums over equal keys — what
+    ``np.unique(key, return_inverse=True)`` + ``np.bincount`` give, with one stable argsort
+    (radix/timsort: ≈ 3× faster on the rays' nearly sorted keys) and ``np.add.reduceat``
+    (sums in the rays' own order, as bincount's)."""
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    start = np.empty(len(ks), dtype=bool)
+    start[:1] = True
+    np.not_equal(ks[1:], ks[:-1], out=start[1:])
+    at = np.flatnonzero(start)
+    return ks[at], [np.add.reduceat(np.asarray(w, dtype=np.float64)[order], at) if len(at) else
+                    np.zeros(0) for w in weights]
+
+
 def _index_dtype(n: int) -> type:
     return np.int32 if n < 2**31 else np.int64
 
@@ -165,9 +180,7 @@ def build_footprints(pixel: np.ndarray, uv: np.ndarray, ray_weight: np.ndarray,
         z = np.zeros(0, dtype=np.float32)
         return Footprint(e1, e2, z, n_tex), Footprint(e1, e2, z, n_tex)
     key = np.repeat(pix, idx.shape[1]) * n_tex + idx.ravel()
-    uniq, inv = np.unique(key, return_inverse=True)
-    ws = np.bincount(inv, weights=(kw * w[:, None]).ravel())
-    cs = np.bincount(inv, weights=(kw * cv[:, None]).ravel())
+    uniq, (ws, cs) = _coalesce(key, [(kw * w[:, None]).ravel(), (kw * cv[:, None]).ravel()])
     nz = (ws > 0) | (cs > 0)
     uniq = uniq[nz]
     P = (uniq // n_tex).astype(pdt)
@@ -200,7 +213,7 @@ class TexelGeometry:
     (their median is the atlas's texel size in metres). :meth:`neighbours` then gives the
     same pairs as :func:`solve.smooth.surface_neighbours` of all the rays at once (exactly,
     while no tile has more than :data:`MAX_RATIO_SAMPLES` ray pairs; beyond that the median
-    comes from a strided subsample).
+    comes from a strided subsample of the pairs, taken before their differences are computed).
     """
 
     def __init__(self, width: int, height: int):
@@ -228,24 +241,27 @@ class TexelGeometry:
         if not f.any():
             return
         idx, _ = texel_kernel(hits.uv[f], self.width, self.height, "nearest")
-        uniq, inv = np.unique(idx[:, 0], return_inverse=True)
-        cols = [np.bincount(inv, weights=hits.position[f][:, c], minlength=len(uniq)) for c in range(3)]
-        cols += [np.bincount(inv, weights=hits.normal[f][:, c], minlength=len(uniq)) for c in range(3)]
-        cols.append(np.bincount(inv, minlength=len(uniq)).astype(np.float64))
+        pf, nf = hits.position[f], hits.normal[f]  # gathered once, not once per column
+        uniq, cols = _coalesce(idx[:, 0], [pf[:, 0], pf[:, 1], pf[:, 2], nf[:, 0], nf[:, 1], nf[:, 2],
+                                           np.ones(len(idx))])
+        del pf, nf
         self._merge(uniq, np.stack(cols, axis=1))
-        p = hits.position.astype(np.float64)
-        uv = hits.uv.astype(np.float64) * (self.width, self.height)
+        scale = np.array([self.width, self.height], dtype=np.float64)
+        pairs = [(a, b, f[a] & f[b]) for a, b in grid_neighbours()]
+        n_ok = sum(int(ok.sum()) for _, _, ok in pairs)
+        step = max(1, -(-n_ok // MAX_RATIO_SAMPLES))  # subsample the pairs before the arithmetic
         parts = []
-        for a, b in grid_neighbours():
-            ok = f[a] & f[b]
-            dp = np.linalg.norm(p[b] - p[a], axis=-1)[ok]
-            du = np.linalg.norm(uv[b] - uv[a], axis=-1)[ok]
+        for a, b, ok in pairs:  # the front-face pairs only
+            r, c = np.unravel_index(np.flatnonzero(ok)[::step], ok.shape)
+            ra, ca = r + (a[0].start or 0), c + (a[1].start or 0)
+            rb, cb = r + (b[0].start or 0), c + (b[1].start or 0)
+            d = hits.position[rb, cb].astype(np.float64) - hits.position[ra, ca]
+            dp = np.sqrt(np.einsum("ij,ij->i", d, d))
+            d = (hits.uv[rb, cb].astype(np.float64) - hits.uv[ra, ca]) * scale
+            du = np.sqrt(np.einsum("ij,ij->i", d, d))
             good = (du > 1e-6) & (dp > 0)
             parts.append(dp[good] / du[good])
-        r = np.concatenate(parts).astype(np.float32)
-        if len(r) > MAX_RATIO_SAMPLES:
-            r = r[::-(-len(r) // MAX_RATIO_SAMPLES)]
-        self.ratios.append(r)
+        self.ratios.append(np.concatenate(parts).astype(np.float32))
 
     def merge(self, other: "TexelGeometry") -> None:
         """Add another photo's geometry (same texture size)."""

@@ -69,18 +69,18 @@ class WeightSettings:
 def occlusion_boundaries(hits: RayHits, crease_sin: float = 0.5) -> np.ndarray:
     """(H·S, W·S) bool: sub-rays next to a depth discontinuity, a silhouette or a crease."""
     front = hits.front
-    p = hits.position.astype(np.float64)
-    n = hits.normal.astype(np.float64)
+    # float32 like the rays: neighbouring hit coordinates differ by less than 2× (Sterbenz),
+    # so Δp is exact; only the dot products round (1e-7 of a test against crease_sin)
+    p, n = hits.position, hits.normal
     edge = np.zeros_like(front)
     for a, b in grid_neighbours():
         fa, fb = front[a], front[b]
         dp = p[b] - p[a]
-        dl = np.linalg.norm(dp, axis=-1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            off = np.maximum(np.abs(np.sum(n[a] * dp, axis=-1)),
-                             np.abs(np.sum(n[b] * dp, axis=-1))) / dl
-        off = np.where(dl > 0, off, 0.0)
-        e = (fa != fb) | (fa & fb & (off > crease_sin))
+        dl = np.sqrt(np.einsum("...k,...k->...", dp, dp))
+        # off / |Δp| > crease_sin without the division (|Δp| = 0: no crease)
+        off = np.maximum(np.abs(np.einsum("...k,...k->...", n[a], dp)),
+                         np.abs(np.einsum("...k,...k->...", n[b], dp)))
+        e = (fa != fb) | (fa & fb & (off > crease_sin * dl) & (dl > 0))
         edge[a] |= e
         edge[b] |= e
     return edge
@@ -156,7 +156,7 @@ def ray_weights(hits: RayHits, settings: WeightSettings, pixel_ok: np.ndarray | 
     S = hits.rays_per_axis
     w = hits.front.astype(np.float64)
     if settings.use_cos:
-        w = w * hits.cos_view
+        w *= hits.cos_view
     occ = occlusion_boundaries(hits, settings.crease_sin)
     sh = shadow_boundaries(hits)
     f_occ = boundary_falloff(occ, S, settings.occlusion_px) if falloff else np.ones_like(w)
@@ -165,7 +165,9 @@ def ray_weights(hits: RayHits, settings: WeightSettings, pixel_ok: np.ndarray | 
         f_occ = np.ones_like(w)
     if f_sh.shape != w.shape:
         f_sh = np.ones_like(w)
-    w = w * f_occ * f_sh
+    w *= f_occ  # in place: no full-grid temporaries
+    w *= f_sh
     if pixel_ok is not None:
-        w = w * np.repeat(np.repeat(pixel_ok, S, axis=0), S, axis=1)
+        h, wd = pixel_ok.shape
+        w.reshape(h, S, wd, S)[...] *= pixel_ok[:, None, :, None]
     return w, {"occlusion_edge": occ, "shadow_edge": sh, "f_occ": f_occ, "f_shadow": f_sh}
