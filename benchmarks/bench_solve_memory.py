@@ -10,7 +10,9 @@ varied run the slope of its term. Re-run it after a change to the solver's data 
 and check that every estimate is above its measurement.
 
 Usage: benchmarks/bench_solve_memory.py [--quick]
-Writes benchmarks/results/solve_memory.json.
+       benchmarks/bench_solve_memory.py --texels [--root OTHER_CHECKOUT]   # bytes per texel
+Writes benchmarks/results/solve_memory.json (--texels: solve_memory_texels.json, or
+solve_memory_texels_before.json for another checkout).
 """
 
 from __future__ import annotations
@@ -55,10 +57,10 @@ def _with_texture(scene: Path, tw: int, th: int) -> Path:
     return out
 
 
-def _run(scene: Path, out: Path, *, spp: int, s: int, iterations: int) -> dict:
+def _run(scene: Path, out: Path, *, spp: int, s: int, iterations: int, root: Path = ROOT) -> dict:
     args = ["solve", str(scene), "-o", str(out), "--iterations", str(iterations), "--spp", str(spp),
             "--rays-per-pixel", str(s), "--json", "--max-memory", "1T"]
-    r = subprocess.run([sys.executable, "-c", CHILD, json.dumps(args)], cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, "-c", CHILD, json.dumps(args)], cwd=root, capture_output=True,
                        text=True, timeout=1800)
     last = r.stderr.strip().splitlines()[-1]
     info = json.loads(last)
@@ -67,10 +69,39 @@ def _run(scene: Path, out: Path, *, spp: int, s: int, iterations: int) -> dict:
     return info
 
 
+def texels(root: Path) -> int:
+    """Peak RSS at three texture sizes; the slope between the smallest and the largest is the
+    bytes per texel (solve.memory.PER_TEXEL must stay above it)."""
+    rows = []
+    with tempfile.TemporaryDirectory() as t:
+        tmp = Path(t)
+        base = _scene(tmp, 64, 48)
+        for side in (1024, 2048, 4096):
+            info = _run(_with_texture(base, side, side), tmp / f"out{side}", spp=16, s=2, iterations=3, root=root)
+            rows.append({"texture": side, "peak_rss_mib": round(info["maxrss_kib"] / 1024, 1)})
+            print(json.dumps(rows[-1]), flush=True)
+    a, b = rows[0], rows[-1]
+    per = (b["peak_rss_mib"] - a["peak_rss_mib"]) * 2**20 / (b["texture"] ** 2 - a["texture"] ** 2)
+    res = {"machine": platform.platform(), "root": str(root), "iterations": 3, "rows": rows,
+           "bytes_per_texel": round(per, 1)}
+    out = ROOT / "benchmarks" / "results" / ("solve_memory_texels.json" if root == ROOT
+                                             else "solve_memory_texels_before.json")
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"{per:.0f} bytes per texel; wrote {out}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer, smaller configurations")
+    ap.add_argument("--texels", action="store_true",
+                    help="only the bytes per texel: 64×48 photos, textures 1024², 2048², 4096² (3 iterations); "
+                    "writes solve_memory_texels.json")
+    ap.add_argument("--root", default=None,
+                    help="with --texels: run the solves in this checkout instead (a before/after comparison)")
     args = ap.parse_args()
+    if args.texels:
+        return texels(Path(args.root).resolve() if args.root else ROOT)
     from solve.io import load_scene_json
     from solve.memory import estimate_solve_memory
 

@@ -91,6 +91,9 @@ MAX_SEED = 4000
 LS_FLOOR = 1e-3  # the "ls" update's lower clamp (see _ls_update)
 BACK_FACE_WARN = 0.5  # more than this share of ray hits on back faces: warn (all: the error says why)
 DEFAULT_TILE = 1024  # photo pixels a side of a geometry-pass / render tile
+#: dtype of the albedo state (ρ, its update, the averaged iterates): float32 (12 B a texel, as
+#: Mitsuba's bitmap) — the least-squares system and its CG stay float64 on the covered texels
+STATE_DTYPE = np.float32
 
 
 def peak_rss_bytes() -> int:
@@ -740,11 +743,11 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     warnings = [f"most of what the photos see is the mesh's back: {back_face_message(back)}"] \
         if back > BACK_FACE_WARN else []
 
-    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float64)
+    rho = np.full((n_tex, 3), s.init_albedo, dtype=STATE_DTYPE)
     if initial is not None:
-        rho = np.clip(np.asarray(initial, np.float64).reshape(n_tex, 3), LS_FLOOR, 1.0)
+        rho = np.clip(np.asarray(initial, STATE_DTYPE).reshape(n_tex, 3), LS_FLOOR, 1.0)
     t_r0 = time.perf_counter()
-    renderer = _Renderer(inp, s, rho.reshape(th, tw, 3).astype(np.float32))
+    renderer = _Renderer(inp, s, np.asarray(rho.reshape(th, tw, 3), dtype=np.float32))
     build_s = time.perf_counter() - t_r0
     stages["scene_build"] = peak_rss_bytes()
     history: list[dict] = []
@@ -808,7 +811,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     if stop_reason == "residual stopped improving" and s.average_last > 1:
         averaged = min(s.average_last, len(iterates))
         rho = rho.copy()
-        rho[seen_idx] = np.mean(list(iterates)[-averaged:], axis=0)
+        rho[seen_idx] = np.mean(list(iterates)[-averaged:], axis=0, dtype=np.float64)
         if averaged > 1:  # the unseen texels: a fill of the averaged seen ones
             rho = push_pull_fill(rho.reshape(th, tw, 3), seen.reshape(th, tw), inplace=True).reshape(-1, 3)
     if history:
@@ -829,7 +832,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         diff = np.where(m[:, None], pp.values - R, np.nan)
         residual_maps.append(diff.reshape(H, W, 3).astype(np.float32))
         out_renders.append(R.reshape(H, W, 3).astype(np.float32))
-    albedo = rho.reshape(th, tw, 3).astype(np.float32)
+    albedo = rho.reshape(th, tw, 3).astype(np.float32, copy=False)
     all_render = [t for h in history for t in h["render_s"]]
     timings = {
         "total_s": time.perf_counter() - t_all,
