@@ -14,14 +14,17 @@ not accuracy; cached under ``--work``) and writes scene.json; a second runs
 solve.json (``memory``: peak RSS per stage; ``timings``: geometry pass and iterations). Each
 row also gives the memory estimate (:mod:`solve.memory`) the solve was admitted with, and
 the scaling exponent against the previous row of its sweep (log Δcost / log Δsize: 1 =
-linear). The ``workers`` columns (1 → N Dask workers) are left empty for the voxel solve's
-``--workers`` to fill.
+linear). ``--workers 1,2`` instead runs the voxel solve (``--voxels K --workers N``) of one
+configuration on each worker count: its row fills the "1 → N workers" column, with the load
+average before and after each run (a shared machine's ratio is only as good as its load).
 
 Usage::
 
     benchmarks/bench_scale.py [--sweep triangles|pixels|both] [--details default,high,ultra,10m]
                               [--megapixels 0.24,1,4,24] [--texture 2048] [--iterations 2]
                               [--spp 4] [--work DIR]
+    benchmarks/bench_scale.py --workers 1,2 --details default --size 300x200 --views 3 --voxels 4 \\
+                              --iterations 1 --texture 256
 
 Writes benchmarks/results/scale.json (rows are merged by name: the sweeps can be run
 separately); prints the table of docs/performance.md.
@@ -153,6 +156,54 @@ def run_config(name: str, *, detail: str, size: tuple[int, int], views: int, tex
     return row
 
 
+def run_workers(name: str, *, detail: str, size: tuple[int, int], views: int, texture: int, iterations: int,
+                spp: int, work: Path, tile: int, voxels: int, workers: list[int]) -> dict:
+    """The voxel solve (``--voxels K --workers N``) of one configuration for each N: wall time,
+    the 1-minute load average before and after each run, and the speed-up of the largest N
+    over N = 1 (on a shared machine the ratio is only as good as the load was steady)."""
+    d = work / f"{detail}_{size[0]}x{size[1]}_v{views}_t{texture}"
+    if not (d / "scene.json").is_file():  # the photos and scene.json, as run_config prepares them
+        run_config(name + "/monolithic", detail=detail, size=size, views=views, texture=texture,
+                   iterations=iterations, spp=spp, work=work, tile=tile)
+    meta = json.loads((d / "prepare.json").read_text())
+    runs = []
+    for n in workers:
+        out_dir = d / f"out_voxels{voxels}_w{n}_i{iterations}_s{spp}"
+        argv = ["solve", str(d / "scene.json"), "-o", str(out_dir), "--iterations", str(iterations), "--spp",
+                str(spp), "--tile", str(tile), "--voxels", str(voxels), "--workers", str(n), "--json",
+                "--max-memory", "1T"]
+        print(f"  {name}: voxel solve, {voxels} cells on {n} worker(s) …", flush=True)
+        load0 = os.getloadavg()[0]
+        _, err, wall = _child(SOLVE, argv, timeout=6 * 3600)
+        child = json.loads(err.strip().splitlines()[-1])
+        if child["rc"] != 0:
+            raise SystemExit(f"{name}: voxel solve failed: {err[-2000:]}")
+        doc = json.loads((out_dir / "solve.json").read_text())
+        t = doc["timings"]
+        runs.append({"workers": n, "wall_s": round(wall, 2), "load_before": round(load0, 2),
+                     "load_after": round(os.getloadavg()[0], 2),
+                     "geometry_s": round(sum(t["raycast_s"]) + sum(t["splat_s"]), 2),
+                     "iteration_s": round(t["iteration_mean_s"], 2) if t.get("iteration_mean_s") else None,
+                     "client_peak_rss_bytes": int(child["maxrss_kib"]) * 1024})
+        print(f"    wall {wall:.1f} s (load {load0:.1f} → {runs[-1]['load_after']:.1f})", flush=True)
+    one, many = runs[0], runs[-1]
+    mp = views * size[0] * size[1] / 1e6
+    from solve.io import load_scene_json
+    from solve.memory import estimate_solve_memory
+
+    est = estimate_solve_memory(load_scene_json(d / "scene.json", load_images=False), rays_per_axis=2, spp=spp,
+                                tile=tile)
+    return {"name": name, "sweep": f"voxels ({voxels} cells)", "detail": detail, "triangles": meta["triangles"],
+            "photos": views, "photo_size": list(size), "megapixels": round(mp, 3), "texture": texture,
+            "iterations": iterations, "spp": spp, "tile": tile, "wall_s": one["wall_s"],
+            "geometry_s": one["geometry_s"], "iteration_s": one["iteration_s"],
+            "geometry_s_per_mp": round(one["geometry_s"] / mp, 2),
+            "peak_rss_bytes": one["client_peak_rss_bytes"], "estimate_bytes": est.total,
+            "kept_bytes_per_pixel": 0, "voxels": voxels, "runs": runs,
+            "workers_1_s": one["wall_s"], "workers_n_s": many["wall_s"], "workers_n": many["workers"],
+            "speedup": round(one["wall_s"] / many["wall_s"], 2)}
+
+
 def exponents(rows: list[dict], size_key: str) -> None:
     """Scaling exponent of wall time and of (peak RSS − base) against the previous row."""
     from solve.memory import BASE
@@ -187,7 +238,7 @@ def table(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         w, h = r["photo_size"]
-        sp = f"{r['speedup']}×" if r.get("speedup") else "—"
+        sp = f"{r['speedup']}× (1 → {r.get('workers_n', 'N')})" if r.get("speedup") else "—"
         lines.append(
             f"| {r['sweep']} | {r['triangles'] / 1e6:.2f} M | {r['photos']} × {w}×{h} | {r['megapixels']:g} "
             f"| {r['texture']}² | {r['wall_s']:.0f} | {r['geometry_s']:.1f} | {r['iteration_s'] or 0:.1f} "
@@ -230,6 +281,12 @@ def main() -> int:
     ap.add_argument("--table", action="store_true",
                     help="only print the table of benchmarks/results/scale.json, its estimates re-computed "
                     "(and written back) with the current solve.memory model where the scenes are still under --work")
+    ap.add_argument("--workers", default=None, metavar="N,M",
+                    help="instead of the sweeps: the voxel solve of --details' first temple (--voxels cells, "
+                    "--size photos) on each of these Dask worker counts (e.g. 1,2): the '1 → N workers' column")
+    ap.add_argument("--voxels", type=int, default=4, help="cells of the --workers run (default 4)")
+    ap.add_argument("--size", default="300x200", help="photo size of the --workers run (default 300x200)")
+    ap.add_argument("--views", type=int, default=3, help="photos of the --workers run (default 3)")
     args = ap.parse_args()
     if args.table:
         return print_table(Path(args.work))
@@ -238,13 +295,19 @@ def main() -> int:
     doc = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"rows": []}
     rows = {r["name"]: r for r in doc.get("rows", [])}
     common = dict(texture=args.texture, iterations=args.iterations, spp=args.spp, work=work, tile=args.tile)
-    if args.sweep in ("triangles", "both"):
+    if args.workers:
+        det = args.details.split(",")[0]
+        w, h = (int(v) for v in args.size.lower().split("x"))
+        name = f"workers/{det}_{w}x{h}_v{args.views}_k{args.voxels}"
+        rows[name] = run_workers(name, detail=det, size=(w, h), views=args.views, voxels=args.voxels,
+                                 workers=[int(v) for v in args.workers.split(",")], **common)
+    if args.sweep in ("triangles", "both") and not args.workers:
         for det in [d for d in args.details.split(",") if d]:
             name = f"triangles/{det}"
             r = run_config(name, detail=det, size=(600, 400), views=3, **common)
             r["sweep"] = "triangles"
             rows[name] = r
-    if args.sweep in ("pixels", "both"):
+    if args.sweep in ("pixels", "both") and not args.workers:
         for mp in [float(x) for x in args.megapixels.split(",") if x]:
             size = photo_size(mp)
             name = f"pixels/{size[0]}x{size[1]}"
@@ -253,6 +316,7 @@ def main() -> int:
             rows[name] = r
     tri = sorted([r for r in rows.values() if r["sweep"] == "triangles"], key=lambda r: r["triangles"])
     pix = sorted([r for r in rows.values() if r["sweep"] == "pixels"], key=lambda r: r["megapixels"])
+    vox = [r for r in rows.values() if r["sweep"].startswith("voxels")]
     exponents(tri, "triangles")
     exponents(pix, "megapixels")
     from solve.variant import variant_info
@@ -261,10 +325,10 @@ def main() -> int:
            "settings": {"iterations": args.iterations, "spp": args.spp, "texture": args.texture,
                         "tile": args.tile, "rays_per_pixel": 2, "photo_spp": 4},
            "self_maxrss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
-           "rows": tri + pix}
+           "rows": tri + pix + vox}
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(out, indent=1))
-    print(table(tri + pix))
+    print(table(tri + pix + vox))
     print(f"wrote {RESULTS}")
     return 0
 

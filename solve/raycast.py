@@ -31,7 +31,8 @@ are the same at tile seams.
 Public objects
 --------------
 - :class:`RayHits`, :func:`cast_photo_rays`, :func:`grid_neighbours`
-- :func:`geometry_scene`, :func:`photo_tiles`, :func:`padded_window`, :func:`render_window`
+- :func:`geometry_scene`, :func:`photo_tiles`, :func:`padded_window`, :func:`render_window`,
+  :func:`bucketed_window`
 - :func:`tile_camera`, :func:`tile_sensor_dict` (one kernel per tile size), :func:`crop_sensor_dict`
 """
 
@@ -144,9 +145,17 @@ def render_window(window: Window, size: tuple[int, int], width: int, height: int
     uw, uh = min(int(size[0]), int(width)), min(int(size[1]), int(height))
     if uw < w or uh < h:
         raise msc.SceneError(f"render size {size} is smaller than the tile {window}")
-    a = min(max(x0 + w - uw, 0), x0, width - uw)
-    b = min(max(y0 + h - uh, 0), y0, height - uh)
-    return max(a, 0), max(b, 0), uw, uh
+    # from the tile's corner, moved back where it would run off the photo
+    return max(min(x0, width - uw), 0), max(min(y0, height - uh), 0), uw, uh
+
+
+def bucketed_window(window: Window, width: int, height: int, multiple: int = 64) -> Window:
+    """:func:`render_window` of ``window`` grown to the next multiple of ``multiple`` pixels a
+    side: crops of assorted sizes (the voxel solve's per-cell, per-photo footprints) then fall
+    into few sizes, so that they share few compiled kernels (:func:`tile_sensor_dict`)."""
+    m = max(1, int(multiple))
+    w, h = int(window[2]), int(window[3])
+    return render_window(window, (-(-w // m) * m, -(-h // m) * m), width, height)
 
 
 def tile_camera(camera: Camera, window: Window) -> Camera:

@@ -121,7 +121,7 @@ def test_geometry_pass_tiles_share_one_kernel(scene):
 
 
 def test_render_window_holds_the_tile_inside_the_photo():
-    from solve.raycast import padded_window, photo_tiles, render_window
+    from solve.raycast import bucketed_window, padded_window, photo_tiles, render_window
 
     tiles = photo_tiles(6000, 4000, 1024)
     assert len(tiles) == 24 and {(w, h) for _, _, w, h in tiles} == {(1000, 1000)}
@@ -133,3 +133,6 @@ def test_render_window_holds_the_tile_inside_the_photo():
         assert (w, h) == size and 0 <= x0 <= p[0] and p[0] + p[2] <= x0 + w <= 6000
         assert 0 <= y0 <= p[1] and p[1] + p[3] <= y0 + h <= 4000
     assert render_window((0, 0, 70, 45), (80, 80), 70, 45) == (0, 0, 70, 45)
+    # the voxel solve's crops: assorted sizes fall into multiples of 64 (few kernels)
+    assert bucketed_window((100, 50, 70, 130), 600, 400) == (100, 50, 128, 192)
+    assert bucketed_window((550, 300, 40, 90), 600, 400) == (536, 272, 64, 128)
