@@ -19,8 +19,9 @@ stays below its estimate::
 where a photo's tile pixels are ``min(W, tile + 2·halo) · min(H, tile + 2·halo)`` (``--tile``,
 default 1024; the whole photo when it fits one tile):
 
-- texels: the albedo (float64 and float32 copies, the last iterates averaged at the end),
-  confidence, the least-squares normal equations and the Mitsuba bitmap;
+- texels: the albedo and its update (float32, ``solve.iterate.STATE_DTYPE``; the last
+  iterates averaged at the end), confidence, the fill's pyramid, the least-squares normal
+  equations (float64, on the covered texels) and the Mitsuba bitmap;
 - rays: the geometry pass of *one tile* at a time — hits (uv, normal, position, distance,
   cosine, flags), weights and falloff maps, the AOV film (issue 19: before tiling, every
   photo's rays were kept, 240 B per ray for all of them);
@@ -46,10 +47,12 @@ from rigs.errors import UsageError
 
 #: Python, numpy, Mitsuba's LLVM JIT and a tiny scene: 196–217 MiB measured
 BASE = 256 * 2**20
-#: 152 B per texel measured at 4096² (3 iterations; it was 290–311 B before the least-squares
-#: system moved to the covered texels and the averaged iterates to the seen ones): the albedo
-#: float64 and its update, the float32 copy and Mitsuba's bitmap, confidence
-PER_TEXEL = 180
+#: 129–130 B per texel measured from 1024² to 4096² with the float32 albedo state
+#: (benchmarks/bench_solve_memory.py --texels; 149–152 B with the float64 state before it,
+#: 290–311 B before the least-squares system moved to the covered texels and the averaged
+#: iterates to the seen ones): the albedo and its update (float32), Mitsuba's bitmap and the
+#: tensor it is set from, the push-pull pyramid, the confidence
+PER_TEXEL = 150
 #: ≈ 350 B per sub-ray of the tile in flight, measured on a 1030 × 816-pixel tile at S = 2
 #: (AOV film, hits, float64 boundary tests, weights and falloffs, the splat's sort keys)
 PER_RAY = 400
