@@ -199,7 +199,7 @@ def run_workers(name: str, *, detail: str, size: tuple[int, int], views: int, te
             "geometry_s": one["geometry_s"], "iteration_s": one["iteration_s"],
             "geometry_s_per_mp": round(one["geometry_s"] / mp, 2),
             "peak_rss_bytes": one["client_peak_rss_bytes"], "estimate_bytes": est.total,
-            "kept_bytes_per_pixel": 0, "voxels": voxels, "runs": runs,
+            "kept_bytes_per_pixel": None, "voxels": voxels, "runs": runs,
             "workers_1_s": one["wall_s"], "workers_n_s": many["wall_s"], "workers_n": many["workers"],
             "speedup": round(one["wall_s"] / many["wall_s"], 2)}
 
@@ -239,11 +239,12 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         w, h = r["photo_size"]
         sp = f"{r['speedup']}× (1 → {r.get('workers_n', 'N')})" if r.get("speedup") else "—"
+        kept = f"{r['kept_bytes_per_pixel']:.0f}" if r.get("kept_bytes_per_pixel") else "—"
         lines.append(
             f"| {r['sweep']} | {r['triangles'] / 1e6:.2f} M | {r['photos']} × {w}×{h} | {r['megapixels']:g} "
             f"| {r['texture']}² | {r['wall_s']:.0f} | {r['geometry_s']:.1f} | {r['iteration_s'] or 0:.1f} "
             f"| {r['geometry_s_per_mp']:.1f} | {r['peak_rss_bytes'] / 2**30:.2f} | {r['estimate_bytes'] / 2**30:.2f} "
-            f"| {r['kept_bytes_per_pixel']:.0f} | {r.get('time_exponent', '—')} | {r.get('rss_exponent', '—')} "
+            f"| {kept} | {r.get('time_exponent', '—')} | {r.get('rss_exponent', '—')} "
             f"| {sp} |")
     return "\n".join(lines)
 
