@@ -23,12 +23,15 @@ Tiles and memory (issue 19)
 Photos larger than ``SolveSettings.tile`` pixels a side are processed in image tiles: the
 geometry pass casts each tile's sub-rays (with a halo for the boundary falloffs) and keeps
 only its compact footprint (:mod:`solve.splat`: ≈ 20 bytes per pixel) and the pixel maps,
-never the photo's rays; each render is one Mitsuba render per tile (a film crop window of
-the photo's sensor, its own seed), assembled into the photo-sized image. Memory is then
+never the photo's rays; each render is one Mitsuba render per tile (a tile camera of one
+size for all the photo's tiles — :func:`solve.raycast.tile_sensor_dict`, so that they share
+one compiled kernel — its own seed), assembled into the photo-sized image. Memory is then
 bounded by one tile's rays plus O(pixels) of compact state plus the texture, not by the
 photo's rays (:mod:`solve.memory`). A photo no larger than a tile is one tile: the same
 rays, seeds and numbers as without tiling. The peak resident set size at the end of each
-stage is recorded in :attr:`SolveResult.memory` (and solve.json).
+stage is recorded in :attr:`SolveResult.memory` (and solve.json). The albedo state (ρ, its
+update, the averaged iterates) is float32 (:data:`STATE_DTYPE`); the least-squares system
+is solved in float64 on the covered texels.
 
 Estimators (``SolveSettings.estimator``)
 ---------------------------------------
