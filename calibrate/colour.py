@@ -435,6 +435,9 @@ def _fit(rgb: np.ndarray, target: np.ndarray, method: str, degree: int) -> np.nd
 FITS = {"de2000": "ΔE2000 minimised (scipy least_squares from the least-squares fit)",
         "ls": "linear least squares in linear Rec.709"}
 ADAPTATIONS = ("spectral", "cat")
+#: the light's spectrum below 4000 K (spectral adaptation): the CIE daylight basis at the measured
+#: white (a low sun, default) or a blackbody (tungsten); CIE daylight of the CCT above
+LIGHTS = ("auto", "daylight", "planckian")
 #: patch spectra for the spectral reference: the reference's own where colour-science has them,
 #: else the average chart's (BabelColor), used for its colour inconstancy only
 _SPECTRA = {"BabelColor Average": "BabelColor Average"}
@@ -445,9 +448,36 @@ def _white_of(xyz: np.ndarray) -> np.ndarray:
     return w / w[1]
 
 
-def _light_spectrum(white_xyz: np.ndarray):
-    """A relative SPD for light of that white: CIE daylight at its CCT (≥ 4000 K), else Planckian
-    (the CIE's own rule for D-series validity); (values (81,), CCT)."""
+def _daylight_basis(white_xyz: np.ndarray) -> np.ndarray | None:
+    """The CIE daylight basis S0 + M1·S1 + M2·S2 (Judd et al. 1964, the D-series' own basis) with
+    M1, M2 solved so that its chromaticity is exactly ``white_xyz``'s (two linear equations);
+    (81,) 380…780 nm, or None where that spectrum is not positive (far from daylight, < 2300 K)."""
+    colour = _colour()
+    shape = colour.SpectralShape(380, 780, 5)
+    basis = colour.colorimetry.SDS_BASIS_FUNCTIONS_CIE_ILLUMINANT_D_SERIES
+    S = np.array([basis[k].copy().align(shape).values for k in ("S0", "S1", "S2")], np.float64)
+    cmf = colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"].copy().align(shape).values
+    X = S @ cmf  # (3 basis, 3 XYZ)
+    w = np.asarray(white_xyz, np.float64)
+    # XYZ(S) ∝ w  ⇔  X·w_Y − Y·w_X = 0 and Z·w_Y − Y·w_Z = 0, linear in (M1, M2)
+    a = np.array([[X[k, 0] * w[1] - X[k, 1] * w[0], X[k, 2] * w[1] - X[k, 1] * w[2]] for k in range(3)])
+    try:
+        m = np.linalg.solve(a[1:].T, -a[0])
+    except np.linalg.LinAlgError:
+        return None
+    spd = S[0] + m[0] * S[1] + m[1] * S[2]
+    return spd if np.all(np.isfinite(spd)) and spd.min() > 0.01 * spd.max() else None
+
+
+def _light_spectrum(white_xyz: np.ndarray, light: str = "daylight"):
+    """A relative SPD for light of that white; (values (81,), CCT).
+
+    At ≥ 4000 K CIE daylight of its CCT (the D-series). Below, ``daylight`` (default): the CIE
+    daylight basis at the white's exact chromaticity (:func:`_daylight_basis`: a low sun is
+    daylight reddened by a long path through the air, the variation that basis describes;
+    measured at 3750 K it is within 0.02 ΔE2000 of the true spectrum's fit, a Planckian 0.13
+    off); ``planckian``, or where the basis is not positive (< 2300 K): a blackbody of that CCT
+    (tungsten, the CIE's own rule for the D-series' validity)."""
     colour = _colour()
     shape = colour.SpectralShape(380, 780, 5)
     cct = _cct(white_xyz) or 6504.0
@@ -455,6 +485,9 @@ def _light_spectrum(white_xyz: np.ndarray):
     if cct >= 4000.0:
         sd = colour.sd_CIE_illuminant_D_series(colour.temperature.CCT_to_xy_CIE_D(cct))
     else:
+        spd = _daylight_basis(white_xyz) if light == "daylight" else None
+        if spd is not None:
+            return spd, cct
         sd = colour.sd_blackbody(cct)
     return sd.copy().align(shape).values.astype(np.float64), cct
 
@@ -476,13 +509,13 @@ def _chart_spectra(reference: str) -> tuple[np.ndarray, bool]:
     return np.array([sds[k].copy().align(shape).values for k in sds.keys()], np.float64), reference in _SPECTRA
 
 
-def reference_under(reference: str, white: np.ndarray, *, adaptation: str = "spectral"
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def reference_under(reference: str, white: np.ndarray, *, adaptation: str = "spectral",
+                    light: str = "daylight") -> tuple[np.ndarray, np.ndarray]:
     """The reference patches' XYZ (24, 3) under a light of XYZ ``white`` (Y = 1), and that light.
 
     ``cat``: the reference (tabulated under its illuminant, D50) adapted by Bradford. ``spectral``:
-    the patches' reflectance spectra under the light's SPD (CIE daylight at its CCT, Planckian
-    below 4000 K); for a reference colour-science has no spectra of, the Bradford values plus the
+    the patches' reflectance spectra under the light's SPD (:func:`_light_spectrum`, ``light``
+    daylight or planckian); for a reference colour-science has no spectra of, the Bradford values plus the
     *colour inconstancy* of the average chart (BabelColor) between its D50 and that SPD: a CAT
     maps D50 colours to another light only approximately (0.8 ΔE2000 mean at 3750 K), spectra
     do not need it.
@@ -491,7 +524,7 @@ def reference_under(reference: str, white: np.ndarray, *, adaptation: str = "spe
     white = np.asarray(white, np.float64) / white[1]
     if adaptation == "cat":
         return adapt(xyz_ref, w_ref, white), white
-    spd, _ = _light_spectrum(white)
+    spd, _ = _light_spectrum(white, light)
     refl, own = _chart_spectra(reference)
     xs, ws = _spectral_xyz(refl, spd)
     if own:
@@ -502,7 +535,8 @@ def reference_under(reference: str, white: np.ndarray, *, adaptation: str = "spe
     return adapt(xyz_ref, w_ref, ws) + (xs - adapt(xb, wb, ws)), ws
 
 
-def scene_white(reference: str, measured_xyz: np.ndarray, *, adaptation: str = "spectral") -> np.ndarray:
+def scene_white(reference: str, measured_xyz: np.ndarray, *, adaptation: str = "spectral",
+                light: str = "daylight") -> np.ndarray:
     """The XYZ (Y = 1) of the light on the chart, from its four light neutrals.
 
     The neutrals are not spectrally flat (the white patch is slightly warm), so their own
@@ -512,7 +546,7 @@ def scene_white(reference: str, measured_xyz: np.ndarray, *, adaptation: str = "
     wm = _white_of(measured_xyz)
     W = adapt(w_ref, _white_of(xyz_ref), wm)
     for _ in range(3 if adaptation == "spectral" else 0):
-        xs, ws = reference_under(reference, W, adaptation=adaptation)
+        xs, ws = reference_under(reference, W, adaptation=adaptation, light=light)
         W = adapt(ws, _white_of(xs), wm)
     return W / W[1]
 
@@ -559,12 +593,14 @@ def _de2000_refine(X: np.ndarray, terms: np.ndarray, to_lab_xyz: np.ndarray, lab
 
 def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, method: str = "cheung",
                    degree: int = 2, absolute: bool = False, white_balance: bool = False,
-                   fit: str = "de2000", adaptation: str = "spectral", leave_one_out: bool = False
-                   ) -> dict[str, Any]:
+                   fit: str = "de2000", adaptation: str = "spectral", leave_one_out: bool = False,
+                   light: str = "auto") -> dict[str, Any]:
     """Fit the correction to 24 measured linear Rec.709 patch colours.
 
     The light on the chart (:func:`scene_white`) sets the target: the reference as it looks under
-    that light (:func:`reference_under`, ``adaptation`` spectral or cat), or under D65 with
+    that light (:func:`reference_under`, ``adaptation`` spectral or cat; ``light`` the spectral
+    model below 4000 K, daylight or planckian: :func:`_light_spectrum`; ``auto``: both fitted,
+    the one whose fit explains the chart better kept — a low sun or tungsten), or under D65 with
     ``white_balance``. ``fit``: ``de2000`` (default) refines the linear least-squares terms to
     minimise ΔE2000 itself; ``ls`` keeps them. Each patch is graded in CIELAB (D65) after
     adapting the corrected colour and the target from the scene light to D65 (Bradford).
@@ -575,7 +611,8 @@ def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, 
     3×3 summary), ``terms`` (3×K, the matrix applied to the expansion; K = 3 for Cheung),
     ``exposure`` (the factor e: input ≈ e × reflectance on the greys), ``scale`` (1/e with
     ``absolute``, else 1), ``scene_white`` (XYZ, Y = 1), ``delta_e_before``/``_after`` (24,),
-    ``lab_reference``, ``lab_before``, ``lab_after`` (24, 3, D65).
+    ``lab_reference``, ``lab_before``, ``lab_after`` (24, 3, D65), ``light`` (the model used),
+    ``light_fits`` (with ``auto`` below 4000 K: each model's mean ΔE2000 after).
     """
     if method not in METHODS:
         raise ColourCalibrationError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
@@ -583,6 +620,23 @@ def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, 
         raise ColourCalibrationError(f"--fit {fit!r}: expected one of {', '.join(FITS)}")
     if adaptation not in ADAPTATIONS:
         raise ColourCalibrationError(f"--adaptation {adaptation!r}: expected one of {', '.join(ADAPTATIONS)}")
+    if light not in LIGHTS:
+        raise ColourCalibrationError(f"--light {light!r}: expected one of {', '.join(LIGHTS)}")
+    kw = dict(method=method, degree=degree, absolute=absolute, white_balance=white_balance, fit=fit,
+              adaptation=adaptation)
+    if light == "auto":
+        first = fit_correction(measured, reference, light="daylight", **kw)
+        if adaptation != "spectral" or not (_cct(first["scene_white"]) or 6504.0) < 4000.0:
+            return fit_correction(measured, reference, light="daylight", leave_one_out=True, **kw) \
+                if leave_one_out else first  # the two models are one above 4000 K
+        other = fit_correction(measured, reference, light="planckian", **kw)
+        fits = {"daylight": float(first["delta_e_after"].mean()), "planckian": float(other["delta_e_after"].mean())}
+        best = min(fits, key=lambda k: fits[k])
+        res = {"daylight": first, "planckian": other}[best]
+        if leave_one_out:
+            res = fit_correction(measured, reference, light=best, leave_one_out=True, **kw)
+        res["light_fits"] = fits
+        return res
     names, _, _ = reference_xyz(reference)
     d65 = _colour().xy_to_XYZ(d65_xy())
     meas = np.asarray(measured, np.float64)
@@ -590,9 +644,9 @@ def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, 
     xyz_in = meas @ to_xyz.T
     if not np.all(np.isfinite(xyz_in)) or not np.all(xyz_in[list(NEUTRALS), 1] > 0):
         raise ColourCalibrationError("the chart's grey patches read zero or less: no signal")
-    light = scene_white(reference, xyz_in, adaptation=adaptation)
-    white = d65.copy() if white_balance else light
-    xs, ws = reference_under(reference, white, adaptation=adaptation)
+    scene = scene_white(reference, xyz_in, adaptation=adaptation, light=light)
+    white = d65.copy() if white_balance else scene
+    xs, ws = reference_under(reference, white, adaptation=adaptation, light=light)
     tgt_xyz = adapt(xs, ws, white)  # the SPD's white (on its locus) → ``white`` (off it by its Duv)
     g = list(NEUTRALS)
     yr, ym = tgt_xyz[g, 1], xyz_in[g, 1]
@@ -602,7 +656,7 @@ def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, 
     to_d65 = np.eye(3) if white_balance else _cat_matrix(white, d65)
     lab_ref = lab_d65(tgt_xyz @ to_d65.T)
     # before: the input's own colour, seen in the light it measures (white-balanced: as is)
-    lab_before = lab_d65(xyz_n @ (np.eye(3) if white_balance else _cat_matrix(light, d65)).T)
+    lab_before = lab_d65(xyz_n @ (np.eye(3) if white_balance else _cat_matrix(scene, d65)).T)
     de_before = delta_e2000(lab_before, lab_ref)
     target = tgt_xyz @ to_709.T
     X = _expand(rgb_n, method, degree)
@@ -621,7 +675,8 @@ def fit_correction(measured: np.ndarray, reference: str = DEFAULT_REFERENCE, *, 
     m3 = terms if method == "cheung" else _fit(rgb_n, target, "cheung", 1)
     scale = 1.0 / e if absolute else 1.0
     res = {"names": names, "matrix": m3 * scale, "terms": terms * scale, "exposure": e, "scale": scale,
-           "scene_white": light, "target_white": white, "delta_e_before": de_before, "delta_e_after": de_after,
+           "scene_white": scene, "light": light, "target_white": white, "delta_e_before": de_before,
+           "delta_e_after": de_after,
            "lab_reference": lab_ref, "lab_before": lab_before, "lab_after": lab_after}
     if leave_one_out:
         loo = np.zeros(24)
@@ -664,7 +719,7 @@ def _sha256(path: str) -> str:
 def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike | None, *,
                      reference: str = DEFAULT_REFERENCE, method: str = "cheung", degree: int = 2,
                      absolute: bool = False, white_balance: bool = False, fit: str = "de2000",
-                     adaptation: str = "spectral", leave_one_out: bool = False,
+                     adaptation: str = "spectral", leave_one_out: bool = False, light: str = "auto",
                      png: str | os.PathLike | None | bool = True,
                      match: str | os.PathLike | None = None,
                      progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -679,6 +734,8 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
                                      f"(known: {', '.join(REFERENCES)})")
     if method not in METHODS:
         raise ColourCalibrationError(f"--method {method!r}: expected one of {', '.join(METHODS)}")
+    if light not in LIGHTS:
+        raise ColourCalibrationError(f"--light {light!r}: expected one of {', '.join(LIGHTS)}")
     if match is not None and (absolute or white_balance):
         raise ColourCalibrationError("--match: not with --absolute or --white-balance (the cameras are "
                                      "matched in their own, colorimetric, HDR units)")
@@ -715,7 +772,7 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
     step("fitting")
     fitted = fit_correction(samples.rgb, reference, method=method, degree=degree, absolute=absolute,
                             white_balance=white_balance, fit=fit, adaptation=adaptation,
-                            leave_one_out=leave_one_out)
+                            leave_one_out=leave_one_out, light=light)
     de_b, de_a = fitted["delta_e_before"], fitted["delta_e_after"]
     rows = []
     for i in range(24):
@@ -738,13 +795,17 @@ def calibrate_colour(paths: Sequence[str | os.PathLike], out: str | os.PathLike 
                                 "unlight HDR merge, camera → Rec.709 through the DNG colour matrix)",
                                 "srgb": "sRGB-encoded 8/16-bit values, decoded with the sRGB EOTF"}[img.encoding],
         "reference": reference,
-        "adaptation": ("spectral: the patches' spectra under CIE daylight / Planckian light of the "
-                       "chart's white" + ("" if reference in _SPECTRA else " (the reference's values, Bradford-"
+        "adaptation": ("spectral: the patches' spectra under " + (
+                       "CIE daylight of the chart's white (its CCT ≥ 4000 K, the daylight basis at its "
+                       "chromaticity below)" if fitted["light"] == "daylight" else "CIE daylight / Planckian light "
+                       "of the chart's white") + ("" if reference in _SPECTRA else " (the reference's values, Bradford-"
                                           "adapted, plus the average chart's colour inconstancy)")
                        if adaptation == "spectral" else f"{CAT} (colour.adaptation) from the reference's "
                        f"illuminant") + (", then to D65 (white-balanced)" if white_balance else
                                          ": the light on the chart (not white-balanced)"),
         "adaptation_method": adaptation,
+        "light": fitted["light"],
+        **({"light_fits": fitted["light_fits"]} if "light_fits" in fitted else {}),
         "white_balance": bool(white_balance),
         "scene_white_xy": [float(v) for v in _colour().XYZ_to_xy(fitted["scene_white"])],
         "scene_cct_k": _cct(fitted["scene_white"]),

@@ -42,8 +42,13 @@ def register(s):
                    "ls: linear least squares only")
     p.add_argument("--adaptation", default="spectral", choices=("spectral", "cat"),
                    help="how the reference is put under the chart's light: spectral (the patches' "
-                   "spectra under CIE daylight / Planckian light of the measured white, default) or "
+                   "spectra under the light's spectrum, see --light; default) or "
                    "cat (Bradford from the reference's D50)")
+    p.add_argument("--light", default="auto", choices=("auto", "daylight", "planckian"),
+                   help="the light's spectrum below 4000 K for --adaptation spectral: daylight (the "
+                   "CIE daylight basis at the measured white: a low sun), planckian (a blackbody: "
+                   "tungsten) or auto (both fitted, the one that explains the chart better kept; "
+                   "default); CIE daylight of the CCT above 4000 K")
     p.add_argument("--leave-one-out", action="store_true",
                    help="also refit 24 times without one patch and grade that patch (ΔE2000 of "
                    "colours the fit did not see; 24× the fitting time)")
@@ -75,6 +80,7 @@ def cmd_colour(args) -> int:
                                degree=args.degree, absolute=args.absolute, fit=args.fit,
                                adaptation=args.adaptation, leave_one_out=args.leave_one_out,
                                white_balance=args.white_balance, png=not args.no_png, match=args.match,
+                               light=args.light,
                                progress=lambda what: st.update(f"calibrate colour: {what}"))
     if args.json:
         print(dumps(res))

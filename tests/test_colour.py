@@ -99,13 +99,16 @@ def test_virtual_chart_under_each_sky(preset, chart_dngs, tmp_path, capsys):
           f"against the true colours {de_true.mean():.2f}/{de_true.max():.2f}; root-polynomial LS "
           f"{f['mean']:.2f}/{f['max']:.2f} (mean/max)")
     assert a["mean"] < b["mean"] and f["mean"] < a["mean"]
+    assert a["mean"] <= 1.0 and a["max"] <= 3.0      # the issue's target, the default fit
     if preset == "sunset":
-        # 3750 K: the estimated light (Planckian at the chart's CCT) is not the reddened sun's
-        # spectrum, and the best 3×3 of this camera is already 0.95 mean against the truth
-        # (docs/colour.md, "What limits it"): mean 1.08, max 2.7 measured
-        assert a["mean"] <= 1.2 and a["max"] <= 3.0 and de_true.mean() <= 1.6
+        # 3750 K: the light is the CIE daylight basis at the measured white (--light auto chose it
+        # over a blackbody: 0.99 against 1.09 measured); against the sim's true colours it stays
+        # 1.47, because the white itself, measured through the D65-only DNG matrix, is 0.004 off
+        # in y (docs/colour.md, "What limits it")
+        assert r["light"] == "daylight" and r["light_fits"]["planckian"] > r["light_fits"]["daylight"] + 0.04
+        assert de_true.mean() <= 1.6
     else:
-        assert a["mean"] <= 1.0 and a["max"] <= 3.0      # the issue's target, the default fit
+        assert "light_fits" not in r  # above 4000 K both models are CIE daylight
         assert de_true.mean() <= 1.0 and de_true.max() <= 3.0
 
 
@@ -129,7 +132,7 @@ def test_leave_one_out(preset, chart_dngs, tmp_path, capsys):
           f"root-polynomial fit {rp['delta_e_after'].mean():.2f}/{rp['delta_e_after'].max():.2f}, "
           f"leave-one-out {rp['delta_e_loo'].mean():.2f}/{rp['delta_e_loo'].max():.2f}")
     assert lo["mean"] <= a["mean"] + 0.25 and lo["max"] <= a["max"] + 0.6
-    assert lo["mean"] <= (1.35 if preset == "sunset" else 1.1) and lo["max"] <= 3.3  # 1.30 / 1.02 measured
+    assert lo["mean"] <= (1.25 if preset == "sunset" else 1.1) and lo["max"] <= 3.3  # 1.18 / 1.02 measured
     assert rp["delta_e_loo"].max() > rp["delta_e_after"].max() + 0.2
 
 
@@ -166,6 +169,9 @@ def test_real_colorchart_dng(tmp_path, capsys):
           f"{b['mean']:.2f}/{b['max']:.2f}, after {a['mean']:.2f}/{a['max']:.2f} (mean/max)")
     assert "ΔE2000 before" in cap.out
     assert r["detector"]["name"].startswith("cv2.mcc")
+    # indoors (≈ 2840 K, tungsten-ish) --light auto keeps the blackbody: 2.71 against the daylight
+    # basis's 2.84 measured
+    assert r["light"] == "planckian" and r["light_fits"]["daylight"] > r["light_fits"]["planckian"]
     # the classic chart of the Passport, not its other card: the grey ramp descends, white
     # patch top-left of the bottom row
     ys = [p["rgb"][1] for p in r["patches"][18:]]
@@ -456,3 +462,45 @@ def test_forward_matrix_and_single_d65_matrix():
     assert np.allclose(white / white[1], w / w[1], atol=1e-9)
     same, info = dng_color_matrix(C, 21)
     assert np.array_equal(same, C) and info["weight_1"] == 1.0
+
+
+def test_daylight_basis_light():
+    """The light model below 4000 K: the CIE daylight basis solved at a white's chromaticity is the
+    CIE D-series itself on the daylight locus, exact on any white it is asked for, and refused
+    (a blackbody instead) where it would go negative."""
+    import colour
+
+    from calibrate.colour import _daylight_basis, _light_spectrum, _spectral_xyz
+
+    shape = colour.SpectralShape(380, 780, 5)
+    for cct in (4000.0, 5000.0, 6504.0):
+        xy = colour.temperature.CCT_to_xy_CIE_D(cct)
+        d = colour.sd_CIE_illuminant_D_series(xy).copy().align(shape).values
+        b = _daylight_basis(colour.xy_to_XYZ(xy))
+        assert np.allclose(b / b[34], d / d[34], rtol=0.015)  # at 550 nm; CIE rounds M1, M2 (≤ 1 % at 380 nm)
+    refl = np.ones((1, 81))
+    for xy in ([0.40, 0.39], [0.43, 0.40], [0.38, 0.37]):  # 3750 K, ≈ 3100 K, off the locus
+        spd, cct = _light_spectrum(colour.xy_to_XYZ(xy), "daylight")
+        _, w = _spectral_xyz(refl, spd)
+        assert np.allclose(colour.XYZ_to_xy(w), xy, atol=1e-9) and cct < 4000
+        bb, _ = _light_spectrum(colour.xy_to_XYZ(xy), "planckian")
+        assert not np.allclose(bb / bb[34], spd / spd[34], rtol=0.05)
+    xy2000 = colour.temperature.CCT_to_xy_Kang2002(2000)
+    assert _daylight_basis(colour.xy_to_XYZ(xy2000)) is None
+    spd, _ = _light_spectrum(colour.xy_to_XYZ(xy2000), "daylight")
+    bb = colour.sd_blackbody(2000).copy().align(shape).values
+    assert np.allclose(spd / spd[34], bb / bb[34], rtol=0.02)  # the blackbody (CCT ≈ 2000 K)
+
+
+def test_light_option_through_cli(chart_dngs, tmp_path, capsys):
+    """--light planckian at sunset is the previous model (worse there); a bad value is exit 2."""
+    dng, _ = chart_dngs["sunset"]
+    out = tmp_path / "p.json"
+    assert main(["calibrate", "colour", str(dng), "-o", str(out), "--reference", REF, "--light", "planckian",
+                 "--no-png", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["light"] == "planckian" and "light_fits" not in r and r["delta_e"]["after"]["mean"] > 1.0
+    with pytest.raises(SystemExit) as exc:  # argparse's choices
+        main(["calibrate", "colour", str(dng), "-o", str(tmp_path / "x.json"), "--light", "sodium"])
+    assert exc.value.code == 2
+    assert "--light" in capsys.readouterr().err and not (tmp_path / "x.json").exists()
