@@ -11,10 +11,14 @@ chart's hemisphere (cosine-weighted), given the CIE daylight spectrum of that li
 correlated colour temperature (a Planckian spectrum below 4000 K). Radiance is ρ(λ)·E(λ)/π.
 
 The virtual camera is *not* colorimetric: its spectral sensitivities are a real camera's
-(``colour.MSDS_CAMERA_SENSITIVITIES``, "Nikon 5100 (NPL)"), and its DNG ``ColorMatrix1`` (D65)
-is fitted the way a raw converter's is, by least squares XYZ → camera over a training chart
-under D65 (Ohta's ColorChecker spectra, not the rendered ones), so the HDR merge's own colour
-carries the camera's real metameric error that the chart correction must remove. Camera
+(``colour.MSDS_CAMERA_SENSITIVITIES``, "Nikon 5100 (NPL)"), and its DNG colour matrices are
+fitted the way a raw converter's are, by least squares XYZ → camera over a training chart (Ohta's
+ColorChecker spectra, not the rendered ones) under each calibration illuminant, white-preserving
+(the illuminant's white maps exactly to its camera neutral): a dual-illuminant DNG like a real
+camera's (ColorMatrix1 Standard A, ColorMatrix2 D65, AsShotNeutral the camera's neutral of the
+light on the chart), so the merge interpolates them at the scene white (DNG spec chapter 6) and
+the HDR's own colour carries the camera's real metameric error that the chart correction must
+remove. Camera
 signals are normalised so that the merge (docs/conventions.md, "HDR images") returns ≈ XYZ →
 Rec.709 in the sky module's photometric HDR units; the mosaic then goes through
 :class:`sim.sensor.SensorModel` (shot + read noise, 14-bit, clipping) and :mod:`sim.dng`, so a
@@ -143,12 +147,18 @@ def chart_irradiance(lighting, normal=None) -> tuple[np.ndarray, dict[str, Any]]
 
 @dataclass(frozen=True)
 class SpectralCamera:
-    """A camera with spectral sensitivities ``sens`` (81, 3) and its fitted D65 ColorMatrix1."""
+    """A camera with spectral sensitivities ``sens`` (81, 3) and its fitted colour matrices."""
 
     name: str
     sens: np.ndarray
     color_matrix: np.ndarray  # XYZ (D65) → camera, as in a DNG
     signal_scale: float       # camera-signal divisor: the merge's green-preserving scale
+    color_matrix_a: np.ndarray | None = None  # XYZ (Standard A) → camera: the DNG's ColorMatrix1
+
+    def neutral(self, spd: np.ndarray) -> np.ndarray:
+        """The camera's neutral (G = 1) under a light of spectrum ``spd`` (81,): AsShotNeutral."""
+        n = np.asarray(spd, np.float64) @ self.sens
+        return n / n[1]
 
     def signal(self, radiance_spd: np.ndarray) -> np.ndarray:
         """Camera signal (..., 3) of radiance spectra (..., 81) in photometric units."""
@@ -156,24 +166,34 @@ class SpectralCamera:
         return (np.asarray(radiance_spd) @ self.sens) * k / self.signal_scale
 
 
+def _fit_color_matrix(refl: np.ndarray, spd: np.ndarray, sens: np.ndarray) -> np.ndarray:
+    """XYZ → camera (3×3) by least squares over the chart ``refl`` under ``spd``, constrained so
+    that the light's own white maps exactly to its camera neutral (each row: equality-constrained
+    least squares, solved through its KKT system)."""
+    cmf = _cmfs()
+    rad = refl * spd
+    xyz, cam = rad @ cmf, rad @ sens
+    w, n = spd @ cmf, spd @ sens
+    kkt = np.block([[2.0 * xyz.T @ xyz, w[:, None]], [w[None, :], np.zeros((1, 1))]])
+    return np.array([np.linalg.solve(kkt, np.concatenate([2.0 * xyz.T @ cam[:, i], [n[i]]]))[:3]
+                     for i in range(3)])
+
+
 def virtual_camera(name: str = CAMERA_SENSITIVITIES) -> SpectralCamera:
-    """The spectral camera and its ColorMatrix1 (least squares over Ohta's chart under D65)."""
+    """The spectral camera and its two DNG colour matrices (white-preserving least squares over
+    Ohta's chart under D65 and under Standard A)."""
     colour = _colour()
     sens = colour.MSDS_CAMERA_SENSITIVITIES[name].copy().align(_shape()).values.astype(np.float64)
-    cmf = _cmfs()
     _, refl = chart_reflectances(TRAINING_SPECTRA)
     d65 = colour.SDS_ILLUMINANTS["D65"].copy().align(_shape()).values
-    rad = refl * d65
-    k = 1.0 / cmf[:, 1].sum()
-    xyz = rad @ cmf * k
-    cam = rad @ sens * k
-    cm = np.linalg.lstsq(xyz, cam, rcond=None)[0].T  # cam ≈ CM · XYZ
+    std_a = colour.SDS_ILLUMINANTS["A"].copy().align(_shape()).values
+    cm, cm_a = _fit_color_matrix(refl, d65, sens), _fit_color_matrix(refl, std_a, sens)
     c = float(np.abs(cm).max())  # overall scale is free: keep the DNG matrix's entries ≤ 1
-    cm, sens = cm / c, sens / c
+    cm, cm_a, sens = cm / c, cm_a / c, sens / c
     from calibrate.color import D65_XYZ
 
     s = float((cm @ D65_XYZ)[1])
-    return SpectralCamera(name, sens, cm, s)
+    return SpectralCamera(name, sens, cm, s, cm_a)
 
 
 @dataclass
@@ -310,15 +330,21 @@ def chart_dng(preset: str = "sunny-morning", *, width: int = 960, height: int = 
     cam = render_kw.pop("camera", None) or virtual_camera()
     shot = render_chart(preset, width=width, height=height, seed=seed, camera=cam, **render_kw)
     sensor = structure_sensor(width, height, color_matrix=cam.color_matrix, make="Nikon", model=model)
+    from sim.dng import write_dng
     sig_white = float(shot.info["patch_signal"][18].max())  # the white patch's brightest channel
     f_number, iso = 8.0, 100
     t = white_fraction * f_number ** 2 / (iso / 100.0) / max(sig_white, 1e-12)
     t *= float(np.exp(np.random.default_rng(seed).uniform(-0.15, 0.15)))  # not exactly on target
     t_exact = Fraction(1, max(1, round(1 / t))) if t < 1 else Fraction(round(t))
     signal = _mosaic_signal(shot.signal, sensor.cfa_colors) * np.float32(sensitivity)
-    data = sensor.capture(signal, exposure_s=t_exact, f_number=f_number, iso=iso,
-                          rng=np.random.default_rng(seed + 1))
-    shot.info.update({"exposure_s": str(t_exact), "f_number": f_number, "iso": iso})
+    neutral = cam.neutral(shot.irradiance)  # the camera's white balance on the chart's light
+    mosaic = sensor.expose(signal, exposure_s=t_exact, f_number=f_number, iso=iso, rng=np.random.default_rng(seed + 1))
+    meta = sensor.dng_metadata(exposure_s=t_exact, f_number=f_number, iso=iso, as_shot_neutral=neutral)
+    if cam.color_matrix_a is not None:  # dual illuminant: ColorMatrix1 Standard A (17), ColorMatrix2 D65 (21)
+        meta.update(color_matrix=cam.color_matrix_a, calibration_illuminant_1=17,
+                    color_matrix_2=cam.color_matrix, calibration_illuminant_2=21)
+    data = write_dng(mosaic, **meta)
+    shot.info.update({"exposure_s": str(t_exact), "f_number": f_number, "iso": iso, "as_shot_neutral": neutral})
     return data, shot
 
 

@@ -99,7 +99,9 @@ def write_dng(mosaic: np.ndarray, *, make: str, model: str, cfa: str,
               black_level, white_level: int, color_matrix, as_shot_neutral,
               exposure_s, f_number: float, iso: int,
               datetime: _dt.datetime | None = None, unique_camera_model: str | None = None,
-              description: str | None = None, software: str = "unlight sim") -> bytes:
+              description: str | None = None, software: str = "unlight sim",
+              color_matrix_2=None, calibration_illuminant_1: int = 21,
+              calibration_illuminant_2: int = 21) -> bytes:
     """Encode a Bayer mosaic and its metadata as the bytes of a DNG file.
 
     Parameters
@@ -122,6 +124,9 @@ def write_dng(mosaic: np.ndarray, *, make: str, model: str, cfa: str,
         DateTimeOriginal (and DateTime); a fixed date when None (reproducible bytes).
     description : str, optional
         ImageDescription.
+    color_matrix_2, calibration_illuminant_1, calibration_illuminant_2 : optional
+        A second ColorMatrix (dual-illuminant DNG, e.g. ColorMatrix1 for Standard A = 17 and
+        ColorMatrix2 for D65 = 21); ``calibration_illuminant_1`` is ColorMatrix1's (default D65).
 
     Returns
     -------
@@ -185,8 +190,11 @@ def write_dng(mosaic: np.ndarray, *, make: str, model: str, cfa: str,
             (50717, LONG, [int(white_level)]),        # WhiteLevel
             (50721, SRATIONAL, [cm_value(float(v)) for v in cm]),   # ColorMatrix1
             (50728, RATIONAL, [float(v) for v in np.asarray(as_shot_neutral, np.float64)]),
-            (50778, SHORT, [21]),                     # CalibrationIlluminant1: D65
+            (50778, SHORT, [int(calibration_illuminant_1)]),  # CalibrationIlluminant1 (21: D65)
         ]
+        if color_matrix_2 is not None:
+            e += [(50722, SRATIONAL, [cm_value(float(v)) for v in np.asarray(color_matrix_2, np.float64).reshape(9)]),
+                  (50779, SHORT, [int(calibration_illuminant_2)])]  # ColorMatrix2, CalibrationIlluminant2
         if description:
             e.append((270, ASCII, description))
         return e

@@ -49,7 +49,7 @@ def chart_dngs(tmp_path_factory, camera):
 
 @pytest.mark.parametrize("preset", sky.preset_names())
 def test_virtual_chart_under_each_sky(preset, chart_dngs, tmp_path, capsys):
-    from calibrate.color import REC709_TO_XYZ, camera_to_rec709
+    from calibrate.color import REC709_TO_XYZ, camera_to_rec709, dng_color_matrix
     from sim.chart import virtual_camera
 
     dng, shot = chart_dngs[preset]
@@ -63,7 +63,17 @@ def test_virtual_chart_under_each_sky(preset, chart_dngs, tmp_path, capsys):
     assert len(r["patches"]) == 24 and r["input_encoding"] == "linear" and r["reference"] == REF
     # the patches were sampled where they are: the measured linear RGB equals the true radiance
     # seen through the camera and its DNG matrix (noise, demosaic), within 3 % on the greens (1 % median)
-    truth = shot.info["patch_signal"] @ camera_to_rec709(virtual_camera().color_matrix).T
+    # a dual-illuminant DNG (Standard A, D65) like a real camera's: the merge interpolates the two
+    # matrices at the scene white (DNG spec chapter 6) from its AsShotNeutral
+    cam = virtual_camera()
+    cm, info = dng_color_matrix(cam.color_matrix_a, 17, cam.color_matrix, 21,
+                                as_shot_neutral=shot.info["as_shot_neutral"])
+    assert abs(info["cct_k"] - shot.info["cct_k"]) < 0.03 * shot.info["cct_k"]
+    truth = shot.info["patch_signal"] @ camera_to_rec709(cm).T
+    from calibrate.raw import read_raw
+
+    frame = read_raw(dng)
+    assert "ColorMatrix1/2 interpolated" in frame.color_matrix_source and np.allclose(frame.color_matrix, cm, atol=1e-4)
     meas = np.array([p["rgb"] for p in r["patches"]])
     rel = np.abs(meas[:, 1] / truth[:, 1] - 1)
     assert np.median(rel) < 0.01 and rel.max() < 0.03, rel
@@ -430,9 +440,13 @@ def test_exr_and_srgb_inputs(chart_dngs, tmp_path, capsys):
     # the PNG's linearised patches are the EXR's, scaled (8-bit quantisation: ≤ 3 % on the light ones)
     le, lp = np.array([r["rgb"] for r in e["patches"]]), np.array([r["rgb"] for r in p["patches"]])
     k = lp[18, 1] / le[18, 1]
-    le = np.clip(le, 0, None)  # out-of-gamut (negative) Rec.709 channels are 0 in a PNG
+    # out-of-gamut (negative) Rec.709 channels: the PNG clips each pixel at 0, so its mean there is
+    # the positive half of the noise; they are left out of the bound
+    inside = le > 0
     err = np.abs(lp / k - le) / (le + 0.01 * le[18, 1])  # near-zero channels: 1 % of white absolute
-    assert np.median(err) < 0.01 and err.max() < 0.05, err
+    i = np.unravel_index(np.where(inside, err, 0).argmax(), err.shape)
+    assert np.median(err[inside]) < 0.01 and err[inside].max() < 0.05, (i, le[i[0]], lp[i[0]] / k)
+    assert np.all(lp[~inside] / k < 0.002 * le[18, 1])
     assert abs(p["delta_e"]["after"]["mean"] - e["delta_e"]["after"]["mean"]) < 0.3
 
 
