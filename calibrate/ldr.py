@@ -55,6 +55,9 @@ LDR_SUFFIXES = (".jpg", ".jpeg", ".jpe", ".tif", ".tiff", ".png")
 CLIP_FRACTION = 250 / 255  # codes at or above this fraction of the top code are clipped
 BLACK_FRACTION = 3 / 255  # codes at or below this are near black
 MAX_SHIFT_FRACTION = 0.03
+#: channels whose measured exposure ratios differ by more than this are reported: camera JPEGs
+#: measure 0.7–2.6 % (the real brackets), a Camera Raw rendering 4–13 % (the 70D kitchen)
+CHANNEL_SPREAD_WARN = 0.035
 MAX_IMAGE_BYTES = 1 << 30  # larger hand-held shifts are warned about
 
 
@@ -72,6 +75,8 @@ class LdrFrame:
     exposure_s : Fraction | None (exact EXIF rational); f_number, iso : float | None
     nd_transmittance, gain : float; make, model, datetime : str; color_space : int | None
     exposure_source : "EXIF", "EXIF ShutterSpeedValue (APEX)" or "override"
+    rendered_from : str | None — set when the file's XMP says a raw converter rendered it
+    (Adobe Camera Raw / Lightroom settings applied: ``crs:RawFileName``…), see :func:`raw_rendering`
     shutter_s : Fraction | float | None — the shutter time the merge uses when it is not
     ``exposure_s`` (the APEX time of :func:`apex_shutter`); ``exposure_s`` stays the EXIF
     ExposureTime as written (headers, journals)
@@ -91,6 +96,7 @@ class LdrFrame:
     color_space: int | None = None
     exposure_source: str = "EXIF"
     shutter_s: Fraction | float | None = None
+    rendered_from: str | None = None
 
     @property
     def camera(self) -> str:
@@ -163,6 +169,35 @@ def is_ldr_file(path: str | os.PathLike) -> bool:
     return p.suffix.lower() in (".tif", ".tiff") and head[:4] in (b"II*\x00", b"MM\x00*")
 
 
+def raw_rendering(data: bytes) -> str | None:
+    """What rendered this JPEG/TIFF from a raw file, from its XMP packet: Adobe Camera Raw or
+    Lightroom leave their settings there (``crs:RawFileName``, ``crs:AlreadyApplied="True"``,
+    ``crs:Version``, the profile's ``crs:Name``/``crs:CameraProfile``); None for a camera's own
+    JPEG. Such a rendering is not a per-channel camera response (a 3D look table and a
+    hue-preserving RGB tone curve in ProPhoto RGB, then sRGB), so no response recovered from
+    the bracket linearises it exactly (docs/colour.md, "JPEG brackets")."""
+    import re
+
+    i = data.find(b"<x:xmpmeta")
+    j = data.find(b"</x:xmpmeta>", i) if i >= 0 else -1
+    if i < 0 or j < 0:
+        return None
+    xmp = data[i:j].decode("utf-8", "replace")
+
+    def tag(name: str) -> str | None:
+        m = re.search(r'crs:%s="([^"]*)"' % name, xmp) or re.search(r"<crs:%s>([^<]*)<" % name, xmp)
+        return m.group(1).strip() if m else None
+
+    raw, applied = tag("RawFileName"), tag("AlreadyApplied")
+    if raw is None and (applied or "").lower() != "true":
+        return None
+    ver, prof = tag("Version"), tag("Name") or tag("CameraProfile")
+    parts = [raw or "a raw file", f"Adobe Camera Raw {ver}" if ver else "Adobe Camera Raw / Lightroom"]
+    if prof:
+        parts.append(f"profile {prof!r}")
+    return ", ".join(parts)
+
+
 def read_ldr(path: str | os.PathLike, *, exposure_s=None, f_number: float | None = None,
              iso: float | None = None, nd_transmittance: float = 1.0, gain: float = 1.0) -> LdrFrame:
     """Decode one JPEG/TIFF/PNG (OpenCV, no orientation applied) and read its EXIF exactly."""
@@ -183,6 +218,7 @@ def read_ldr(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
     if img.dtype not in (np.uint8, np.uint16):
         raise LdrError(f"{p}: {img.dtype} samples: only 8- and 16-bit integer images are LDR frames")
     rgb = np.ascontiguousarray(img[..., 2::-1])  # BGR(A) → RGB
+    rendered = raw_rendering(data[: 1 << 20].tobytes())  # XMP sits in the first segments
     try:
         ex = read_exif(p)
     except RawError as exc:
@@ -215,7 +251,7 @@ def read_ldr(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
         src = "EXIF ShutterSpeedValue (APEX)"
     return LdrFrame(str(p), rgb, 8 if rgb.dtype == np.uint8 else 16, t, fn, s_iso,
                     float(nd_transmittance), float(gain), ex.get("make", ""), ex.get("model", ""),
-                    ex.get("datetime", ""), cs, src, shutter)
+                    ex.get("datetime", ""), cs, src, shutter, rendered)
 
 
 def load_ldr_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict] | None = None,
@@ -433,6 +469,12 @@ def merge_ldr(frames: Sequence[LdrFrame], response: Response | None = None, *, m
         timings["response_s"] = time.perf_counter() - t0
     elif response.levels != levels:
         raise LdrError(f"a {response.bits}-bit response for {frames[0].bits}-bit frames")
+    rendered = [fr for fr in frames if fr.rendered_from]
+    if rendered:
+        notes.append(f"raw-converter rendering: {len(rendered)} of {n} frames were rendered from raw files "
+                     f"({Path(rendered[0].path).name}: {rendered[0].rendered_from}), not camera JPEGs: such a "
+                     f"rendering is not a per-channel response, so the merge and its exposure ratios are "
+                     f"approximate (merge the raw files instead)")
     if any(fr.color_space not in (None, 1) for fr in frames):
         notes.append("EXIF ColorSpace is not sRGB (Adobe RGB?): the output assumes sRGB/Rec.709 "
                      "primaries, colours will be off")
@@ -485,8 +527,22 @@ def merge_ldr(frames: Sequence[LdrFrame], response: Response | None = None, *, m
         out[clipped] = np.maximum(out[clipped], out[clipped].max(-1, keepdims=True))
     timings["merge_s"] = time.perf_counter() - t0
     measured: list[float] = []
+    per_channel: list[list[float]] = []
     if check_ratios and n > 1:
         measured = measure_ldr_ratios(lin_all, stack, scale, order, levels, valid=valid)
+        # one exposure change scales every channel alike: channels that disagree on a ratio
+        # mean the frames are not one per-channel response of the scene
+        per_channel = [measure_ldr_ratios(lin_all[..., c:c + 1], stack[..., c:c + 1], scale, order, levels,
+                                          valid=valid) for c in range(3)]
+        pc = np.array(per_channel, np.float64)
+        for k in range(n - 1):
+            col = pc[:, k]
+            if np.all(np.isfinite(col)) and col.max() / col.min() - 1 > CHANNEL_SPREAD_WARN:
+                i, j = order[k], order[k + 1]
+                notes.append(f"exposure ratio {Path(frames[j].path).name}/{Path(frames[i].path).name}: the "
+                             f"channels disagree by {(col.max() / col.min() - 1) * 100:.1f}% (R {col[0]:.4g}, "
+                             f"G {col[1]:.4g}, B {col[2]:.4g}): the frames do not share one per-channel response "
+                             f"(a raw converter's or a phone's local rendering?)")
         for k, m in enumerate(measured):
             i, j = order[k], order[k + 1]
             meta = scale[j] / scale[i]
@@ -536,6 +592,7 @@ def merge_ldr(frames: Sequence[LdrFrame], response: Response | None = None, *, m
     hdr.response = response  # type: ignore[attr-defined]
     hdr.alignment = alignment  # type: ignore[attr-defined]
     hdr.measured_ratios = measured  # type: ignore[attr-defined]
+    hdr.measured_ratios_per_channel = per_channel  # type: ignore[attr-defined]
     return hdr
 
 
@@ -605,11 +662,14 @@ def ldr_hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLik
                    for fr, s in zip(frames, hdr.attributes["exposureScales"])],
         "exposure_ratios": {"order": [int(i) for i in order],
                             "metadata": hdr.attributes.get("exposureRatiosMetadata", []),
-                            "measured": [float(v) for v in hdr.measured_ratios]},  # type: ignore[attr-defined]
+                            "measured": [float(v) for v in hdr.measured_ratios],  # type: ignore[attr-defined]
+                            "measured_per_channel": [[float(v) if np.isfinite(v) else None for v in ch]
+                                                     for ch in hdr.measured_ratios_per_channel]},  # type: ignore[attr-defined]
         "alignment": al.to_dict() if al is not None else None,
         "clipped_fraction": hdr.merge.clipped_fraction,
         "notes": list(hdr.merge.notes),
-        "warnings": [n for n in hdr.merge.notes if n.startswith(("alignment", "exposure ratio", "EXIF"))]
+        "warnings": [n for n in hdr.merge.notes if n.startswith(("alignment", "exposure ratio", "EXIF",
+                                                                  "raw-converter rendering"))]
         + colour_notes,
         **({"colour": colour.summary()} if colour is not None else {}),
         "timings": timings,

@@ -273,11 +273,26 @@ def test_real_brackets_merge_with_their_exif_exposures(name, tmp_path):
                              "shifts": summary["alignment"]["shifts_px"]}}))
     # the 5D Mark III writes nominal markings (1/60, 1/15) in ExposureTime and the true APEX
     # Tv (6, 4 → 1/64, 1/16 s) beside them: the merge uses 2^-Tv (calibrate.ldr.apex_shutter),
-    # measured 0.3 % (it was 3.3–3.6 % on the markings). The 70D writes Tv = log2 of the marking,
-    # so nothing tells its true times; its links measure −3 … +10 % (−9 … +3 % against
-    # 1/64 … 32 s: not a rounding pattern; the window light changes over its 40 s)
+    # measured 0.3 % (it was 3.3–3.6 % on the markings).
     if name == "rawio_foyer_canon5d3":
         assert [f["exposure_source"] for f in summary["frames"]].count("EXIF ShutterSpeedValue (APEX)") == 2
+    # The 70D's frames are not camera JPEGs: their XMP says Adobe Camera Raw 11.3.1 rendered them
+    # from IMG_1065…1069.CR2 (profile "Adobe Color": a 3D look table and a hue-preserving tone
+    # curve in ProPhoto RGB, then sRGB), which no per-channel response inverts. The channels of one
+    # link disagree on its ratio by 4–13 % (a shared exposure cannot: it scales all three alike),
+    # against 0.7–2.6 % for the two camera-JPEG brackets; the all-channel ratios are −3 … +10 % off.
+    # The exposures are not what is wrong (manual mode, f/13, ISO 100; the sub-second
+    # timestamps follow the marked durations), so the 12 % tolerance is the rendering's, and the
+    # merge says so in its warnings (docs/colour.md, "JPEG brackets").
+    pc = np.array(er["measured_per_channel"], np.float64)
+    spread = pc.max(0) / pc.min(0) - 1
+    print(json.dumps({name: {"channel_spread": spread.tolist()}}))
+    rendered = [w for w in summary["warnings"] if w.startswith("raw-converter rendering")]
+    if name == "rawio_kitchen_canon70d":
+        assert len(rendered) == 1 and "5 of 5 frames" in rendered[0] and ".CR2, Adobe Camera Raw 11.3.1" in rendered[0]
+        assert spread.max() > 0.08 and sum("channels disagree" in w for w in summary["warnings"]) >= 2
+    else:
+        assert not rendered and spread.max() < 0.03 and not any("channels disagree" in w for w in summary["warnings"])
     assert np.all(np.abs(rel) < {"frobisher_001": 0.01, "rawio_foyer_canon5d3": 0.01,
                                  "rawio_kitchen_canon70d": 0.12}[name]), rel
     # leave-one-out (not circular): a response from the other frames measures this one
@@ -335,6 +350,46 @@ def test_cli_jpeg_bracket_and_response_reuse(sim_bracket, tmp_path, _cli):
     assert resp.levels == 256
     r = _cli("calibrate", "hdr", paths[2], "-o", tmp_path / "one.exr", "--response", "sRGB")
     assert r.returncode == 0 and "response: sRGB" in r.stdout, r.stderr
+
+
+_CRS_XMP = (b'<x:xmpmeta xmlns:x="adobe:ns:meta/"><rdf:RDF xmlns:rdf="http://www.w3.org/1999/02/22-rdf-syntax-ns#">'
+            b'<rdf:Description xmlns:crs="http://ns.adobe.com/camera-raw-settings/1.0/" crs:Version="11.3.1" '
+            b'crs:RawFileName="IMG_%04d.CR2" crs:AlreadyApplied="True" crs:Name="Adobe Color"/></rdf:RDF></x:xmpmeta>')
+
+
+def _with_xmp(jpeg: bytes, xmp: bytes) -> bytes:
+    """The JPEG with an XMP APP1 segment right after SOI (where Photoshop puts it)."""
+    body = b"http://ns.adobe.com/xap/1.0/\x00" + xmp
+    return jpeg[:2] + b"\xff\xe1" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[2:]
+
+
+def test_cli_raw_converter_rendering_is_reported(sim_bracket, tmp_path, _cli):
+    """JPEGs whose XMP says Adobe Camera Raw rendered them from raw files (the 70D kitchen
+    bracket's case) merge, with one warning naming the raw file and the converter; the same
+    camera JPEGs without it carry none, and their channels agree on every exposure ratio."""
+    from calibrate.ldr import raw_rendering
+
+    out, manifest = sim_bracket
+    paths = [out / f["file"] for f in manifest["frames"]]
+    marked = []
+    for i, p in enumerate(paths):
+        q = tmp_path / p.name
+        q.write_bytes(_with_xmp(p.read_bytes(), _CRS_XMP % (1065 + i)))
+        marked.append(q)
+    assert raw_rendering(marked[0].read_bytes()) == "IMG_1065.CR2, Adobe Camera Raw 11.3.1, profile 'Adobe Color'"
+    assert raw_rendering(paths[0].read_bytes()) is None
+    r = _cli("calibrate", "hdr", *marked, "-o", tmp_path / "m.exr", "--json")
+    assert r.returncode == 0, r.stderr
+    w = [x for x in json.loads(r.stdout)["warnings"] if x.startswith("raw-converter rendering")]
+    assert len(w) == 1 and f"{len(paths)} of {len(paths)} frames" in w[0] and "IMG_1065.CR2" in w[0], w
+    r = _cli("calibrate", "hdr", *paths, "-o", tmp_path / "p.exr", "--json")
+    js = json.loads(r.stdout)
+    assert r.returncode == 0 and not any("raw-converter" in x or "channels disagree" in x for x in js["warnings"])
+    pc = np.array(js["exposure_ratios"]["measured_per_channel"], np.float64)
+    assert pc.shape == (3, len(paths) - 1) and np.all(pc.max(0) / pc.min(0) - 1 < 0.035), pc
+    a, _ = read_exr(tmp_path / "m.exr")
+    b, _ = read_exr(tmp_path / "p.exr")
+    assert np.allclose(a, b, rtol=1e-5)  # the warning only: the pixels are merged alike
 
 
 def _one_line_error(r, *needles):
