@@ -12,8 +12,10 @@ excluded, with its noise (std/mean) reported. The light on the chart is found fr
 light neutrals (:func:`scene_white`: the light under which the *reference's* neutrals look as
 measured — a ColorChecker's white is not spectrally flat, so its own tint is not the light's);
 the target is the reference as it looks under that light (:func:`reference_under`: the patches'
-spectra under CIE daylight / Planckian light of its CCT, or Bradford from the reference's D50
-with ``adaptation="cat"``), or under D65 with ``white_balance=True``. The correction fixes the
+spectra under CIE daylight of its CCT — below 4000 K the CIE daylight basis at the measured white
+(a low sun) or a blackbody (tungsten), ``light="auto"`` keeping whichever explains the chart
+better — or Bradford from the reference's D50 with ``adaptation="cat"``), or under D65 with
+``white_balance=True``. The correction fixes the
 camera's colour, not the colour of the light, so corrected images stay colorimetric as
 docs/conventions.md ("HDR images") asks. The fit is colour-science's
 ``colour.characterisation.matrix_colour_correction`` (Cheung 2004: 3×3 least squares; or

@@ -21,9 +21,15 @@ recovered response is fixed at mid-grey (see :mod:`calibrate.response`), so an L
 needs a gain (a chart or a RAW camera of the rig) to agree with the RAW cameras in absolute
 terms.
 
+A frame rendered from a raw file by a raw converter (Adobe Camera Raw / Lightroom settings in
+its XMP) is not a camera response's output; the merge names it in its warnings, and names any
+link whose three channels disagree on the exposure ratio (one exposure change scales them
+alike), with the per-channel ratios in the summary.
+
 Public objects
 --------------
-- :class:`LdrFrame`, :func:`read_ldr`, :func:`load_ldr_bracket`, :func:`is_ldr_file`
+- :class:`LdrFrame`, :func:`read_ldr`, :func:`load_ldr_bracket`, :func:`is_ldr_file`,
+  :func:`raw_rendering`
 - :func:`align_mtb` (Ward 2003 via cv2.AlignMTB) → :class:`Alignment`
 - :func:`merge_ldr` → :class:`calibrate.hdr.HdrImage`; :func:`measure_ldr_ratios`
 - :func:`ldr_hdr_from_files` (files → EXR → summary dict, what ``calibrate hdr`` runs)
