@@ -9,7 +9,8 @@ Steps (Debevec et al. 2004; each in its module):
    board, unseen directions and the sun masked and filled (written as ``env.exr``); and the
    *local* sky — the same but with the board kept, which is what the diffuse sphere beside
    the mirror actually sees below the horizon (used only for D_sky);
-4. the sun's direction from the black sphere's highlight, cross-checked with the mirror's
+4. the sun's direction from the black sphere's highlight (a Gaussian-PSF fit on the merged
+   mosaic's photosites when the HDR header says which colour each pixel measured), cross-checked with the mirror's
    blob and, given site and time, the ephemeris (:mod:`calibrate.sun`,
    :mod:`calibrate.ephemeris`); none of these → overcast (no sun);
 5. the sun's irradiance per channel from the diffuse sphere by least squares.
@@ -39,7 +40,7 @@ import numpy as np
 
 from calibrate.mirror import MASK_NAMES, MirrorEnv, fill_split, unwrap_mirror
 from calibrate.spheres import ProbeError, find_spheres
-from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob,
+from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob, photosites_from_attributes,
                            solve_irradiance, sun_mask_image)
 from calibrate.preview import tonemap, write_png
 from rigs.atomic import atomic_write_json
@@ -99,7 +100,7 @@ def _check_image(rgb) -> np.ndarray:
 def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera, out_dir=None,
                      env_width: int = 1024, clipped_mask: np.ndarray | None = None,
                      site: Site | None = None, time: datetime | None = None, lmax: int = 8,
-                     time_source: str | None = None) -> LightingResult:
+                     time_source: str | None = None, hdr_attributes: dict | None = None) -> LightingResult:
     """Recover the sky env and the sun from a probe HDR image.
 
     Parameters
@@ -114,6 +115,10 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     site, time : optional — the ephemeris cross-check (time must carry a UTC offset).
     lmax : SH order of the cosine convolution.
     time_source : optional — where ``time`` came from (recorded in lighting.json).
+    hdr_attributes : optional — the probe HDR's EXR header (``read_exr``'s metadata): its
+        ``cfaPattern`` and ``colorMatrix`` let the black sphere's highlight be fitted on the
+        merged mosaic's photosites (:func:`calibrate.sun.photosites_from_attributes`), so
+        demosaicing does not move the sun; without them the fit uses luminance.
 
     Returns
     -------
@@ -161,7 +166,11 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     t2 = _time.perf_counter()
     obs = {"mirror": mirror_blob(img, mfit, camera, core, clipped_mask=clipped_mask)}
     if "black" in by_kind:
-        obs["black"] = black_highlight(img, by_kind["black"], camera, clipped_mask=clipped_mask)
+        photosites, why = photosites_from_attributes(hdr_attributes)
+        obs["black"] = black_highlight(img, by_kind["black"], camera, clipped_mask=clipped_mask,
+                                       photosites=photosites)
+        if photosites is None:
+            obs["black"].extra["photosites"] = why or "no HDR header given"
     cross = {}
     to_sun = None
     if obs.get("black") is not None and obs["black"].detected:

@@ -64,7 +64,7 @@ def cmd_lighting(args) -> int:
     try:
         res = recover_lighting(rgb, board=rig.probe, camera=camera, out_dir=args.out, env_width=args.width,
                                clipped_mask=None if clipped is None else np.asarray(clipped) > 0.5,
-                               site=rig.site, time=when)
+                               site=rig.site, time=when, hdr_attributes=meta)
     except UnlightError as exc:
         raise type(exc)(f"{args.probe}: {exc}") from None
     if args.json:

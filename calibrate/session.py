@@ -553,4 +553,4 @@ def _call_lighting(probe_exr: Path, rig: Rig | None, camera: dict, out_dir: Path
     when, source = shot_time(shot_rec)
     return recover_lighting(rgb, board=rig.probe, camera=cam, out_dir=out_dir,
                             clipped_mask=clipped > 0 if clipped is not None else None,
-                            site=rig.site, time=when, time_source=source)
+                            site=rig.site, time=when, time_source=source, hdr_attributes=meta)

@@ -4,9 +4,14 @@ The sun is far too bright for the mirror sphere — it stays clipped at the fast
 so:
 
 - **Direction**: the shiny black sphere's specular highlight (a ~4 % mirror: the sun's
-  image is in range). Its sub-pixel centroid (background-subtracted, 5×5 window around the
-  peak) is intersected with the fitted sphere; the camera ray reflected about the normal
-  there points at the sun. Cross-checks: the mirror's sun blob (its centroid, or the
+  image is in range). Its sub-pixel centre is intersected with the fitted sphere; the camera
+  ray reflected about the normal there points at the sun. The highlight is a point source's
+  image, about 1 px wide: a Bayer mosaic undersamples it, and demosaicing moves its centroid
+  by ~0.1 px (≈ 0.25° of sun at a 40-px sphere). So the centre is a Gaussian-PSF fit
+  (:func:`fit_spot`) on the merged mosaic's photosites — recovered exactly from the HDR,
+  whose demosaic keeps every measured sample (:func:`photosites_from_attributes`) — each
+  colour at its own photosites, sharing the centre and width; without the HDR header, the
+  same fit on luminance; the 5×5 background-subtracted centroid seeds it. Cross-checks: the mirror's sun blob (its centroid, or the
   centroid of the clipped photosites when the HDR carries a ``clipped`` channel), and the
   solar ephemeris when the rig gives a site and the shot a time (:mod:`calibrate.ephemeris`).
 - **Sun region of the sky**: mirror pixels spoilt by the sun (the blob above
@@ -27,6 +32,7 @@ so:
 Public objects
 --------------
 - :class:`SunObservation`, :func:`black_highlight`, :func:`mirror_blob`
+- :class:`Photosites`, :func:`photosites_from_attributes`, :func:`fit_spot`
 - :func:`sun_mask_image`, :func:`reflect_pixel`
 - :class:`IrradianceFit`, :func:`solve_irradiance`, :func:`diffuse_samples`
 - :func:`angle_deg`
@@ -54,6 +60,7 @@ HIGHLIGHT_MIN_RATIO = 50.0  # peak / median of the black sphere for a sun highli
 SUN_THRESHOLD = 8.0  # mirror pixels above this × the mirror's median belong to the sun blob
 TRIM_SIGMAS = 4.0  # diffuse pixels off the model by more than this × robust σ are dropped
 SUN_CORE_RATIO = 200.0  # …and a blob must reach this × the median to be the sun
+SPOT_HALF_PX = 3  # the highlight's PSF fit uses the (2·3+1)² photosites around the peak
 
 
 def angle_deg(a, b) -> float:
@@ -143,9 +150,105 @@ def _centroid(lum: np.ndarray, peak_yx, half: int = 2) -> tuple[np.ndarray, floa
     return np.array([(win * xx).sum() / s, (win * yy).sum() / s]), bg
 
 
+@dataclass
+class Photosites:
+    """The merged mosaic recovered from a demosaiced HDR: each pixel's own CFA colour.
+
+    The HDR pipeline's demosaic keeps every measured sample unchanged (docs/hdr.md) and
+    converts camera RGB to Rec.709 by one 3×3 matrix, so ``camera = M⁻¹ · rgb`` gives back,
+    at each photosite, the value that photosite measured; ``channel`` says which.
+    """
+
+    matrix_inv: np.ndarray  # (3, 3) Rec.709 → camera RGB
+    cfa: np.ndarray  # (2, 2) channel index per photosite of the CFA tile
+
+    def values(self, image: np.ndarray, xx: np.ndarray, yy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(values, channel) of the photosites at integer pixels ``xx, yy`` (same shape)."""
+        rgb = np.asarray(image[yy, xx], np.float64)
+        cam = rgb @ self.matrix_inv.T
+        ch = self.cfa[yy % 2, xx % 2]
+        return np.take_along_axis(cam, ch[..., None], axis=-1)[..., 0], ch
+
+
+def photosites_from_attributes(attributes: dict | None) -> tuple[Photosites | None, str]:
+    """:class:`Photosites` from an HDR's EXR header (``cfaPattern``, ``colorMatrix``), or
+    None and why (not a Bayer HDR of ours, undistorted, colour-corrected)."""
+    from calibrate.color import camera_to_rec709
+
+    a = attributes or {}
+    cfa, cm = a.get("cfaPattern"), a.get("colorMatrix")
+    if not isinstance(cfa, str) or len(cfa) != 4 or set(cfa) - set("RGB") or cm is None:
+        return None, "the HDR's header names no Bayer pattern and colour matrix"
+    if a.get("undistorted"):
+        return None, "the HDR was undistorted (its pixels are no longer photosites)"
+    if a.get("colourCorrection"):
+        return None, "the HDR is colour-corrected (camera RGB cannot be recovered exactly)"
+    try:
+        m = camera_to_rec709(np.asarray(cm, np.float64).reshape(-1)[:9])
+        minv = np.linalg.inv(m)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        return None, f"the HDR's colour matrix is unusable ({exc})"
+    idx = np.array(["RGB".index(c) for c in cfa]).reshape(2, 2)
+    return Photosites(minv, idx), ""
+
+
+def fit_spot(values: np.ndarray, xx: np.ndarray, yy: np.ndarray, channel: np.ndarray | None = None,
+             init=None, sigma0: float = 0.7) -> dict:
+    """Sub-pixel centre of a compact bright spot: least squares of a Gaussian PSF,
+
+        v(p) = b_c + A_c · exp(−|p − μ|² / 2σ²),
+
+    with one amplitude and background per colour channel ``c`` (``channel``: each sample's
+    channel, or None for one channel). For a Bayer mosaic each colour is fitted only at its
+    own photosites, yet μ and σ are shared, so together they sample the spot at every pixel:
+    no interpolation (demosaicing) enters, and an undersampled spot (σ ≈ 0.5 px) is located
+    to a few hundredths of a pixel. μ and σ are found by ``scipy.optimize.least_squares``;
+    A and b (linear) are solved exactly at each step (variable projection).
+
+    Returns dict: ``centre`` (2,), ``sigma``, ``rms_rel`` (residual RMS / peak amplitude),
+    ``success``.
+    """
+    from scipy.optimize import least_squares
+
+    v = np.asarray(values, np.float64).ravel()
+    x = np.asarray(xx, np.float64).ravel()
+    y = np.asarray(yy, np.float64).ravel()
+    ch = np.zeros(len(v), int) if channel is None else np.asarray(channel).ravel().astype(int)
+    chans = np.unique(ch)
+    onehot = (ch[:, None] == chans[None, :]).astype(np.float64)
+    if init is None:
+        w = np.maximum(v - np.median(v), 0)
+        init = ((w * x).sum() / max(w.sum(), 1e-30), (w * y).sum() / max(w.sum(), 1e-30))
+
+    def design(p):
+        g = np.exp(-((x - p[0]) ** 2 + (y - p[1]) ** 2) / (2 * math.exp(2 * p[2])))
+        return np.concatenate([onehot * g[:, None], onehot], axis=1)
+
+    def resid(p):
+        A = design(p)
+        coef, *_ = np.linalg.lstsq(A, v, rcond=None)
+        return A @ coef - v
+
+    p0 = np.array([init[0], init[1], math.log(sigma0)])
+    lo = np.array([init[0] - 1.5, init[1] - 1.5, math.log(0.2)])
+    hi = np.array([init[0] + 1.5, init[1] + 1.5, math.log(5.0)])
+    r = least_squares(resid, p0, bounds=(lo, hi), x_scale=np.array([0.1, 0.1, 0.1]))
+    coef, *_ = np.linalg.lstsq(design(r.x), v, rcond=None)
+    amp = float(np.max(np.abs(coef[:len(chans)])))
+    return {"centre": np.array(r.x[:2]), "sigma": float(math.exp(r.x[2])),
+            "rms_rel": float(np.sqrt(np.mean(r.fun ** 2)) / max(amp, 1e-30)), "success": bool(r.success)}
+
+
 def black_highlight(image: np.ndarray, fit: SphereFit, camera: Camera, *,
-                    clipped_mask: np.ndarray | None = None) -> SunObservation:
-    """The sun's highlight on the black sphere: peak, sub-pixel centroid, direction."""
+                    clipped_mask: np.ndarray | None = None,
+                    photosites: Photosites | None = None) -> SunObservation:
+    """The sun's highlight on the black sphere: peak, sub-pixel centre, direction.
+
+    The centre is a Gaussian-PSF fit (:func:`fit_spot`) over the photosites around the peak
+    when ``photosites`` says which colour each pixel measured (the merged mosaic: no
+    demosaicing enters), else over the pixels' luminance; the background-subtracted 5×5
+    centroid seeds it and stands in when the fit fails. A clipped peak: the centroid of the
+    clipped photosites."""
     x0, y0, xx, yy = _crop(fit, camera)
     lum = _crop_luminance(image, x0, y0, xx, yy, pad=8)
     inside = _inside(fit, camera, xx, yy, 0.97)
@@ -159,12 +262,33 @@ def black_highlight(image: np.ndarray, fit: SphereFit, camera: Camera, *,
         return SunObservation("black", False, peak_ratio=ratio)
     clipped = bool(clipped_mask is not None and clipped_mask[py, px])
     c, bg = _centroid(lum, (py, px))
+    extra: dict = {"centroid_5x5_px": [float(v) for v in c]}
     if clipped:
         m = np.asarray(clipped_mask, bool)[max(0, py - 4):py + 5, max(0, px - 4):px + 5]
         yv, xv = np.nonzero(m)
         c = np.array([xv.mean() + max(0, px - 4), yv.mean() + max(0, py - 4)])
+        extra["method"] = "clipped centroid"
+    else:
+        h, w = image.shape[:2]
+        half = SPOT_HALF_PX
+        gy, gx = np.mgrid[max(0, py - half):min(h, py + half + 1), max(0, px - half):min(w, px + half + 1)]
+        if photosites is not None:
+            vals, ch = photosites.values(image, gx, gy)
+            method = "gaussian fit on the photosites"
+        else:
+            vals, ch = lum[gy, gx].astype(np.float64), None
+            method = "gaussian fit on luminance"
+        try:
+            spot = fit_spot(vals, gx, gy, ch, init=c)
+        except (ValueError, np.linalg.LinAlgError):
+            spot = {"success": False}
+        if spot["success"] and np.all(np.abs(spot["centre"] - c) < 1.0) and spot["sigma"] < 3.0:
+            c = spot["centre"]
+            extra.update({"method": method, "spot_sigma_px": spot["sigma"], "spot_rms_rel": spot["rms_rel"]})
+        else:
+            extra["method"] = "5x5 centroid (the spot fit failed)"
     to_sun = reflect_pixel(fit, camera, c)
-    return SunObservation("black", True, to_sun, c, ratio, clipped)
+    return SunObservation("black", True, to_sun, c, ratio, clipped, extra)
 
 
 def sun_mask_image(image: np.ndarray, fit: SphereFit, camera: Camera, *,
