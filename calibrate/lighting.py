@@ -8,7 +8,9 @@ Steps (Debevec et al. 2004; each in its module):
 3. unwrap the mirror (:mod:`calibrate.mirror`) twice: ``env`` — camera, other spheres,
    board, unseen directions and the sun masked and filled (written as ``env.exr``); and the
    *local* sky — the same but with the board kept, which is what the diffuse sphere beside
-   the mirror actually sees below the horizon (used only for D_sky);
+   the mirror actually sees below the horizon (used only for D_sky); once the sun's
+   direction is known, the sun's hole in both is refilled with the circumsolar profile
+   (:func:`calibrate.mirror.fill_aureole`);
 4. the sun's direction from the black sphere's highlight (a Gaussian-PSF fit on the merged
    mosaic's photosites when the HDR header says which colour each pixel measured), cross-checked with the mirror's
    blob and, given site and time, the ephemeris (:mod:`calibrate.sun`,
@@ -38,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrate.mirror import MASK_NAMES, MirrorEnv, fill_split, unwrap_mirror
+from calibrate.mirror import MASK_NAMES, MirrorEnv, fill_aureole, fill_split, unwrap_mirror
 from calibrate.spheres import ProbeError, find_spheres
 from calibrate.sun import (IrradianceFit, angle_deg, black_highlight, mirror_blob, photosites_from_attributes,
                            solve_irradiance, sun_mask_image)
@@ -179,6 +181,11 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
             cross["black_vs_mirror"] = angle_deg(obs["black"].to_sun, obs["mirror"].to_sun)
     elif obs["mirror"].detected:
         to_sun = obs["mirror"].to_sun
+    aureole: dict = {"applied": False, "reason": "no sun"}
+    if to_sun is not None and mir.masks["sun"].any():
+        # the sun's hole: refilled with the circumsolar profile, in both skies
+        mir.env, aureole = fill_aureole(mir.env, mir.masks["sun"], mir.valid, to_sun)
+        local.env, _ = fill_aureole(local.env, mir.masks["sun"], valid_local, to_sun)
     ephem = None
     if site is not None and time is not None:
         from calibrate.ephemeris import solar_direction
@@ -221,6 +228,7 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
         "sky_irradiance_horizontal": [float(v) for v in e_sky],
         "sun_sky_ratio": ratio,
         "mirror_speckles_replaced": int(mir.speckles),
+        "sun_hole_fill": aureole,
         "env": {"width": env_width, "height": env_width // 2,
                 "filled_fraction": float(filled.mean()),
                 "masks": {k: float(mir.masks[k].mean()) for k in MASK_NAMES}},

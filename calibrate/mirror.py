@@ -18,13 +18,18 @@ with the background by the pixel filter); ``camera`` — a cone of ``camera_cone
 around the direction back to the camera (the camera and photographer); ``spheres`` — rays
 from P that hit another sphere of the board; ``board`` — rays from P that hit the board
 (modelled as the horizontal plane under the lowest sphere, out to ``board_radius_m``);
-``sun`` — where the image is contaminated by the sun (see :mod:`calibrate.sun`).
+``sun`` — where the image is contaminated by the sun (see :mod:`calibrate.sun`). The sky
+brightens steeply toward the sun (the aureole: the e^(Dγ) term of Perez et al. 1993), so a
+smooth fill from the hole's rim would leave it a dark patch, 1.5–2 % of the sky's
+horizontal irradiance low on the virtual clear skies; :func:`fill_aureole` refills the
+hole with the profile log L = a + b·γ + c·y fitted on the ring of sky around it.
 
 Public objects
 --------------
 - :class:`MirrorEnv` (env, masks, valid, sample_px), :func:`unwrap_mirror`
 - :func:`mirror_points` (the fixed-point solve), :func:`fresnel_conductor`
 - :func:`fill_masked` (push–pull fill of an equirectangular map), :func:`fill_split`
+- :func:`fill_aureole` (the sun's hole refilled with the circumsolar sky's profile)
 - :func:`despeckle_sphere` (isolated outliers on the mirror replaced by their 5×5 median)
 
 References
@@ -32,6 +37,8 @@ References
 Debevec, P. (1998). Rendering synthetic objects into real scenes. SIGGRAPH 98, 189–198.
 doi:10.1145/280814.280864 (mirror-sphere light probes).
 Born, M., Wolf, E. (1999). Principles of Optics, 7th ed., §14.2 (reflection by metals).
+Perez, R., Seals, R., Michalsky, J. (1993). All-weather model for sky luminance distribution.
+Solar Energy 50(3), 235–245. doi:10.1016/0038-092X(93)90017-I (the circumsolar term).
 """
 
 from __future__ import annotations
@@ -389,3 +396,51 @@ def fill_split(env: np.ndarray, valid: np.ndarray) -> np.ndarray:
         out[half & ~valid] = f[half & ~valid]
     out[valid] = np.asarray(env, np.float32)[valid]
     return out
+
+
+AUREOLE_RING_DEG = 10.0  # the profile is fitted on sky this far beyond the hole's edge (at least)
+AUREOLE_MAX_GAIN = 4.0  # the refill never exceeds this × the brightest sky of the ring
+
+
+def fill_aureole(env: np.ndarray, hole: np.ndarray, valid: np.ndarray, to_sun) -> tuple[np.ndarray, dict]:
+    """Refill the sun's hole in the sky (``hole``: the env's ``sun`` mask) with the
+    circumsolar profile: per channel, log L = a + b·γ + c·y (γ the angle from the sun,
+    radians; y the direction's height) fitted, weighted by solid angle, on the ``valid`` sky
+    between the hole's edge γ_max and γ_max + max(:data:`AUREOLE_RING_DEG`, γ_max / 2), and
+    evaluated in the hole's sky part (the ground is not the aureole's). Only where the sky
+    does brighten toward the sun (b < 0 in every channel) — otherwise (a cloud, an overcast
+    sky) the smooth fill stays. Returns (env, report): ``applied``, ``hole_deg``, ``slope_per_deg``.
+    """
+    h, w = hole.shape
+    valid = np.asarray(valid, bool).reshape(h, w)
+    d = _env_directions32(w, h).astype(np.float64).reshape(h, w, 3)
+    s = np.asarray(to_sun, np.float64)
+    s = s / np.linalg.norm(s)
+    gam = np.arccos(np.clip(d @ s, -1, 1))
+    sky = d[..., 1] > 0
+    target = hole & sky
+    if not target.any():
+        return env, {"applied": False, "reason": "no sky in the sun's hole"}
+    gmax = float(gam[target].max())
+    ring_w = max(math.radians(AUREOLE_RING_DEG), 0.5 * gmax)
+    ring = valid & sky & ~hole & (gam >= gmax) & (gam < gmax + ring_w)
+    rep: dict = {"hole_deg": math.degrees(gmax)}
+    if ring.sum() < 30:
+        return env, {**rep, "applied": False, "reason": f"only {int(ring.sum())} sky pixels around the hole"}
+    th = (np.arange(h) + 0.5) / h * math.pi
+    wgt = np.broadcast_to(np.sin(th)[:, None], (h, w))[ring]
+    A = np.stack([np.ones(int(ring.sum())), gam[ring], d[..., 1][ring]], axis=1)
+    vals = np.asarray(env, np.float64)[ring]
+    if np.any(vals <= 0):
+        return env, {**rep, "applied": False, "reason": "non-positive sky around the hole"}
+    sw = np.sqrt(wgt)[:, None]
+    coef, *_ = np.linalg.lstsq(A * sw, np.log(vals) * sw, rcond=None)
+    rep["slope_per_deg"] = [float(v) for v in np.radians(coef[1])]
+    if np.any(coef[1] >= 0):
+        return env, {**rep, "applied": False, "reason": "the sky does not brighten toward the sun"}
+    At = np.stack([np.ones(int(target.sum())), gam[target], d[..., 1][target]], axis=1)
+    fill = np.exp(At @ coef)
+    fill = np.minimum(fill, AUREOLE_MAX_GAIN * vals.max(axis=0))
+    out = np.array(env, dtype=np.float32, copy=True)
+    out[target] = fill.astype(np.float32)
+    return out, {**rep, "applied": True}

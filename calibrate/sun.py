@@ -11,8 +11,9 @@ so:
   (:func:`fit_spot`) on the merged mosaic's photosites — recovered exactly from the HDR,
   whose demosaic keeps every measured sample (:func:`photosites_from_attributes`) — each
   colour at its own photosites, sharing the centre and width; without the HDR header, the
-  same fit on luminance; the 5×5 background-subtracted centroid seeds it. Cross-checks: the mirror's sun blob (its centroid, or the
-  centroid of the clipped photosites when the HDR carries a ``clipped`` channel), and the
+  same fit on luminance; the 5×5 background-subtracted centroid seeds it. Cross-checks: the
+  mirror's sun blob (its centroid, or the centroid of the clipped photosites when the HDR
+  carries a ``clipped`` channel), and the
   solar ephemeris when the rig gives a site and the shot a time (:mod:`calibrate.ephemeris`).
 - **Sun region of the sky**: mirror pixels spoilt by the sun (the blob above
   ``SUN_THRESHOLD`` × the mirror's median, plus the clipped mask, dilated by the pixel

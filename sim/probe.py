@@ -279,7 +279,13 @@ def probe_scene_dict(env, sun: Sun | None, *, camera: Camera, board: ProbeBoard,
     if env is not None:
         d["env"] = envmap_dict(env)
     if sun is not None and max(sun.irradiance) > 0:
+        import mitsuba as mi
+
         d["sun"] = sun_disk_dict(sun)
+        # the disk is 10 km from the world origin; the board, ~20 m from it, would see it 0.1°
+        # off ``to_sun`` (parallax) — the real sun has none: centre the disk on the board
+        d["sun"]["to_world"] = (mi.ScalarTransform4f().translate([float(v) for v in layout.board_centre])
+                                @ d["sun"]["to_world"])
     if "env" not in d and "sun" not in d:
         raise ProbeRenderError("probe render: no light (env and sun both missing)")
     return d, layout, crops

@@ -408,7 +408,7 @@ class VirtualWorld:
             raise WorldError(f"{self.rig.source}: the rig has no [probe] board to photograph")
         key = self.cache.key("probe", RENDER_VERSION, use_variant(), L.env, L.sun.to_dict() if L.sun else None,
                              cam.to_dict(), repr(board), st.probe_spp, st.probe_sphere_spp,
-                             st.max_depth, self.seed)
+                             st.max_depth, self.seed, *(("sun disk on the board",) if L.sun else ()))
         img = self.cache.get(key)
         if img is None:
             img = render_probe(L.env, L.sun, camera=cam, board=board, spp=st.probe_spp,
