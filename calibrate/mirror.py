@@ -400,6 +400,7 @@ def fill_split(env: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
 AUREOLE_RING_DEG = 10.0  # the profile is fitted on sky this far beyond the hole's edge (at least)
 AUREOLE_MAX_GAIN = 4.0  # the refill never exceeds this × the brightest sky of the ring
+AUREOLE_MIN_SLOPE_PER_DEG = -0.005  # log-radiance slope toward the sun below which there is an aureole
 
 
 def fill_aureole(env: np.ndarray, hole: np.ndarray, valid: np.ndarray, to_sun) -> tuple[np.ndarray, dict]:
@@ -436,7 +437,7 @@ def fill_aureole(env: np.ndarray, hole: np.ndarray, valid: np.ndarray, to_sun) -
     sw = np.sqrt(wgt)[:, None]
     coef, *_ = np.linalg.lstsq(A * sw, np.log(vals) * sw, rcond=None)
     rep["slope_per_deg"] = [float(v) for v in np.radians(coef[1])]
-    if np.any(coef[1] >= 0):
+    if np.any(coef[1] > math.degrees(AUREOLE_MIN_SLOPE_PER_DEG)):
         return env, {**rep, "applied": False, "reason": "the sky does not brighten toward the sun"}
     At = np.stack([np.ones(int(target.sum())), gam[target], d[..., 1][target]], axis=1)
     fill = np.exp(At @ coef)
