@@ -169,10 +169,12 @@ def recover_lighting(probe_rgb: np.ndarray, *, board: ProbeBoard, camera: Camera
     obs = {"mirror": mirror_blob(img, mfit, camera, core, clipped_mask=clipped_mask)}
     if "black" in by_kind:
         photosites, why = photosites_from_attributes(hdr_attributes)
+        if photosites is not None:  # the values as merged: clamping negative noise would bend the inverse
+            photosites.image = np.asarray(probe_rgb, np.float32)
         obs["black"] = black_highlight(img, by_kind["black"], camera, clipped_mask=clipped_mask,
                                        photosites=photosites)
         if photosites is None:
-            obs["black"].extra["photosites"] = why or "no HDR header given"
+            obs["black"].extra["photosites"] = why if hdr_attributes is not None else "no HDR header given"
     cross = {}
     to_sun = None
     if obs.get("black") is not None and obs["black"].detected:

@@ -162,10 +162,12 @@ class Photosites:
 
     matrix_inv: np.ndarray  # (3, 3) Rec.709 → camera RGB
     cfa: np.ndarray  # (2, 2) channel index per photosite of the CFA tile
+    image: np.ndarray | None = None  # the HDR as read (negative noise kept); else the image given
 
     def values(self, image: np.ndarray, xx: np.ndarray, yy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(values, channel) of the photosites at integer pixels ``xx, yy`` (same shape)."""
-        rgb = np.asarray(image[yy, xx], np.float64)
+        src = self.image if self.image is not None else image
+        rgb = np.asarray(src[yy, xx], np.float64)
         cam = rgb @ self.matrix_inv.T
         ch = self.cfa[yy % 2, xx % 2]
         return np.take_along_axis(cam, ch[..., None], axis=-1)[..., 0], ch

@@ -146,3 +146,45 @@ def test_lighting_json_reports_the_layout(world, tmp_path):
     recover_lighting(img, board=world.rig.probe, camera=cam, env_width=64, out_dir=tmp_path)
     lay = json.loads((tmp_path / "lighting.json").read_text())["layout"]
     assert lay["checked"] and len(lay["predicted_distance_m"]) == 3 and lay["tolerance"] == 0.02
+
+
+def _probe_hdr(world, s, tmp_path):
+    """The probe bracket of shot ``s`` through the sensor model → DNG files → the HDR merge."""
+    from calibrate.exr import read_exr
+    from calibrate.hdr import hdr_from_files
+
+    gain = float(world._rig_camera("probe").gain)
+    paths, ov = [], []
+    for k, (st, blob) in enumerate(world.bracket("probe", shot=s)):
+        p = tmp_path / f"{s}_{k}.dng"
+        p.write_bytes(blob)
+        paths.append(p)
+        ov.append({"nd_transmittance": st["nd_transmittance"], "gain": gain})
+    hdr_from_files(paths, tmp_path / f"{s}.exr", overrides=ov)
+    return read_exr(tmp_path / f"{s}.exr")
+
+
+def test_sun_through_the_sensor_is_not_moved_by_demosaicing(world, tmp_path):
+    """Sensor → DNG → merge → lighting, sunny shot: the black sphere's highlight fitted on the
+    merged mosaic's photosites lands where it is on the rendered radiance (< 0.03 px; the
+    demosaiced pixels put it 0.1–0.2 px away, 0.3–0.7° of sun), and the sun is within 0.3°
+    of the truth (the quick render's own Monte Carlo noise in the highlight is ~0.1°)."""
+    s = _shots(world)[0]
+    cam, sun = world.camera("probe", s), world.lighting(s).sun
+    img, meta = _probe_hdr(world, s, tmp_path)
+    clipped = meta["channels"]["clipped"] > 0
+    rad = recover_lighting(world.radiance("probe", s), board=world.rig.probe, camera=cam, env_width=64)
+    res = recover_lighting(img, board=world.rig.probe, camera=cam, env_width=64, clipped_mask=clipped,
+                           hdr_attributes=meta)
+    lum = recover_lighting(img, board=world.rig.probe, camera=cam, env_width=64, clipped_mask=clipped)
+    ob, ol, orad = (r.observations["black"] for r in (res, lum, rad))
+    assert ob.extra["method"] == "gaussian fit on the photosites" and abs(ob.extra["spot_sigma_px"] - 0.5) < 0.05
+    assert "no HDR header" in ol.extra["photosites"]
+    # the two images differ by the sensor's noise and the sphere fits: compare relative to the sphere
+    rel = (ob.centroid_px - res.fits[1].centre_px) - (orad.centroid_px - rad.fits[1].centre_px)
+    rel_lum = (ol.centroid_px - lum.fits[1].centre_px) - (orad.centroid_px - rad.fits[1].centre_px)
+    assert np.linalg.norm(rel) < 0.03 + np.linalg.norm(res.fits[1].centre_px - rad.fits[1].centre_px), rel
+    assert np.linalg.norm(rel_lum) > 3 * np.linalg.norm(rel), (rel, rel_lum)
+    assert angle_deg(res.sun.to_sun, sun.to_sun) < 0.3
+    assert max(abs(a / b - 1) for a, b in zip(res.sun.irradiance, sun.irradiance)) < 0.03
+    assert res.report["sun_hole_fill"]["applied"]
