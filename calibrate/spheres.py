@@ -11,7 +11,10 @@ points that do not agree (the board contact, the sphere's shadow, clipped highli
 rim) are trimmed and the fit repeated. The distance follows from the apparent angular radius
 and the known diameter: D = r / sin α. The black sphere's edge points are corrected for its
 Fresnel rim (:func:`fresnel_rim_bias_px`): at grazing its coating mirrors the board behind
-it, which moves the visible step ~0.25 px inside the silhouette.
+it, which moves the visible step ~0.25 px inside the silhouette — on average: what the rim
+mirrors differs around it (the neighbouring spheres at its sides), so its fit also carries a
+cos 2φ / sin 2φ edge offset as nuisance terms (``rim_harmonic``), which would otherwise pull
+its centre up by 0.05–0.17 px (the sun direction by up to 0.2°).
 
 Which sphere is which is told by appearance — black: darkest; diffuse: smoothest shading
 (least high-frequency energy in log radiance); mirror: the rest (sky texture, widest range)
@@ -137,9 +140,15 @@ class SphereFit:
     @classmethod
     def from_edges(cls, edges_px: np.ndarray, camera: Camera, radius_m: float, *, kind: str = "?",
                    index: int = -1, source: str = "hough", init=None,
-                   max_rms_px: float = 1.5) -> "SphereFit | FailedSphereFit":
+                   max_rms_px: float = 1.5, rim_harmonic: bool = False) -> "SphereFit | FailedSphereFit":
         """Fit the silhouette cone to edge points (N, 2); a :class:`FailedSphereFit` when it
-        cannot be done (too few points, no convergence, a bad residual)."""
+        cannot be done (too few points, no convergence, a bad residual).
+
+        ``rim_harmonic``: the edge offset may also vary as a·cos 2φ + b·sin 2φ around the
+        outline (φ its angle in the image) — a glossy sphere's rim mirrors its surroundings,
+        the neighbours at its sides, board and sky above and below, so its visible step sits
+        at a depth that varies around it with that symmetry; fitted as nuisance terms they
+        no longer pull the centre (which is a cos φ / sin φ offset)."""
         from scipy.optimize import least_squares
 
         edges_px = np.asarray(edges_px, dtype=np.float64).reshape(-1, 2)
@@ -159,11 +168,15 @@ class SphereFit:
         def axis_of(p):
             return _unit(axis0 + p[0] * t1 + p[1] * t2)
 
+        c0 = edges_px.mean(axis=0)
+        phi = np.arctan2(edges_px[:, 1] - c0[1], edges_px[:, 0] - c0[0])
+        harm = np.stack([np.cos(2 * phi), np.sin(2 * phi)], axis=1) if rim_harmonic else np.zeros((len(d), 0))
+
         def resid(p):
             a = axis_of(p)
-            return (np.arccos(np.clip(d @ a, -1, 1)) - p[2]) * f  # ≈ pixels
+            return (np.arccos(np.clip(d @ a, -1, 1)) - p[2]) * f - harm @ p[3:]  # ≈ pixels
 
-        p0 = np.array([0.0, 0.0, alpha0])
+        p0 = np.concatenate([[0.0, 0.0, alpha0], np.zeros(harm.shape[1])])
         keep = np.ones(len(d), bool)
         try:
             for scale in (1.0, 0.5, 0.3):
@@ -337,7 +350,7 @@ def _refine(lum, camera, radius_m, cx, cy, r, *, kind="?", index=-1, source="hou
             dn = np.linalg.norm(dvec, axis=1, keepdims=True)
             pts = np.array([cx, cy]) + dvec / dn * (dn - bias)
         fit = SphereFit.from_edges(pts, camera, radius_m, kind=kind, index=index, source=source,
-                                   max_rms_px=max_rms)
+                                   max_rms_px=max_rms, rim_harmonic=rim_ior is not None and band < 0.1)
         if not fit:
             return fit
         # the ellipse's centre is not the projected sphere centre: re-centre on the outline
