@@ -99,8 +99,9 @@ def check_bracket(frames: Sequence[RawFrame]) -> None:
 
 def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 threads: int | None = None) -> tuple[np.ndarray, list[RawFrame]]:
-    """Decode a bracket into one preallocated (F, H, W) uint16 stack.
+                 threads: int | None = None, mmap: bool = False) -> tuple[Any, list[RawFrame]]:
+    """Decode a bracket into one preallocated (F, H, W) uint16 stack (or, with ``mmap``, a
+    list of F read-only mosaics mapped from the files).
 
     Parameters
     ----------
@@ -122,10 +123,15 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
     overrides = list(overrides) if overrides is not None else [{}] * len(paths)
     if len(overrides) != len(paths):
         raise MergeError(f"{len(overrides)} per-frame settings for {len(paths)} RAW files")
-    first = read_raw(paths[0], **overrides[0])
-    stack = np.empty((len(paths),) + first.shape, np.uint16)
-    stack[0] = first.mosaic
-    frames = [first.with_(mosaic=stack[0])]
+    first = read_raw(paths[0], mmap=mmap, **overrides[0])
+    stack: Any
+    if mmap:
+        stack = [first.mosaic] + [None] * (len(paths) - 1)
+        frames = [first]
+    else:
+        stack = np.empty((len(paths),) + first.shape, np.uint16)
+        stack[0] = first.mosaic
+        frames = [first.with_(mosaic=stack[0])]
     del first
     if progress:
         progress(1)
@@ -138,7 +144,15 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
             return MergeError(f"mixed cameras in one bracket: {paths[0]} is {frames[0].camera!r}, "
                               f"{paths[i]} is {other!r}")
         try:
-            fr = read_raw(paths[i], into=stack[i], **overrides[i])
+            if mmap:
+                fr = read_raw(paths[i], mmap=True, **overrides[i])
+                if fr.shape != frames[0].shape:
+                    return MergeError(f"mixed image sizes in one bracket: {paths[0]} is "
+                                      f"{frames[0].shape[1]}×{frames[0].shape[0]}, {paths[i]} is "
+                                      f"{fr.shape[1]}×{fr.shape[0]}")
+                stack[i] = fr.mosaic
+            else:
+                fr = read_raw(paths[i], into=stack[i], **overrides[i])
         except RawError as exc:
             if str(exc).startswith("mixed image sizes"):
                 return MergeError(str(exc))
@@ -202,10 +216,11 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
 
     Parameters
     ----------
-    stack, frames : from :func:`load_bracket`. Pass ``stack`` as a one-element list
-        ``[stack]`` (keeping no other reference to it, nor frames whose ``mosaic`` views it)
-        and the list is emptied after the merge, so the raw bracket is freed before the
-        demosaic allocates the output (what :func:`hdr_from_files` does).
+    stack, frames : from :func:`load_bracket` (a stack or a list of mosaics). Pass ``stack``
+        as a one-element list ``[stack]`` (keeping no other reference to it, nor frames whose
+        ``mosaic`` views it) and the list is emptied after the merge, so the raw bracket is
+        freed (or unmapped) before the demosaic allocates the output (what
+        :func:`hdr_from_files` does).
     noise : NoiseModel, optional — estimated from the data when None
     weighting_function : injectable weights (see :mod:`calibrate.merge`)
     ratio_tolerance : relative metadata/measured disagreement that triggers a correction
@@ -230,14 +245,17 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     white = np.array([f.white for f in frames])
     scale = np.array([f.scale() for f in frames])
     t0 = time.perf_counter()
-    arr = stack[0] if isinstance(stack, list) else stack
+    # a one-element holder [stack] (emptied below), else the stack itself
+    holder = isinstance(stack, list) and len(stack) == 1 and (
+        isinstance(stack[0], (list, tuple)) or getattr(stack[0], "ndim", 0) == 3)
+    arr = stack[0] if holder else stack
     res = merge_mosaic(arr, black, white, scale, noise=noise,
                        weighting_function=weighting_function, check_ratios=check_ratios,
                        ratio_tolerance=ratio_tolerance, flat=flat, clip_fill=clip_fill,
                        threads=threads)
     timings["merge_s"] = time.perf_counter() - t0
     del arr
-    if isinstance(stack, list):
+    if holder:
         stack.clear()  # the last reference: the raw bracket is freed here
     t0 = time.perf_counter()
     h, w = res.mosaic.shape
@@ -378,7 +396,8 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     """
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    stack, frames = load_bracket(paths, overrides=overrides, progress=progress, threads=threads)
+    stack, frames = load_bracket(paths, overrides=overrides, progress=progress, threads=threads,
+                                 mmap=True)
     timings["decode_s"] = time.perf_counter() - t0
     # keep the metadata, drop the views into the stack, hand the stack over to be freed
     frames = [f.with_(mosaic=np.broadcast_to(np.uint16(0), f.shape)) for f in frames]

@@ -189,10 +189,24 @@ def _tile(a2x2: np.ndarray, rows: int, cols: int) -> np.ndarray:
     return np.tile(a2x2, reps)[..., :rows, :cols]
 
 
+def _as_frames(stack) -> list[np.ndarray]:
+    """An (F, H, W) stack, or a sequence of F (H, W) mosaics of one shape and dtype (e.g.
+    read-only memory maps of the RAW files), as a list of (H, W) arrays — views, never copies."""
+    if isinstance(stack, np.ndarray):
+        if stack.ndim != 3:
+            raise MergeError(f"expected an (F, H, W) stack of mosaics, got shape {stack.shape}")
+        return list(stack)
+    frames = [np.asarray(f) for f in stack]
+    if not frames or any(f.ndim != 2 for f in frames):
+        raise MergeError(f"expected (H, W) mosaics, got shapes {[f.shape for f in frames]}")
+    if any(f.shape != frames[0].shape or f.dtype != frames[0].dtype for f in frames):
+        raise MergeError("mosaics of one bracket differ in shape or dtype: "
+                         f"{sorted({(f.shape, str(f.dtype)) for f in frames})}")
+    return frames
+
+
 def _check_inputs(stack, black, white, scale) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    if stack.ndim != 3:
-        raise MergeError(f"expected an (F, H, W) stack of mosaics, got shape {stack.shape}")
-    f = stack.shape[0]
+    f = len(_as_frames(stack))
     black = np.asarray(black, np.float64)
     if black.ndim == 0:
         black = np.full((2, 2), float(black))
@@ -238,13 +252,13 @@ def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
     max_samples : int — neighbour pairs used per frame
     threads : int, optional — frames estimated in parallel threads (default: the cores)
     """
-    stack = np.asarray(stack)
-    black, white, _ = _check_inputs(stack, black, white, np.ones(stack.shape[0]))
-    f, h, w = stack.shape
+    frames = _as_frames(stack)
+    black, white, _ = _check_inputs(frames, black, white, np.ones(len(frames)))
+    f, (h, w) = len(frames), frames[0].shape
     rows = _sample_rows(h, max_rows)
 
     def one(i: int) -> tuple[float, float, bool]:
-        sub = stack[i, rows].astype(np.float32)
+        sub = frames[i][rows].astype(np.float32)
         bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
         span = float(white[i] - black[i].mean())
         y = sub - bl
@@ -317,14 +331,14 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
     threads : int, optional
         Frames and links computed in parallel threads (default: the cores).
     """
-    stack = np.asarray(stack)
-    black, white, scale = _check_inputs(stack, black, white, scale)
-    f, h, w = stack.shape
+    frames = _as_frames(stack)
+    black, white, scale = _check_inputs(frames, black, white, scale)
+    f, (h, w) = len(frames), frames[0].shape
     order = [int(i) for i in np.argsort(scale, kind="stable")]
     rows = _sample_rows(h, max_rows)
 
     def frame_y(i: int) -> np.ndarray:
-        sub = stack[i, rows].astype(np.float32)
+        sub = frames[i][rows].astype(np.float32)
         bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
         return (sub - bl) / np.float32(white[i] - black[i].mean())
 
@@ -419,7 +433,7 @@ class _MergePlan:
 
     def __init__(self, stack, black, white, scale, span_f, high, low_dn, rows, lower_bound, fill,
                  a, b, weighting_function, flat):
-        f, h, w = stack.shape
+        f, w = len(stack), stack[0].shape[1]
         self.stack, self.rows, self.f, self.w = stack, rows, f, w
         order = np.argsort(scale, kind="stable")
         self.order = [int(i) for i in order]
@@ -431,7 +445,7 @@ class _MergePlan:
         self.bl_t = bl_t
         # an integer mosaic is compared with ceil(threshold) in its own dtype: for integer
         # raw, raw < t ⟺ raw < ceil(t) — the same mask, without converting raw to float
-        if stack.dtype == np.uint16 and np.ceil(thr_t).max() <= 65535:
+        if stack[0].dtype == np.uint16 and np.ceil(thr_t).max() <= 65535:
             self.thr_t = np.ceil(thr_t).astype(np.uint16)
         else:
             self.thr_t = thr_t
@@ -472,7 +486,7 @@ class _MergePlan:
             x0pn.fill(0)
             bpn.fill(0)
             for k, i in enumerate(self.order):  # shortest → longest: the last unclipped frame wins
-                raw = self.stack[i, c0:c1]
+                raw = self.stack[i][c0:c1]
                 u = uc[k, :n]
                 np.less(raw, self.thr_t[k, :n], out=u)
                 np.logical_not(u, out=nun)
@@ -543,7 +557,9 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
 
     Parameters
     ----------
-    stack : (F, H, W) uint16 (or any integer/float dtype), DN
+    stack : (F, H, W) uint16 (or any integer/float dtype), DN — or a sequence of F (H, W)
+        mosaics (e.g. read-only memory maps of the files, :func:`calibrate.hdr.load_bracket`
+        with ``mmap=True``)
     black : (F, 2, 2) or (2, 2) float — black per CFA tile position
     white : (F,) or scalar — saturation DN
     scale : (F,) float — ``t × ISO/100 / N² × T_nd / gain`` per frame (metadata)
@@ -574,9 +590,9 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     MergeError
         Inconsistent inputs, or no photosite usable in any frame.
     """
-    stack = np.asarray(stack)
+    stack = _as_frames(stack)
     black, white, scale_meta = _check_inputs(stack, black, white, scale)
-    f, h, w = stack.shape
+    f, (h, w) = len(stack), stack[0].shape
     if h % 2 or w % 2:
         raise MergeError(f"mosaic size must be even (whole CFA tiles), got {w}×{h}")
     if flat is not None and np.asarray(flat).shape != (h, w):

@@ -209,7 +209,63 @@ def _exif_values(tags: dict[str, Any]) -> dict[str, Any]:
     if "Image StripOffsets" in tags and "Image StripByteCounts" in tags:
         out["strips"] = list(zip([int(v) for v in tags["Image StripOffsets"].values],
                                  [int(v) for v in tags["Image StripByteCounts"].values]))
+    layout = _dng_layout({v.tag: v.values for k, v in tags.items()
+                          if k.startswith("Image ") and hasattr(v, "tag")})
+    if layout is not None:
+        out["dng_raw"] = layout
     return out
+
+
+#: IFD-0 tags that change what LibRaw makes of the strips (LinearizationTable, BlackLevelDeltaH/V,
+#: DefaultCropOrigin/Size, ActiveArea, MaskedAreas, OpcodeList1/2/3), or say that the raw data
+#: may be elsewhere (SubIFDs) or tiled: a file with any of them is always decoded by LibRaw
+_DNG_SLOW_TAGS = (0xC618, 0xC61B, 0xC61C, 0xC61F, 0xC620, 0xC68D, 0xC68E, 0xC740, 0xC741, 0xC74E,
+                  0x014A, 0x0142, 0x0144)
+
+
+def _dng_layout(ifd0: dict[int, Any]) -> dict[str, Any] | None:
+    """The plain DNG layout :func:`read_raw` reads without LibRaw, or None.
+
+    IFD 0 must hold the full-resolution mosaic itself (NewSubFileType 0, Photometric CFA,
+    one uncompressed 16-bit sample per photosite in contiguous strips, a 2×2 CFA of R, G, B
+    planes in rectangular layout), with integer black levels (one, or one per CFA position),
+    one white level, and none of :data:`_DNG_SLOW_TAGS`. What :func:`sim.dng.write_dng` and
+    uncompressed in-camera DNGs write.
+    """
+    def vals(code: int, default: Any = None) -> Any:
+        v = ifd0.get(code)
+        return default if v is None else (list(v) if isinstance(v, (list, tuple)) else [v])
+
+    try:
+        if any(c in ifd0 for c in _DNG_SLOW_TAGS) or 0xC612 not in ifd0:  # DNGVersion
+            return None
+        if vals(0x00FE, [0]) != [0] or vals(0x0106) != [32803] or vals(0x0103) != [1] \
+                or vals(0x0102) != [16] or vals(0x0115, [1]) != [1] or vals(0x011C, [1]) != [1]:
+            return None
+        w, h = int(vals(0x0100)[0]), int(vals(0x0101)[0])
+        offs, cnts = [int(v) for v in vals(0x0111, [])], [int(v) for v in vals(0x0117, [])]
+        if not offs or len(offs) != len(cnts) or sum(cnts) != w * h * 2 or w < 2 or h < 2 \
+                or any(offs[i] + cnts[i] != offs[i + 1] for i in range(len(offs) - 1)):
+            return None
+        if vals(0x828D) != [2, 2] or vals(0xC617, [1]) != [1]:
+            return None
+        plane = [int(v) for v in vals(0xC616, [0, 1, 2])]
+        pattern = [int(v) for v in vals(0x828E, [])]
+        if sorted(plane) != [0, 1, 2] or len(pattern) != 4 or not all(0 <= v < 3 for v in pattern):
+            return None
+        cfa = [plane[v] for v in pattern]
+        rep = [int(v) for v in vals(0xC619, [1, 1])]
+        black = [_ratio(v) for v in vals(0xC61A, [0])]
+        if rep not in ([1, 1], [2, 2]) or len(black) != rep[0] * rep[1] \
+                or any(b is None or b.denominator != 1 for b in black):
+            return None
+        white = vals(0xC61D)
+        if white is None or len(white) != 1 or _ratio(white[0]) is None:
+            return None
+        return {"width": w, "height": h, "offset": offs[0], "cfa": cfa,
+                "black": [float(b) for b in black] * (4 // len(black)), "white": float(_ratio(white[0]))}
+    except (TypeError, ValueError, IndexError, AttributeError, ZeroDivisionError):
+        return None
 
 
 # Plausible values: anything outside is a damaged tag (ExposureTime 1/4294967295 would make
@@ -296,43 +352,11 @@ def _pick_color_matrix(exif: dict, libraw_matrix: np.ndarray) -> tuple[np.ndarra
     return None, "none"
 
 
-def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None = None,
-             iso: float | None = None, nd_transmittance: float = 1.0, gain: float = 1.0,
-             color_matrix=None, into: np.ndarray | None = None) -> RawFrame:
-    """Decode one RAW file (any format LibRaw reads).
-
-    Parameters
-    ----------
-    path : path-like
-    exposure_s, f_number, iso : optional overrides (session manifest or user); an override
-        wins over the file.
-    nd_transmittance : float in (0, 1]
-        The ND filter in front of the lens for this frame (rig); 1 = none.
-    gain : float
-        The rig's camera gain (docs/conventions.md, "HDR images").
-    color_matrix : (3, 3), optional
-        XYZ (D65) → camera, overriding the file's.
-    into : (H, W) uint16 array, optional
-        Copy the mosaic into this buffer (e.g. one slice of a preallocated bracket stack)
-        instead of a new array; its shape must match the visible image.
-
-    Raises
-    ------
-    RawError
-        Missing, unreadable, unsupported, corrupt or truncated file; not a 2×2 Bayer RGB
-        sensor; bad override values.
-    """
+def _libraw_decode(p: Path, into: np.ndarray | None) -> tuple:
+    """Mosaic, CFA, black (2, 2), white, LibRaw's colour matrix, camera WB and ``other``
+    (shutter, aperture, ISO) of one RAW file, decoded by LibRaw (any format it reads)."""
     import rawpy
 
-    p = Path(path)
-    if not p.is_file():
-        raise RawError(f"{p}: no such RAW file")
-    if not 0 < nd_transmittance <= 1:
-        raise RawError(f"{p}: ND transmittance must be in (0, 1], got {nd_transmittance}")
-    if not gain > 0:
-        raise RawError(f"{p}: camera gain must be > 0, got {gain}")
-    exif = read_exif(p)
-    _check_strips(p, exif)
     try:
         with rawpy.imread(str(p)) as raw:
             if raw.raw_type != rawpy.RawType.Flat or raw.num_colors < 3:
@@ -353,10 +377,7 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
             vis = raw.raw_image_visible
             colors_idx = np.asarray(raw.raw_colors_visible[:2, :2])
             if into is not None:
-                if into.shape != vis.shape:
-                    raise RawError(f"mixed image sizes in one bracket: {p} is "
-                                   f"{vis.shape[1]}×{vis.shape[0]}, the other frames are "
-                                   f"{into.shape[1]}×{into.shape[0]}")
+                _check_into(p, into, vis.shape)
                 np.copyto(into, vis, casting="unsafe")
                 mosaic = into
             else:
@@ -387,6 +408,133 @@ def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None
     black = np.array([float(bl_by_color[i]) for i in colors_idx.reshape(-1)]).reshape(2, 2)
     if not white > black.max():
         raise RawError(f"{p}: white level {white} is not above black {black.max()}")
+    return mosaic, cfa, black, white, libraw_cm, cam_wb, other
+
+
+def _check_into(p: Path, into: np.ndarray, shape: tuple) -> None:
+    if into.shape != tuple(shape):
+        raise RawError(f"mixed image sizes in one bracket: {p} is {shape[1]}×{shape[0]}, the "
+                       f"other frames are {into.shape[1]}×{into.shape[0]}")
+
+
+#: (make, model, width, height, byte order) → whether the direct DNG read reproduced LibRaw's
+#: decode of the first such file this process read (checked once per camera and layout)
+_DNG_VERIFIED: dict[tuple, bool] = {}
+
+
+def _fast_dng(p: Path, exif: dict, *, into: np.ndarray | None, mmap: bool, color_matrix,
+              exposure_given: tuple[bool, bool, bool]) -> tuple | None:
+    """The mosaic and levels of a plain uncompressed DNG (:func:`_dng_layout`) read straight
+    from the file's strips — a read-only memory map when ``mmap`` (no copy, no decode: the
+    merge reads the page cache), else copied once — or None when LibRaw must decode it.
+
+    Everything else LibRaw would contribute must be unused: the colour matrix comes from the
+    DNG tags (or an override), the white balance from AsShotNeutral, exposure time, f-number
+    and ISO from EXIF (or overrides). The first file of each camera and layout is decoded by
+    LibRaw as well and must agree exactly (mosaic, CFA, black, white), else LibRaw decodes
+    every such file of this process.
+    """
+    import mmap as _mmap
+
+    lay = exif.get("dng_raw")
+    if lay is None:
+        return None
+    if color_matrix is None:
+        src = _pick_color_matrix(exif, np.zeros((3, 3)))[1]
+        if not src.startswith("DNG") or "not D65" in src:  # LibRaw's own table might win
+            return None
+    n = exif.get("as_shot_neutral")
+    if n is None or len(n) != 3 or not all(float(v) > 0 for v in n):
+        return None
+    if not all(g or k in exif for g, k in zip(exposure_given, ("exposure_s", "f_number", "iso"))):
+        return None
+    w, h = lay["width"], lay["height"]
+    try:
+        with open(p, "rb") as fh:
+            order = fh.read(2)
+            if order not in (b"II", b"MM"):
+                return None
+            mm = _mmap.mmap(fh.fileno(), 0, access=_mmap.ACCESS_READ)
+        view = np.frombuffer(mm, dtype="<u2" if order == b"II" else ">u2", count=w * h,
+                             offset=lay["offset"]).reshape(h, w)
+    except (OSError, ValueError):
+        return None
+    cfa = np.array(lay["cfa"], np.uint8).reshape(2, 2)
+    black = np.array(lay["black"], np.float64).reshape(2, 2)
+    white = float(lay["white"])
+    if not white > black.max():
+        return None
+    key = (exif.get("make", ""), exif.get("model", ""), w, h, order)
+    ok = _DNG_VERIFIED.get(key)
+    if ok is None:
+        try:
+            ref = _libraw_decode(p, None)
+        except RawError:
+            ok = False
+        else:
+            ok = bool(np.array_equal(ref[0], view) and np.array_equal(ref[1], cfa)
+                      and np.array_equal(ref[2], black) and ref[3] == white)
+        _DNG_VERIFIED[key] = ok
+    if not ok:
+        return None
+    if into is not None:
+        _check_into(p, into, view.shape)
+        np.copyto(into, view, casting="unsafe")
+        mosaic = into
+    elif mmap and view.dtype.byteorder in ("=", "<") and np.little_endian:
+        mosaic = view
+    else:
+        mosaic = np.array(view, dtype=np.uint16)
+    return mosaic, cfa, black, white
+
+
+def read_raw(path: str | os.PathLike, *, exposure_s=None, f_number: float | None = None,
+             iso: float | None = None, nd_transmittance: float = 1.0, gain: float = 1.0,
+             color_matrix=None, into: np.ndarray | None = None, mmap: bool = False) -> RawFrame:
+    """Decode one RAW file (any format LibRaw reads).
+
+    Parameters
+    ----------
+    path : path-like
+    exposure_s, f_number, iso : optional overrides (session manifest or user); an override
+        wins over the file.
+    nd_transmittance : float in (0, 1]
+        The ND filter in front of the lens for this frame (rig); 1 = none.
+    gain : float
+        The rig's camera gain (docs/conventions.md, "HDR images").
+    color_matrix : (3, 3), optional
+        XYZ (D65) → camera, overriding the file's.
+    into : (H, W) uint16 array, optional
+        Copy the mosaic into this buffer (e.g. one slice of a preallocated bracket stack)
+        instead of a new array; its shape must match the visible image.
+    mmap : bool
+        Where the file is a plain uncompressed DNG (:func:`_dng_layout`: what the sim and
+        uncompressed in-camera DNGs write), return the mosaic as a read-only memory map of the
+        file's strips instead of a copy (the HDR merge reads it straight from the page cache).
+        Either way such files are read without LibRaw's decode, once checked against it.
+
+    Raises
+    ------
+    RawError
+        Missing, unreadable, unsupported, corrupt or truncated file; not a 2×2 Bayer RGB
+        sensor; bad override values.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise RawError(f"{p}: no such RAW file")
+    if not 0 < nd_transmittance <= 1:
+        raise RawError(f"{p}: ND transmittance must be in (0, 1], got {nd_transmittance}")
+    if not gain > 0:
+        raise RawError(f"{p}: camera gain must be > 0, got {gain}")
+    exif = read_exif(p)
+    _check_strips(p, exif)
+    fast = _fast_dng(p, exif, into=into, mmap=mmap, color_matrix=color_matrix,
+                     exposure_given=(exposure_s is not None, f_number is not None, iso is not None))
+    if fast is not None:
+        mosaic, cfa, black, white = fast
+        libraw_cm, cam_wb, other = np.zeros((3, 3)), np.zeros(4), None
+    else:
+        mosaic, cfa, black, white, libraw_cm, cam_wb, other = _libraw_decode(p, into)
     if color_matrix is not None:
         cm, cm_src = np.asarray(color_matrix, np.float64).reshape(3, 3), "override"
     else:
