@@ -417,18 +417,42 @@ def _map(fn: Callable, items, threads: int | None) -> list:
         return list(ex.map(fn, items))
 
 
+def _min_x_at_least(dn: float, level: float) -> np.float32:
+    """The smallest float32 ``x ≥ 0`` with ``float32(x · dn) ≥ float32(level)`` (``dn > 0``).
+
+    Rounding is monotone, so ``x ≥ t`` decides exactly what ``x · dn ≥ level`` decides in
+    float32: a comparison with a constant instead of a product and a comparison per sample.
+    """
+    d, lv = np.float32(dn), np.float32(level)
+    x = np.float32(float(lv) / float(d))
+    up, down = np.float32(np.inf), np.float32(-np.inf)
+    while x > 0 and np.float32(x * d) >= lv:
+        x = np.nextafter(x, down)
+    while np.float32(x * d) < lv:
+        x = np.nextafter(x, up)
+    return np.float32(x)
+
+
 class _MergePlan:
     """The per-frame constants of one merge and its row-chunk kernel.
 
     :meth:`run` merges rows ``r0:r1`` (whole chunks, even first row) into the output arrays;
     it allocates its own scratch, so bands may run in parallel threads (numpy releases the
     GIL in its loops). Frames are handled in scale order (position ``k``). The arithmetic is
-    the reference one step for step — the same float32 expressions decide every mask, so the
-    same samples are used — with two exact rewrites for speed: masked copies
-    (``np.where``/``copyto(where=)``, 1.5–4.5 ns per element on this machine) become
-    products with the boolean masks (``a·m + b·¬m`` selects exactly for finite values,
-    ~0.5 ns), and the sums are float32 instead of float64 (≤ 7 terms: a relative
-    difference of ~1e-7).
+    the reference one (tests/test_hdr_speed.py) step for step — the same float32 values decide
+    every mask, so the same samples are used — with exact rewrites for speed:
+
+    - which frame is the longest unclipped one (and the one before it) is tracked as a uint8
+      index (1-byte operations, ~0.03 ns per element here), and its estimate gathered once per
+      photosite (``np.take``), instead of masked float selections per frame and photosite;
+    - a product compared with a constant (``x₀ · dn_k ≥ low``, ``x₀′ · dn_best ≥ high``) is
+      a comparison of ``x₀`` with the exact float32 threshold (:func:`_min_x_at_least`);
+    - masks are applied as products with booleans (``a·m`` selects exactly for finite values;
+      masked copies cost 1.5–4.5 ns per element against ~0.2 for arithmetic);
+    - sums are float32 instead of float64 (≤ 7 terms: a relative difference of ~1e-7);
+    - with the default noise weights and a noise model whose variance is positive
+      (``a ≥ 0``, ``b > 0``), the weights are computed per frame in place (the same float32
+      operations as :func:`noise_weights_Granados2010`), with no (F, rows, W) temporaries.
     """
 
     def __init__(self, stack, black, white, scale, span_f, high, low_dn, rows, lower_bound, fill,
@@ -451,87 +475,121 @@ class _MergePlan:
             self.thr_t = thr_t
         self.inv_s = (1.0 / scale[order]).astype(np.float32)
         self.dn_per_x = (scale[order] * span_f[order]).astype(np.float32)   # predicted DN per HDR unit
-        self.hi_dn = (high * span_f[order]).astype(np.float32)
-        # indexed by (position of the best frame + 1); 0 = no unclipped frame (never dropped)
-        self.dn_best = np.concatenate([[np.float32(0)], self.dn_per_x]).astype(np.float32)
-        self.hi_best = np.concatenate([[np.float32(1)], self.hi_dn]).astype(np.float32)
+        hi_dn = (high * span_f[order]).astype(np.float32)
+        # x₀ ≥ low_x[k] ⟺ float32(x₀ · dn_k) ≥ low_dn (the noise floor, predicted)
+        self.low_x = np.array([_min_x_at_least(d, low_dn) for d in self.dn_per_x], np.float32)
+        # indexed by (position of the best frame + 1); 0 = no unclipped frame (never dropped):
+        # x₀′ ≥ hi_x[j] ⟺ float32(x₀′ · dn_best) ≥ high · span of the best frame
+        self.hi_x = np.concatenate([[np.float32(np.inf)],
+                                    [_min_x_at_least(d, hv) for d, hv in zip(self.dn_per_x, hi_dn)]]
+                                   ).astype(np.float32)
         self.low_dn = low_dn
         self.w_args = (scale[order], span_f[order], a[order], b[order])
         self.weighting_function = weighting_function
+        self.fast_weights = (weighting_function is noise_weights_Granados2010
+                             and bool(np.all(a >= 0) and np.all(b > 0)))
+        if self.fast_weights:
+            # noise_weights_Granados2010's constants, per frame (float32, the same values)
+            num = (np.asarray(span_f[order], np.float64) * np.asarray(scale[order], np.float64)) ** 2
+            self.w_num = (num / num.max()).astype(np.float32)
+            self.w_a = np.asarray(a[order], np.float32)
+            self.w_b = np.asarray(b[order], np.float32)
         self.lower_bound, self.fill, self.flat = lower_bound, fill, flat
 
     def run(self, r0: int, r1: int, out: np.ndarray, clipped: np.ndarray, used: np.ndarray) -> int:
         """Merge rows r0:r1; returns how many photosites had a sample above the noise floor
         (counted until the first chunk that has one: only zero matters)."""
         f, w, rows = self.f, self.w, self.rows
-        xs = np.empty((f, rows, w), np.float32)     # per-frame estimates X̂_k = y_k / s_k
+        xz = np.empty((f + 1, rows * w), np.float32)   # 0, then per-frame estimates X̂_k = y_k / s_k
+        xz[0] = 0
         uc = np.empty((f, rows, w), bool)           # below the clipping threshold
-        x0 = np.empty((rows, w), np.float32)        # estimate from the longest unclipped frame
-        x0p = np.empty((rows, w), np.float32)       # … and from the next shorter one
-        bp1 = np.empty((rows, w), np.uint8)         # position of that frame + 1 (0: none)
+        bp1 = np.empty((rows, w), np.uint8)         # position of the longest unclipped frame + 1 (0: none)
+        bpp = np.empty((rows, w), np.uint8)         # … of the unclipped frame before it + 1 (0: none)
+        d8 = np.empty((rows, w), np.uint8)
+        idx = np.empty(rows * w, np.intp)
+        pix = np.arange(rows * w, dtype=np.intp)
+        x0 = np.empty(rows * w, np.float32)         # estimate from the longest unclipped frame
+        x0p = np.empty(rows * w, np.float32)        # … and from the unclipped frame before it
         num = np.empty((rows, w), np.float32)
         den = np.empty((rows, w), np.float32)
+        wgt = np.empty((rows, w), np.float32)
         cnt = np.empty((rows, w), np.uint8)
         ok = np.empty((rows, w), bool)
-        nu = np.empty((rows, w), bool)
-        t1 = np.empty((rows, w), np.float32)
-        t2 = np.empty((rows, w), np.float32)
-        mu = np.empty((f, rows, w), np.float32)
+        isb = np.empty((rows, w), bool)
+        keep = np.empty((rows, w), bool)
+        t1 = np.empty((rows, w), bool)
         n_good = 0
         for c0 in range(r0, r1, rows):
             c1 = min(r1, c0 + rows)
             n = c1 - c0
-            x0n, x0pn, bpn, nun, t1n, t2n = x0[:n], x0p[:n], bp1[:n], nu[:n], t1[:n], t2[:n]
-            x0n.fill(0)
-            x0pn.fill(0)
+            m = n * w
+            bpn, bppn, d8n = bp1[:n], bpp[:n], d8[:n]
             bpn.fill(0)
+            bppn.fill(0)
             for k, i in enumerate(self.order):  # shortest → longest: the last unclipped frame wins
                 raw = self.stack[i][c0:c1]
                 u = uc[k, :n]
                 np.less(raw, self.thr_t[k, :n], out=u)
-                np.logical_not(u, out=nun)
-                x = xs[k, :n]
+                x = xz[k + 1, :m].reshape(n, w)
                 np.subtract(raw, self.bl_t[k, :n], out=x, dtype=np.float32)
                 x *= self.inv_span_t[k, :n]
                 x *= self.inv_s[k]
-                # x0p ← x0 where u;  x0 ← x where u  (exact selections: v·1 + w·0)
-                np.multiply(x0n, u, out=t1n)
-                np.multiply(x0pn, nun, out=t2n)
-                np.add(t1n, t2n, out=x0pn)
-                np.multiply(x, u, out=t1n)
-                np.multiply(x0n, nun, out=t2n)
-                np.add(t1n, t2n, out=x0n)
-                np.maximum(bpn, np.multiply(u, np.uint8(k + 1), dtype=np.uint8), out=bpn)
+                # bpp ← bp where u (uint8 arithmetic wraps: bpp + (bp − bpp)·u is exact);
+                # bp ← k + 1 where u (= max(bp, u·(k+1)): bp ≤ k here)
+                np.subtract(bpn, bppn, out=d8n)
+                np.multiply(d8n, u, out=d8n)
+                bppn += d8n
+                np.multiply(u, np.uint8(k + 1), out=d8n, dtype=np.uint8)
+                np.maximum(bpn, d8n, out=bpn)
+            # gather x₀ = X̂_best (0 where none) and x₀′ = X̂ of the unclipped frame before it
+            x0n, x0pn, idn, pixn = x0[:m], x0p[:m], idx[:m], pix[:m]
+            np.multiply(bpn.reshape(-1), rows * w, out=idn, dtype=np.intp)
+            idn += pixn
+            np.take(xz.reshape(-1), idn, out=x0n)
+            np.multiply(bppn.reshape(-1), rows * w, out=idn, dtype=np.intp)
+            idn += pixn
+            np.take(xz.reshape(-1), idn, out=x0pn)
+            x0n, x0pn = x0n.reshape(n, w), x0pn.reshape(n, w)
             np.maximum(x0n, 0, out=x0n)
-            mu_all = np.multiply(x0n[None], self.dn_per_x.reshape(f, 1, 1), out=mu[:, :n])  # predicted DN
-            w_all = self.weighting_function(mu_all, *self.w_args)
-            finite = bool(np.isfinite(w_all).all())
             # the best frame is dropped when the next shorter frame predicts it at or past
             # the threshold (deciding from its own noisy value would truncate its noise
             # distribution near saturation and bias the mean low)
-            keep = ~((x0pn > 0) & (x0pn * np.take(self.dn_best, bpn) >= np.take(self.hi_best, bpn)))
-            numn, denn, cntn, okn = num[:n], den[:n], cnt[:n], ok[:n]
+            keepn = keep[:n]
+            np.less(x0pn, np.take(self.hi_x, bpn), out=keepn)
+            if not self.fast_weights:
+                mu_all = x0n[None] * self.dn_per_x.reshape(f, 1, 1)  # predicted DN
+                w_all = self.weighting_function(mu_all, *self.w_args)
+                finite = bool(np.isfinite(w_all).all())
+            numn, denn, cntn, okn, isbn, t1n, wn = num[:n], den[:n], cnt[:n], ok[:n], isb[:n], t1[:n], wgt[:n]
             numn.fill(0)
             denn.fill(0)
             cntn.fill(0)
             for k in range(f):
-                ml = mu_all[k] >= self.low_dn
                 # a sample counts when unclipped and above the noise floor; the best
-                # (longest unclipped) frame's sample always, unless dropped above
-                is_best = bpn == k + 1
-                np.logical_and(uc[k, :n], ml, out=okn)
-                okn &= ~is_best
-                okn |= is_best & keep
+                # (longest unclipped) frame's sample always, unless dropped above:
+                # ok = (u ∧ ml ∧ ¬best) ∨ (best ∧ keep) = (u ∧ ml) ⊕ (best ∧ ((u ∧ ml) ⊕ keep))
+                np.greater_equal(x0n, self.low_x[k], out=t1n)       # ml: above the noise floor
+                np.logical_and(uc[k, :n], t1n, out=okn)
+                np.equal(bpn, np.uint8(k + 1), out=isbn)
+                np.logical_xor(okn, keepn, out=t1n)
+                t1n &= isbn
+                okn ^= t1n
                 if n_good == 0:
-                    n_good = int(np.count_nonzero(okn & ml))
-                wgt = w_all[k]
-                if finite:
-                    wgt *= okn
+                    n_good = int(np.count_nonzero(okn & (x0n >= self.low_x[k])))
+                if self.fast_weights:
+                    # noise_weights_Granados2010 at μ = x₀ · dn_k (≥ 0): num / (μ a + b)
+                    np.multiply(x0n, self.dn_per_x[k], out=wn)
+                    wn *= self.w_a[k]
+                    wn += self.w_b[k]
+                    np.divide(self.w_num[k], wn, out=wn)
+                    wn *= okn
+                elif finite:
+                    np.multiply(w_all[k], okn, out=wn)
                 else:
-                    wgt = np.where(okn, wgt, np.float32(0))
-                denn += wgt
-                wgt *= xs[k, :n]
-                numn += wgt
+                    wn[...] = np.where(okn, w_all[k], np.float32(0))
+                denn += wn
+                wn *= xz[k + 1, :m].reshape(n, w)
+                numn += wn
                 cntn += okn
             xo = out[c0:c1]
             pos = denn > 0
