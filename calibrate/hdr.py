@@ -52,6 +52,14 @@ DEMOSAIC = ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition
             "(bilinear colour-ratio interpolation)")
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process so far, every thread included."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 @dataclass
 class HdrImage:
     """A merged bracket.
@@ -244,7 +252,7 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     black = np.stack([f.black for f in frames])
     white = np.array([f.white for f in frames])
     scale = np.array([f.scale() for f in frames])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     # a one-element holder [stack] (emptied below), else the stack itself
     holder = isinstance(stack, list) and len(stack) == 1 and (
         isinstance(stack[0], (list, tuple)) or getattr(stack[0], "ndim", 0) == 3)
@@ -253,11 +261,11 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
                        weighting_function=weighting_function, check_ratios=check_ratios,
                        ratio_tolerance=ratio_tolerance, flat=flat, clip_fill=clip_fill,
                        threads=threads)
-    timings["merge_s"] = time.perf_counter() - t0
+    timings["merge_s"], timings["merge_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     del arr
     if holder:
         stack.clear()  # the last reference: the raw bracket is freed here
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     h, w = res.mosaic.shape
     planes = np.empty((3, h, w), np.float32)
     _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
@@ -276,7 +284,7 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
             dst += cam[2] * m[c, 2]
 
     _map(band, range(0, h, DEMOSAIC_ROWS), threads)
-    timings["demosaic_color_s"] = time.perf_counter() - t0
+    timings["demosaic_color_s"], timings["demosaic_color_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     res.mosaic = None  # type: ignore[assignment]  # released: the planes hold the image
     if camera is not None and getattr(camera, "dist", None) is not None and np.any(camera.dist):
         import cv2
@@ -395,10 +403,10 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     parallel threads; the output does not depend on it. ``compression``: see :func:`write_hdr`.
     """
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     stack, frames = load_bracket(paths, overrides=overrides, progress=progress, threads=threads,
                                  mmap=True)
-    timings["decode_s"] = time.perf_counter() - t0
+    timings["decode_s"], timings["decode_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     # keep the metadata, drop the views into the stack, hand the stack over to be freed
     frames = [f.with_(mosaic=np.broadcast_to(np.uint16(0), f.shape)) for f in frames]
     holder = [stack]
@@ -407,9 +415,9 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     hdr = merge_bracket(holder, frames, timings=timings, threads=threads, **merge_kw)
     colour_notes = colour.apply_hdr(hdr) if colour is not None else []
     if out is not None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         write_hdr(out, hdr, half=half, compression=compression)
-        timings["write_s"] = time.perf_counter() - t0
+        timings["write_s"], timings["write_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     r = hdr.merge.ratios
     return {
         "output": str(out) if out is not None else None,

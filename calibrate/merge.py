@@ -394,6 +394,23 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
     return RatioCheck(order, meta, meas, counts, correction, corrected, tolerance, notes)
 
 
+def _release_freed_memory() -> None:
+    """Hand memory freed by worker threads back to the system (glibc ``malloc_trim``).
+
+    glibc keeps what its per-thread arenas freed (here ~120 MiB of the noise and exposure
+    estimates' scratch on a 24-MP bracket) for reuse; the merge's outputs are new mappings
+    that cannot reuse it, so without the trim it would add to the peak. No-op elsewhere.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def _threads(threads: int | None) -> int:
     """Worker threads for the array stages: ``threads``, else the cores this process may use."""
     if threads is None:
@@ -673,6 +690,7 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
             if c:
                 notes.append(f"frame {i}: measured exposure differs from the metadata by "
                              f"{(ratios.correction[i] - 1) * 100:+.1f}%: measured scale used")
+    _release_freed_memory()  # the estimates' scratch, before the outputs are filled
     if low_dn is None:
         low_dn = 3.0 * float(np.sqrt(np.max(b)))
     span_f = (white - black.mean(axis=(1, 2)))  # (F,) DN of full scale (tile mean)
