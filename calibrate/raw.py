@@ -417,7 +417,7 @@ def _check_into(p: Path, into: np.ndarray, shape: tuple) -> None:
                        f"other frames are {into.shape[1]}×{into.shape[0]}")
 
 
-#: (make, model, width, height, byte order) → whether the direct DNG read reproduced LibRaw's
+#: (make, model, width, height, byte order, CFA) → whether the direct DNG read reproduced LibRaw's
 #: decode of the first such file this process read (checked once per camera and layout)
 _DNG_VERIFIED: dict[tuple, bool] = {}
 
@@ -464,7 +464,7 @@ def _fast_dng(p: Path, exif: dict, *, into: np.ndarray | None, mmap: bool, color
     white = float(lay["white"])
     if not white > black.max():
         return None
-    key = (exif.get("make", ""), exif.get("model", ""), w, h, order)
+    key = (exif.get("make", ""), exif.get("model", ""), w, h, order, tuple(lay["cfa"]))
     ok = _DNG_VERIFIED.get(key)
     if ok is None:
         try:
