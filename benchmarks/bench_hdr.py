@@ -26,15 +26,27 @@ white balance, so it gets a per-channel least-squares scale to the ground truth 
 (which can only flatter it).
 
 Each pipeline reports wall seconds per stage (decode, merge, demosaic + colour, write), its
-CPU seconds (user + system: what it costs on a loaded machine), and its peak RSS; the
-summary gives every pipeline's speed relative to the naive merge measured in the same run
-(timings on a shared machine vary with its load; ratios within one run much less). One
-bracket at a time, one pipeline after the other.
+CPU seconds (user + system: what it costs on a loaded machine; per stage too for unlight),
+and its peak RSS; the summary gives every pipeline's speed relative to the naive merge
+measured in the same run (timings on a shared machine vary with its load; ratios within one
+run much less). One bracket at a time, one pipeline after the other.
+
+The 1-minute load average is recorded before and after every pipeline run. A run is
+**clean** when it stayed below half the cores the pipelines may use (``--cpus``, else all)
+before every run: then walls are the machine's, not its neighbours'; the JSON says
+``"clean_run"`` and the table is marked otherwise. ``--repeat N`` runs every pipeline N times
+and keeps the fastest (by total wall; all totals are kept); ``--cpus 0,1`` pins every pipeline
+to those cores (e.g. "2 cores" on a bigger machine; the pipelines' thread counts follow).
 
 Usage::
 
-    python benchmarks/bench_hdr.py [--quick] [--keep DIR] [--baseline-root DIR]
-        [--pipelines unlight,unlight-1thread,unlight-zip,naive,colour-hdri]
+    python benchmarks/bench_hdr.py [--quick] [--keep DIR] [--baseline-root DIR] [--repeat N]
+        [--cpus 0,1] [--pipelines unlight,unlight-1thread,unlight-zip,naive,colour-hdri]
+
+A clean measurement of the target (≤ 3 s per 7 × 24-MP bracket on 2 cores)::
+
+    python benchmarks/bench_hdr.py --keep /tmp/hdr-bench --cpus 0,1 --repeat 3 \
+        --pipelines unlight,unlight-1thread,naive
 
 Prints a table and writes benchmarks/results/hdr.json (hdr_quick.json with --quick).
 """
@@ -132,8 +144,13 @@ def run_unlight(paths, out, **kw):
     res = hdr_from_files(paths, out, **kw)
     total = time.perf_counter() - t0
     tm = res["timings"]
-    return {"decode_s": tm["decode_s"], "merge_s": tm["merge_s"],
-            "demosaic_s": tm["demosaic_color_s"], "write_s": tm["write_s"], "total_s": total}
+    r = {"decode_s": tm["decode_s"], "merge_s": tm["merge_s"],
+         "demosaic_s": tm["demosaic_color_s"], "write_s": tm["write_s"], "total_s": total}
+    for stage, key in (("decode", "decode"), ("merge", "merge"), ("demosaic", "demosaic_color"),
+                       ("write", "write")):
+        if f"{key}_cpu_s" in tm:  # a baseline checkout may not report them
+            r[f"{stage}_cpu_s"] = tm[f"{key}_cpu_s"]
+    return r
 
 
 def run_unlight_1thread(paths, out):
@@ -277,6 +294,10 @@ def main() -> int:
                     help="comma-separated: " + ", ".join(PIPELINES))
     ap.add_argument("--baseline-root", metavar="DIR",
                     help="another checkout whose calibrate.hdr runs as the 'baseline' pipeline (added first)")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="run every pipeline N times and keep the fastest (default 1)")
+    ap.add_argument("--cpus", metavar="LIST",
+                    help="pin every pipeline to these cores, e.g. 0,1 (default: all this process may use)")
     ap.add_argument("--child", nargs=3, metavar=("NAME", "DIR", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -294,6 +315,12 @@ def main() -> int:
     raw_mb = len(EXPOSURES) * h * w * 2 / 2 ** 20
     print(f"bracket: {len(paths)} DNG frames, {w}×{h} ({w * h / 1e6:.1f} MP), raw mosaics "
           f"{raw_mb:.0f} MiB, made in {gen_s:.1f} s → {d}", flush=True)
+    cpus = sorted({int(c) for c in args.cpus.split(",")}) if args.cpus else None
+    n_cores = len(cpus) if cpus else len(os.sched_getaffinity(0))
+    clean_below = 0.5 * n_cores
+    load_start = os.getloadavg()[0]
+    print(f"load average (1 min) {load_start:.2f} on {os.cpu_count()} CPUs; pipelines on "
+          f"{n_cores} cores{' ' + str(cpus) if cpus else ''}; clean below {clean_below:.1f}", flush=True)
     results = {}
     names = args.pipelines.split(",")
     if args.baseline_root and "baseline" not in names:
@@ -306,21 +333,41 @@ def main() -> int:
                 print("baseline: needs --baseline-root", flush=True)
                 continue
             env["UNLIGHT_BENCH_ROOT"] = str(Path(args.baseline_root).resolve())
-        t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, __file__, "--child", name, str(d), str(out)],
-                              capture_output=True, text=True, env=env)
-        wall = time.perf_counter() - t0
-        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
-        if proc.returncode != 0 or line is None:
-            results[name] = {"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
+        runs = []
+        for rep in range(max(1, args.repeat)):
+            load0 = os.getloadavg()[0]
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, __file__, "--child", name, str(d), str(out)],
+                                  capture_output=True, text=True, env=env,
+                                  preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
+            wall = time.perf_counter() - t0
+            line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
+            if proc.returncode != 0 or line is None:
+                runs = [{"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}]
+                break
+            r = json.loads(line[7:])
+            r["process_wall_s"] = wall
+            r["load_average_1min_before"], r["load_average_1min_after"] = load0, os.getloadavg()[0]
+            if rep < args.repeat - 1:
+                out.unlink(missing_ok=True)
+            runs.append(r)
+        if "error" in runs[0]:
+            results[name] = runs[0]
             print(f"{name}: FAILED {results[name]['error']}", flush=True)
             continue
-        r = json.loads(line[7:])
-        r["process_wall_s"] = wall
+        r = min(runs, key=lambda x: x["total_s"])
+        r["all_total_s"] = [x["total_s"] for x in runs]
+        r["max_load_average_1min"] = max(max(x["load_average_1min_before"], x["load_average_1min_after"])
+                                         for x in runs)
         r.update(accuracy(out, h, w, fit=(name == "colour-hdri")))
         results[name] = r
-        print(f"{name}: {r['total_s']:.2f} s (CPU {r['cpu_s']:.2f} s), peak {r['peak_rss_mb']:.0f} MiB, "
-              f"median {r['median_rel_err'] * 100:.2f}% p95 {r['p95_rel_err'] * 100:.2f}%", flush=True)
+        cpu_st = "".join(f" {k[:-6]} {r[k]:.2f}" for k in ("decode_cpu_s", "merge_cpu_s", "demosaic_cpu_s",
+                                                            "write_cpu_s") if k in r)
+        print(f"{name}: {r['total_s']:.2f} s (CPU {r['cpu_s']:.2f} s{';' + cpu_st if cpu_st else ''}), "
+              f"peak {r['peak_rss_mb']:.0f} MiB, median {r['median_rel_err'] * 100:.2f}% "
+              f"p95 {r['p95_rel_err'] * 100:.2f}%, load {r['load_average_1min_before']:.2f}"
+              + (f", runs {', '.join(f'{t:.2f}' for t in r['all_total_s'])}" if len(runs) > 1 else ""),
+              flush=True)
         out.unlink(missing_ok=True)
     # table
     cols = ["decode_s", "merge_s", "demosaic_s", "write_s", "total_s", "cpu_s", "peak_rss_mb", "exr_mib",
@@ -342,10 +389,13 @@ def main() -> int:
             r["cpu_ratio_vs_naive"] = naive["cpu_s"] / r["cpu_s"]
         sp = f"{r['speedup_vs_naive']:9.2f}x" if "speedup_vs_naive" in r else f"{'':>10}"
         print(f"{name:<16}" + "".join(vals) + f"{r['peak_over_raw']:10.2f}" + sp)
+    max_load = max([load_start] + [r["max_load_average_1min"] for r in results.values() if "error" not in r])
     summary = {"width": w, "height": h, "frames": len(EXPOSURES),
                "exposures": [str(t) for t in EXPOSURES], "raw_mib": raw_mb, "generate_s": gen_s,
-               "cpu_count": os.cpu_count(), "cpu": _cpu_name(), "load_average_1min_at_end": os.getloadavg()[0],
-               "baseline_root": args.baseline_root, "results": results}
+               "cpu_count": os.cpu_count(), "cpu": _cpu_name(), "cores_used": n_cores, "cpus": cpus,
+               "repeat": args.repeat, "load_average_1min_at_start": load_start,
+               "load_average_1min_at_end": os.getloadavg()[0], "max_load_average_1min": max_load,
+               "clean_run": max_load < clean_below, "baseline_root": args.baseline_root, "results": results}
     ok = {k: v for k, v in results.items() if "error" not in v}
     if "unlight" in ok and "colour-hdri" in ok:
         summary["speedup_vs_colour_hdri"] = ok["colour-hdri"]["total_s"] / ok["unlight"]["total_s"]
@@ -355,6 +405,13 @@ def main() -> int:
     if "unlight" in ok and "baseline" in ok:
         summary["speedup_vs_baseline"] = ok["baseline"]["total_s"] / ok["unlight"]["total_s"]
         print(f"unlight is {summary['speedup_vs_baseline']:.2f}× faster than the baseline checkout")
+    if "unlight" in ok:
+        u = ok["unlight"]
+        print(f"unlight: {u['total_s']:.2f} s wall, {u['cpu_s']:.2f} CPU s per {len(EXPOSURES)}-frame "
+              f"{w * h / 1e6:.0f}-MP bracket on {n_cores} cores (target ≤ 3 s on 2 cores)")
+    print("clean run" if summary["clean_run"] else
+          f"NOT a clean run: the load average reached {max_load:.1f} (clean below {clean_below:.1f}): "
+          "walls include other jobs' time; compare CPU seconds and the ratios within this run")
     res_dir = ROOT / "benchmarks" / "results"
     res_dir.mkdir(parents=True, exist_ok=True)
     name = "hdr_quick.json" if args.quick else "hdr.json"
