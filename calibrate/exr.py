@@ -114,7 +114,12 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, *, attributes: dict[str,
         c = np.asarray(c)
         if c.shape != hw:
             raise ExrError(f"{path}: channel {name!r} has shape {c.shape}, expected {hw}")
-        chans[name] = np.ascontiguousarray(c, dtype=np.float16 if c.dtype == bool else dtype)
+        if c.dtype == bool:
+            # 0 or 1 as half floats, built from the bits (half 1.0 is 0x3C00): one integer
+            # product instead of numpy's much slower bool → float16 conversion
+            chans[name] = np.multiply(c, np.uint16(0x3C00), dtype=np.uint16).view(np.float16)
+        else:
+            chans[name] = np.ascontiguousarray(c, dtype=dtype)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     # OpenEXR writes by file name: write to a temporary sibling, then rename atomically.

@@ -277,11 +277,14 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
         # convert camera → Rec.709 plane by plane, straight into the output planes
         r1 = min(h, r0 + DEMOSAIC_ROWS)
         cam = hue_planes(res.mosaic, cfa0, r0, r1)
+        tmp = np.empty_like(cam[0])  # one scratch plane: no temporary per product
         for c in range(3):
             dst = planes[c, r0:r1]
             np.multiply(cam[0], m[c, 0], out=dst)
-            dst += cam[1] * m[c, 1]
-            dst += cam[2] * m[c, 2]
+            np.multiply(cam[1], m[c, 1], out=tmp)
+            dst += tmp
+            np.multiply(cam[2], m[c, 2], out=tmp)
+            dst += tmp
 
     _map(band, range(0, h, DEMOSAIC_ROWS), threads)
     timings["demosaic_color_s"], timings["demosaic_color_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
