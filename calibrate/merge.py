@@ -259,6 +259,7 @@ def estimate_noise(stack: np.ndarray, black, white, *, high: float = 0.9,
 
     def one(i: int) -> tuple[float, float, bool]:
         sub = frames[i][rows].astype(np.float32)
+        _release_mapped(frames[i])
         bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
         span = float(white[i] - black[i].mean())
         y = sub - bl
@@ -339,6 +340,7 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
 
     def frame_y(i: int) -> np.ndarray:
         sub = frames[i][rows].astype(np.float32)
+        _release_mapped(frames[i])
         bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
         return (sub - bl) / np.float32(white[i] - black[i].mean())
 
@@ -409,6 +411,49 @@ def _release_freed_memory() -> None:
         libc.malloc_trim(0)
     except (OSError, AttributeError):  # not glibc
         pass
+
+
+def _mapping(a: np.ndarray) -> tuple | None:
+    """(mmap, byte offset of ``a[0, 0]`` in it) when ``a`` is a C-contiguous view of a
+    memory-mapped file (:func:`calibrate.raw.read_raw` with ``mmap=True``), else None."""
+    import mmap
+
+    b: object = a
+    while b is not None and not isinstance(b, mmap.mmap):
+        b = b.obj if isinstance(b, memoryview) else getattr(b, "base", None)
+    if b is None or not a.flags.c_contiguous:
+        return None
+    try:
+        start = np.frombuffer(b, np.uint8).__array_interface__["data"][0]
+    except (ValueError, TypeError):  # closed
+        return None
+    return b, a.__array_interface__["data"][0] - start
+
+
+def _release_rows(maps: list, r0: int, r1: int) -> None:
+    """Drop this process's pages of rows r0:r1 of memory-mapped mosaics (``madvise``
+    DONTNEED: they stay in the page cache and are mapped again if read again), so a mapped
+    bracket's resident memory is the rows in flight, not the whole bracket."""
+    import mmap
+
+    ps = mmap.PAGESIZE
+    for mp in maps:
+        if mp is None:
+            continue
+        mm, off, row = mp
+        lo, hi = -(-(off + r0 * row) // ps) * ps, (off + r1 * row) // ps * ps
+        if hi > lo:
+            try:
+                mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+            except (ValueError, OSError, AttributeError):  # closed, or no madvise here
+                return
+
+
+def _release_mapped(a: np.ndarray) -> None:
+    """:func:`_release_rows` of a whole mosaic when it is memory-mapped (after sampling it)."""
+    mp = _mapping(a)
+    if mp is not None:
+        _release_rows([(mp[0], mp[1], a.strides[0])], 0, a.shape[0])
 
 
 def _threads(threads: int | None) -> int:
@@ -512,6 +557,7 @@ class _MergePlan:
             self.w_a = np.asarray(a[order], np.float32)
             self.w_b = np.asarray(b[order], np.float32)
         self.lower_bound, self.fill, self.flat = lower_bound, fill, flat
+        self.maps: list = []  # memory-mapped frames: their rows are released once merged
 
     def run(self, r0: int, r1: int, out: np.ndarray, clipped: np.ndarray, used: np.ndarray) -> int:
         """Merge rows r0:r1; returns how many photosites had a sample above the noise floor
@@ -619,6 +665,8 @@ class _MergePlan:
                 xo /= np.asarray(self.flat[c0:c1], np.float32)
             clipped[c0:c1] = clip_all
             used[c0:c1] = cntn
+            if self.maps:
+                _release_rows(self.maps, c0, c1)
         return n_good
 
 
@@ -691,6 +739,8 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
                 notes.append(f"frame {i}: measured exposure differs from the metadata by "
                              f"{(ratios.correction[i] - 1) * 100:+.1f}%: measured scale used")
     _release_freed_memory()  # the estimates' scratch, before the outputs are filled
+    maps = [(mp[0], mp[1], fr.strides[0]) if (mp := _mapping(fr)) is not None else None for fr in stack]
+    _release_rows(maps, 0, h)  # the rows the estimates sampled; the merge maps them again chunk by chunk
     if low_dn is None:
         low_dn = 3.0 * float(np.sqrt(np.max(b)))
     span_f = (white - black.mean(axis=(1, 2)))  # (F,) DN of full scale (tile mean)
@@ -704,6 +754,7 @@ def merge_mosaic(stack: np.ndarray, black, white, scale, *, noise: NoiseModel | 
     rows = max(2, min(rows, h) - min(rows, h) % 2)
     plan = _MergePlan(stack, black, white, scale_used, span_f, high, float(low_dn), rows,
                       lower_bound, fill, a, b, weighting_function, flat)
+    plan.maps = maps
     n_threads = _threads(threads)
     # bands of whole chunks, one task each; every task writes only its own rows of the outputs
     starts = list(range(0, h, rows))
