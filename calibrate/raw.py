@@ -352,9 +352,13 @@ def _pick_color_matrix(exif: dict, libraw_matrix: np.ndarray) -> tuple[np.ndarra
     return None, "none"
 
 
-def _libraw_decode(p: Path, into: np.ndarray | None) -> tuple:
+def _libraw_decode(p: Path, into: np.ndarray | None, check: np.ndarray | None = None) -> tuple:
     """Mosaic, CFA, black (2, 2), white, LibRaw's colour matrix, camera WB and ``other``
-    (shutter, aperture, ISO) of one RAW file, decoded by LibRaw (any format it reads)."""
+    (shutter, aperture, ISO) of one RAW file, decoded by LibRaw (any format it reads).
+
+    With ``check``, the mosaic is only compared with it: the first element is then True
+    when LibRaw's equals ``check``, else False (nothing is copied).
+    """
     import rawpy
 
     try:
@@ -375,8 +379,14 @@ def _libraw_decode(p: Path, into: np.ndarray | None) -> tuple:
                                f"or a 4×4 repeat) is not supported, only 2×2 Bayer")
             desc = raw.color_desc.decode("ascii", "replace")
             vis = raw.raw_image_visible
-            colors_idx = np.asarray(raw.raw_colors_visible[:2, :2])
-            if into is not None:
+            # the colour index of the visible area's top-left tile: raw_colors_visible[:2, :2]
+            # without computing it for every photosite (raw_color takes full-raw coordinates)
+            sz = raw.sizes
+            colors_idx = np.array([[raw.raw_color(y + sz.top_margin, x + sz.left_margin) for x in (0, 1)]
+                                   for y in (0, 1)])
+            if check is not None:  # compared where it lies, not copied
+                mosaic = vis if np.array_equal(vis, check) else None
+            elif into is not None:
                 _check_into(p, into, vis.shape)
                 np.copyto(into, vis, casting="unsafe")
                 mosaic = into
@@ -396,8 +406,12 @@ def _libraw_decode(p: Path, into: np.ndarray | None) -> tuple:
             RuntimeError) as exc:  # LibRaw / rawpy on a damaged file: never a traceback
         name = type(exc).__name__
         raise RawError(f"{p}: corrupt or truncated RAW ({name}: {exc})") from None
+    if check is not None:
+        mosaic = check if mosaic is not None else np.zeros((0, 0), np.uint16)
     if mosaic.ndim != 2 or mosaic.size == 0 or mosaic.shape[0] < 2 or mosaic.shape[1] < 2 \
             or colors_idx.shape != (2, 2):
+        if check is not None:
+            return (False,) + (None,) * 6
         raise RawError(f"{p}: empty image")
     letters = [desc[i] if 0 <= i < len(desc) else "?" for i in colors_idx.reshape(-1)]
     if any(c not in "RGB" for c in letters):
@@ -408,7 +422,7 @@ def _libraw_decode(p: Path, into: np.ndarray | None) -> tuple:
     black = np.array([float(bl_by_color[i]) for i in colors_idx.reshape(-1)]).reshape(2, 2)
     if not white > black.max():
         raise RawError(f"{p}: white level {white} is not above black {black.max()}")
-    return mosaic, cfa, black, white, libraw_cm, cam_wb, other
+    return (True if check is not None else mosaic), cfa, black, white, libraw_cm, cam_wb, other
 
 
 def _check_into(p: Path, into: np.ndarray, shape: tuple) -> None:
@@ -468,11 +482,11 @@ def _fast_dng(p: Path, exif: dict, *, into: np.ndarray | None, mmap: bool, color
     ok = _DNG_VERIFIED.get(key)
     if ok is None:
         try:
-            ref = _libraw_decode(p, None)
+            ref = _libraw_decode(p, None, check=view)
         except RawError:
             ok = False
         else:
-            ok = bool(np.array_equal(ref[0], view) and np.array_equal(ref[1], cfa)
+            ok = bool(ref[0] is True and np.array_equal(ref[1], cfa)
                       and np.array_equal(ref[2], black) and ref[3] == white)
         _DNG_VERIFIED[key] = ok
     if not ok:

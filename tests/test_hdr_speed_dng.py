@@ -152,3 +152,14 @@ def test_exact_thresholds():
         d, lv = np.float32(dn), np.float32(level)
         below = np.nextafter(t, np.float32(-np.inf))
         assert np.float32(t * d) >= lv and np.float32(below * d) < lv
+
+
+def test_a_layout_libraw_disagreed_with_stays_with_libraw(tmp_path, monkeypatch):
+    p = _bracket(tmp_path, "GRBG", EXPOSURES[:1])[0]
+    fr = read_raw(p, mmap=True)
+    key = ("Canon", fr.model, W, H, b"II", tuple(CFA_PATTERNS["GRBG"]))
+    assert raw_mod._DNG_VERIFIED[key] is True  # checked against LibRaw once, and agreed
+    monkeypatch.setitem(raw_mod._DNG_VERIFIED, key, False)
+    again = read_raw(p, mmap=True)
+    assert not _is_mapped(again.mosaic) and again.mosaic.flags.writeable  # LibRaw decoded it
+    np.testing.assert_array_equal(again.mosaic, fr.mosaic)
