@@ -334,15 +334,20 @@ def measure_exposure_ratios(stack: np.ndarray, black, white, scale, *, tolerance
     """
     frames = _as_frames(stack)
     black, white, scale = _check_inputs(frames, black, white, scale)
-    f, (h, w) = len(frames), frames[0].shape
+    f, h = len(frames), frames[0].shape[0]
     order = [int(i) for i in np.argsort(scale, kind="stable")]
     rows = _sample_rows(h, max_rows)
 
     def frame_y(i: int) -> np.ndarray:
         sub = frames[i][rows].astype(np.float32)
         _release_mapped(frames[i])
-        bl = _tile(black[i], sub.shape[0], w).astype(np.float32)
-        return (sub - bl) / np.float32(white[i] - black[i].mean())
+        # minus the black of each CFA position, in place on the four site lattices (the same
+        # float32 differences as with a tiled black image, without making one)
+        for dy in (0, 1):
+            for dx in (0, 1):
+                sub[dy::2, dx::2] -= np.float32(black[i][dy, dx])
+        sub /= np.float32(white[i] - black[i].mean())
+        return sub
 
     ys = _map(frame_y, order, threads)
 
