@@ -5,17 +5,19 @@
     [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
 
 Files are opened only here (and in the CLI); every numeric step is a function over arrays.
-The bracket is decoded into one preallocated (F, H, W) uint16 stack, the merged mosaic
-replaces it (the stack is released before demosaicing), and the image is demosaiced and
-colour-converted into a planar (3, H, W) float32 buffer that the EXR writer takes without a
-copy: peak memory ≈ raw bracket + 4 bytes/pixel × 4 (see docs/hdr.md). Every stage uses the
-cores through threads (``threads=``; numpy, OpenCV and LibRaw release the GIL): frames are
-decoded in parallel, the merge and the demosaic run over bands of rows, and the result does
-not depend on the number of threads.
+:func:`hdr_from_files` maps the bracket's frames (``load_bracket(mmap=True)``: plain
+uncompressed DNGs are memory maps of their strips, no decode and no copy; other RAW files
+are decoded by LibRaw), the merge reads them chunk by chunk and drops each chunk's pages
+once merged, and the image is demosaiced and colour-converted into a planar (3, H, W)
+float32 buffer that the EXR writer takes without a copy: peak memory ≈ 4 bytes/pixel × 5
+plus the rows in flight (see docs/hdr.md). Every stage uses the cores through threads
+(``threads=``; numpy, OpenCV and LibRaw release the GIL): frames are decoded in parallel,
+the estimates run per frame, the merge and the demosaic over bands of rows, and the result
+does not depend on the number of threads. ``timings`` has wall and CPU seconds per stage.
 
 Public objects
 --------------
-- :func:`load_bracket` → (stack, [RawFrame]); :func:`check_bracket`
+- :func:`load_bracket` → (stack or mapped mosaics, [RawFrame]); :func:`check_bracket`
 - :func:`merge_bracket` → :class:`HdrImage`; :func:`hdr_attributes`
 - :func:`write_hdr`, :func:`hdr_from_files` (one call: files → EXR → summary dict)
 - :func:`ratio_warnings` — what the exposure-ratio check could not verify

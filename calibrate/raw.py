@@ -24,6 +24,13 @@ What is read, and from where (docs/hdr.md, "The pipeline"):
   every one of them can be overridden (session manifest, command line);
 - **ND transmittance** and **rig gain** are not in the file: they come from the rig.
 
+A plain uncompressed DNG (:func:`_dng_layout`: the mosaic itself in IFD 0, 16-bit samples in
+contiguous strips, 2×2 R/G/B CFA, integer black levels, one white level, none of the tags that
+make LibRaw change the data) is read without LibRaw: the strips are memory-mapped (``mmap=True``:
+a read-only view, no copy) or copied once, the levels and CFA come from its DNG tags. The first
+such file of each camera and layout in a process is decoded by LibRaw too and must agree exactly,
+else LibRaw decodes them all (``_DNG_VERIFIED``).
+
 Public objects
 --------------
 - :func:`read_raw` → :class:`RawFrame`; :func:`read_exif` (exact rationals)
