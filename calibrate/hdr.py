@@ -5,17 +5,19 @@
     [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
 
 Files are opened only here (and in the CLI); every numeric step is a function over arrays.
-The bracket is decoded into one preallocated (F, H, W) uint16 stack, the merged mosaic
-replaces it (the stack is released before demosaicing), and the image is demosaiced and
-colour-converted into a planar (3, H, W) float32 buffer that the EXR writer takes without a
-copy: peak memory ≈ raw bracket + 4 bytes/pixel × 4 (see docs/hdr.md). Every stage uses the
-cores through threads (``threads=``; numpy, OpenCV and LibRaw release the GIL): frames are
-decoded in parallel, the merge and the demosaic run over bands of rows, and the result does
-not depend on the number of threads.
+:func:`hdr_from_files` maps the bracket's frames (``load_bracket(mmap=True)``: plain
+uncompressed DNGs are memory maps of their strips, no decode and no copy; other RAW files
+are decoded by LibRaw), the merge reads them chunk by chunk and drops each chunk's pages
+once merged, and the image is demosaiced and colour-converted into a planar (3, H, W)
+float32 buffer that the EXR writer takes without a copy: peak memory ≈ 4 bytes/pixel × 5
+plus the rows in flight (see docs/hdr.md). Every stage uses the cores through threads
+(``threads=``; numpy, OpenCV and LibRaw release the GIL): frames are decoded in parallel,
+the estimates run per frame, the merge and the demosaic over bands of rows, and the result
+does not depend on the number of threads. ``timings`` has wall and CPU seconds per stage.
 
 Public objects
 --------------
-- :func:`load_bracket` → (stack, [RawFrame]); :func:`check_bracket`
+- :func:`load_bracket` → (stack or mapped mosaics, [RawFrame]); :func:`check_bracket`
 - :func:`merge_bracket` → :class:`HdrImage`; :func:`hdr_attributes`
 - :func:`write_hdr`, :func:`hdr_from_files` (one call: files → EXR → summary dict)
 - :func:`ratio_warnings` — what the exposure-ratio check could not verify
@@ -50,6 +52,14 @@ DEMOSAIC_ROWS = 128
 
 DEMOSAIC = ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition, Cok 1987 "
             "(bilinear colour-ratio interpolation)")
+
+
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process so far, every thread included."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
 
 
 @dataclass
@@ -99,8 +109,9 @@ def check_bracket(frames: Sequence[RawFrame]) -> None:
 
 def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict] | None = None,
                  progress: Callable[[int], None] | None = None,
-                 threads: int | None = None) -> tuple[np.ndarray, list[RawFrame]]:
-    """Decode a bracket into one preallocated (F, H, W) uint16 stack.
+                 threads: int | None = None, mmap: bool = False) -> tuple[Any, list[RawFrame]]:
+    """Decode a bracket into one preallocated (F, H, W) uint16 stack (or, with ``mmap``, a
+    list of F read-only mosaics mapped from the files).
 
     Parameters
     ----------
@@ -122,10 +133,15 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
     overrides = list(overrides) if overrides is not None else [{}] * len(paths)
     if len(overrides) != len(paths):
         raise MergeError(f"{len(overrides)} per-frame settings for {len(paths)} RAW files")
-    first = read_raw(paths[0], **overrides[0])
-    stack = np.empty((len(paths),) + first.shape, np.uint16)
-    stack[0] = first.mosaic
-    frames = [first.with_(mosaic=stack[0])]
+    first = read_raw(paths[0], mmap=mmap, **overrides[0])
+    stack: Any
+    if mmap:
+        stack = [first.mosaic] + [None] * (len(paths) - 1)
+        frames = [first]
+    else:
+        stack = np.empty((len(paths),) + first.shape, np.uint16)
+        stack[0] = first.mosaic
+        frames = [first.with_(mosaic=stack[0])]
     del first
     if progress:
         progress(1)
@@ -138,7 +154,15 @@ def load_bracket(paths: Sequence[str | os.PathLike], *, overrides: Sequence[dict
             return MergeError(f"mixed cameras in one bracket: {paths[0]} is {frames[0].camera!r}, "
                               f"{paths[i]} is {other!r}")
         try:
-            fr = read_raw(paths[i], into=stack[i], **overrides[i])
+            if mmap:
+                fr = read_raw(paths[i], mmap=True, **overrides[i])
+                if fr.shape != frames[0].shape:
+                    return MergeError(f"mixed image sizes in one bracket: {paths[0]} is "
+                                      f"{frames[0].shape[1]}×{frames[0].shape[0]}, {paths[i]} is "
+                                      f"{fr.shape[1]}×{fr.shape[0]}")
+                stack[i] = fr.mosaic
+            else:
+                fr = read_raw(paths[i], into=stack[i], **overrides[i])
         except RawError as exc:
             if str(exc).startswith("mixed image sizes"):
                 return MergeError(str(exc))
@@ -202,10 +226,11 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
 
     Parameters
     ----------
-    stack, frames : from :func:`load_bracket`. Pass ``stack`` as a one-element list
-        ``[stack]`` (keeping no other reference to it, nor frames whose ``mosaic`` views it)
-        and the list is emptied after the merge, so the raw bracket is freed before the
-        demosaic allocates the output (what :func:`hdr_from_files` does).
+    stack, frames : from :func:`load_bracket` (a stack or a list of mosaics). Pass ``stack``
+        as a one-element list ``[stack]`` (keeping no other reference to it, nor frames whose
+        ``mosaic`` views it) and the list is emptied after the merge, so the raw bracket is
+        freed (or unmapped) before the demosaic allocates the output (what
+        :func:`hdr_from_files` does).
     noise : NoiseModel, optional — estimated from the data when None
     weighting_function : injectable weights (see :mod:`calibrate.merge`)
     ratio_tolerance : relative metadata/measured disagreement that triggers a correction
@@ -229,17 +254,20 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     black = np.stack([f.black for f in frames])
     white = np.array([f.white for f in frames])
     scale = np.array([f.scale() for f in frames])
-    t0 = time.perf_counter()
-    arr = stack[0] if isinstance(stack, list) else stack
+    t0, c0 = time.perf_counter(), _cpu_s()
+    # a one-element holder [stack] (emptied below), else the stack itself
+    holder = isinstance(stack, list) and len(stack) == 1 and (
+        isinstance(stack[0], (list, tuple)) or getattr(stack[0], "ndim", 0) == 3)
+    arr = stack[0] if holder else stack
     res = merge_mosaic(arr, black, white, scale, noise=noise,
                        weighting_function=weighting_function, check_ratios=check_ratios,
                        ratio_tolerance=ratio_tolerance, flat=flat, clip_fill=clip_fill,
                        threads=threads)
-    timings["merge_s"] = time.perf_counter() - t0
+    timings["merge_s"], timings["merge_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     del arr
-    if isinstance(stack, list):
+    if holder:
         stack.clear()  # the last reference: the raw bracket is freed here
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_s()
     h, w = res.mosaic.shape
     planes = np.empty((3, h, w), np.float32)
     _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
@@ -251,14 +279,17 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
         # convert camera → Rec.709 plane by plane, straight into the output planes
         r1 = min(h, r0 + DEMOSAIC_ROWS)
         cam = hue_planes(res.mosaic, cfa0, r0, r1)
+        tmp = np.empty_like(cam[0])  # one scratch plane: no temporary per product
         for c in range(3):
             dst = planes[c, r0:r1]
             np.multiply(cam[0], m[c, 0], out=dst)
-            dst += cam[1] * m[c, 1]
-            dst += cam[2] * m[c, 2]
+            np.multiply(cam[1], m[c, 1], out=tmp)
+            dst += tmp
+            np.multiply(cam[2], m[c, 2], out=tmp)
+            dst += tmp
 
     _map(band, range(0, h, DEMOSAIC_ROWS), threads)
-    timings["demosaic_color_s"] = time.perf_counter() - t0
+    timings["demosaic_color_s"], timings["demosaic_color_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     res.mosaic = None  # type: ignore[assignment]  # released: the planes hold the image
     if camera is not None and getattr(camera, "dist", None) is not None and np.any(camera.dist):
         import cv2
@@ -377,9 +408,10 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     parallel threads; the output does not depend on it. ``compression``: see :func:`write_hdr`.
     """
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    stack, frames = load_bracket(paths, overrides=overrides, progress=progress, threads=threads)
-    timings["decode_s"] = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), _cpu_s()
+    stack, frames = load_bracket(paths, overrides=overrides, progress=progress, threads=threads,
+                                 mmap=True)
+    timings["decode_s"], timings["decode_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     # keep the metadata, drop the views into the stack, hand the stack over to be freed
     frames = [f.with_(mosaic=np.broadcast_to(np.uint16(0), f.shape)) for f in frames]
     holder = [stack]
@@ -388,9 +420,9 @@ def hdr_from_files(paths: Sequence[str | os.PathLike], out: str | os.PathLike | 
     hdr = merge_bracket(holder, frames, timings=timings, threads=threads, **merge_kw)
     colour_notes = colour.apply_hdr(hdr) if colour is not None else []
     if out is not None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         write_hdr(out, hdr, half=half, compression=compression)
-        timings["write_s"] = time.perf_counter() - t0
+        timings["write_s"], timings["write_cpu_s"] = time.perf_counter() - t0, _cpu_s() - c0
     r = hdr.merge.ratios
     return {
         "output": str(out) if out is not None else None,
