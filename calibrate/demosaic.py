@@ -291,3 +291,314 @@ def _malvar_green(sub: np.ndarray, c: np.ndarray, clamp: bool) -> np.ndarray:
                 v = np.minimum(np.maximum(v, lo), hi)
             g[dy::2, dx::2] = v
     return g
+
+
+# --------------------------------------------------------------------------------------------
+# Menon 2007 (DDFAPD) in the log domain — the default since issue 15 (docs/hdr.md)
+
+#: the log offset, as a fraction of the mosaic's median positive value (:func:`log_offset`)
+LOG_OFFSET = 1e-3
+#: rows (and columns) of context each side of a chunk :func:`menon_planes` reads: the
+#: directional green (2) + its classifier (2 + 2) + R/B (2) + the refining step (3), rounded up
+#: to an even count (keeps the CFA phase)
+MENON_PAD = 12  # (+1 to start on an R photosite)
+#: the local contrast (max / min of the same-colour photosites in the 5×5 block) above which a
+#: value is clamped to its 3×3 same-colour neighbours' range (HDR edges: the sun, its mirror)
+HDR_CONTRAST = 4.0
+#: the soft green decision's ε (log units, so dimensionless): ``w = 1 / (d + ε)²``
+SOFT_EPS = 1e-2
+
+_H5 = np.array([[-0.25, 0.5, 0.5, 0.5, -0.25]], np.float32)  # Menon's h0 + h1 (Hamilton–Adams)
+_DK = np.array([[0, 0, 1, 0, 1], [0, 0, 0, 1, 0], [0, 0, 3, 0, 3], [0, 0, 0, 1, 0], [0, 0, 1, 0, 1]],
+               np.float32)  # the classifier's window (Menon 2007 eq. 6, as colour-demosaicing)
+_KB = np.array([[0.5, 0, 0.5]], np.float32)
+_F3 = np.full((1, 3), 1 / 3, np.float32)
+
+
+def log_offset(mosaic: np.ndarray) -> float:
+    """The offset ``c`` of :func:`menon_planes`' log domain, ``log(x + c)``: :data:`LOG_OFFSET` ×
+    the median of the mosaic's positive photosites (a strided sample). It scales with the image,
+    so the method stays exactly scale-equivariant, and it keeps photosites at or below the
+    noise floor (≤ 0 after the black level) from dominating the log. Compute it once per image
+    and pass it to every chunk (chunks then tile the image exactly)."""
+    m = np.asarray(mosaic)
+    step = max(1, int(np.sqrt(m.size / 262144)))
+    s = m[::step, ::step]
+    s = s[np.isfinite(s) & (s > 0)]
+    return float(LOG_OFFSET * np.median(s)) if s.size else 1.0
+
+
+def _shifter(X: np.ndarray):
+    """``sh(di, dj)[i, j] = X[i + di, j + dj]`` (|di|, |dj| ≤ 1; edges replicated): views."""
+    import cv2
+
+    h2, w2 = X.shape
+    Xp = cv2.copyMakeBorder(X, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    return lambda di, dj: Xp[1 + di:1 + di + h2, 1 + dj:1 + dj + w2]
+
+
+def _blend(GH: np.ndarray, GV: np.ndarray, dH: np.ndarray, dV: np.ndarray, e: np.float32) -> np.ndarray:
+    """``(wH GH + wV GV) / (wH + wV)`` with ``w = 1 / (d + e)²``."""
+    a, b = dV + e, dH + e
+    a *= a
+    b *= b
+    wh = a / (a + b)
+    return GV + wh * (GH - GV)
+
+
+def _menon_rggb(R, Gr, Gb, B):
+    """Menon, Andriani & Calvagno 2007 on the four quarter-resolution site planes of an RGGB
+    mosaic (R at (2i, 2j), Gr at (2i, 2j+1), Gb at (2i+1, 2j), B at (2i+1, 2j+1)).
+
+    The arithmetic of ``colour_demosaicing.demosaicing_CFA_Bayer_Menon2007`` (directional
+    green with Hamilton–Adams filters, the classifier of colour-difference gradients over
+    Menon's 5×5 window, R/B by colour differences along the chosen direction, the refining
+    step), written on site planes: every full-resolution neighbour is a shifted site plane,
+    so each step costs one pass over the photosites that need it instead of a masked pass
+    over the whole image (tests/test_demosaic.py checks it against the full-resolution
+    formulation). Returns the 8 interpolated planes: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R.
+    """
+    r, gr, gb, b = (_shifter(x) for x in (R, Gr, Gb, B))
+    q, h = np.float32(0.25), np.float32(0.5)
+    # directional green at R (2i, 2j) and B (2i+1, 2j+1): 0.5(G left + right) + 0.5 X − 0.25(X ± 2)
+    GHR = h * (gr(0, -1) + Gr + R) - q * (r(0, -1) + r(0, 1))
+    GVR = h * (gb(-1, 0) + Gb + R) - q * (r(-1, 0) + r(1, 0))
+    GHB = h * (Gb + gb(0, 1) + B) - q * (b(0, -1) + b(0, 1))
+    GVB = h * (Gr + gr(1, 0) + B) - q * (b(-1, 0) + b(1, 0))
+    # colour differences, their gradients two photosites apart, the classifier's sums
+    ch_r, cv_r, ch_b, cv_b = (_shifter(x) for x in (R - GHR, R - GVR, B - GHB, B - GVB))
+    DHR, DVR = np.abs(ch_r(0, 0) - ch_r(0, 1)), np.abs(cv_r(0, 0) - cv_r(1, 0))
+    DHB, DVB = np.abs(ch_b(0, 0) - ch_b(0, 1)), np.abs(cv_b(0, 0) - cv_b(1, 0))
+    dhr, dvr, dhb, dvb = (_shifter(x) for x in (DHR, DVR, DHB, DVB))
+    three = np.float32(3)
+    # d_H(y, x) = 3[D(y, x) + D(y, x−2)] + D(y±2, x) + D(y±2, x−2) + D(y±1, x−1), d_V its transpose
+    dVR = three * (DVR + dvr(-1, 0)) + dvr(0, -1) + dvr(0, 1) + dvr(-1, -1) + dvr(-1, 1) + dvb(-1, -1) + dvb(-1, 0)
+    dHR = three * (DHR + dhr(0, -1)) + dhr(-1, 0) + dhr(1, 0) + dhr(-1, -1) + dhr(1, -1) + dhb(-1, -1) + dhb(0, -1)
+    dVB = three * (DVB + dvb(-1, 0)) + dvb(0, -1) + dvb(0, 1) + dvb(-1, -1) + dvb(-1, 1) + dvr(0, 0) + dvr(0, 1)
+    dHB = three * (DHB + dhb(0, -1)) + dhb(-1, 0) + dhb(1, 0) + dhb(-1, -1) + dhb(1, -1) + dhr(0, 0) + dhr(1, 0)
+    del ch_r, cv_r, ch_b, cv_b, dhr, dvr, dhb, dvb, DHR, DVR, DHB, DVB
+    MR, MB = dVR >= dHR, dVB >= dHB  # True: horizontal (Menon's hard decision, for R and B)
+    # green: the two directional estimates weighted by the inverse square of their classifier
+    # sums (a soft decision, as GBTF: Pekkucuksen & Altunbasak 2010) — the hard decision's
+    # 1D estimate is noisier than a 2D one where neither direction dominates
+    e = np.float32(SOFT_EPS)
+    GR = _blend(GHR, GVR, dHR, dVR, e)
+    GB = _blend(GHB, GVB, dHB, dVB, e)
+    del GHR, GVR, GHB, GVB
+    # R, B at the green sites: G + the mean colour difference of the two same-colour neighbours
+    cr, cb = _shifter(R - GR), _shifter(B - GB)
+    R_gr = Gr + h * (cr(0, 0) + cr(0, 1))
+    R_gb = Gb + h * (cr(0, 0) + cr(1, 0))
+    B_gb = Gb + h * (cb(0, -1) + cb(0, 0))
+    B_gr = Gr + h * (cb(-1, 0) + cb(0, 0))
+    # R at B, B at R: along the classifier's direction, through the green sites' R − B
+    dgr, dgb = _shifter(R_gr - B_gr), _shifter(R_gb - B_gb)
+    R_b = B + h * np.where(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0))
+    B_r = R - h * np.where(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0))
+    # the refining step: green at R and B from the mean of R − G (B − G) along the direction
+    third = np.float32(1 / 3)
+    rgr, rgb_, bgr, bgb = (_shifter(x) for x in (R_gr - Gr, R_gb - Gb, B_gr - Gr, B_gb - Gb))
+    GRn = R - third * ((R - GR) + np.where(MR, rgr(0, -1) + rgr(0, 0), rgb_(-1, 0) + rgb_(0, 0)))
+    GBn = B - third * ((B - GB) + np.where(MB, bgb(0, 0) + bgb(0, 1), bgr(0, 0) + bgr(1, 0)))
+    del rgr, rgb_, bgr, bgb, cr, cb, dgr, dgb
+    cr, cb = _shifter(R - GRn), _shifter(B - GBn)
+    R_gb = Gb + h * (cr(0, 0) + cr(1, 0))
+    R_gr = Gr + h * (cr(0, 0) + cr(0, 1))
+    B_gr = Gr + h * (cb(-1, 0) + cb(0, 0))
+    B_gb = Gb + h * (cb(0, -1) + cb(0, 0))
+    # R − B at the green sites (refined) and at B (R) sites (before this update)
+    dgr, dgb = _shifter(R_gr - B_gr), _shifter(R_gb - B_gb)
+    R_bn = B + third * ((R_b - B) + np.where(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0)))
+    B_rn = R - third * ((R - B_r) + np.where(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0)))
+    return GRn, GBn, R_gr, R_gb, R_bn, B_gr, B_gb, B_rn
+
+
+def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | None = None,
+                 clamp: bool = True) -> np.ndarray:
+    """Rows ``r0:r1`` of :func:`demosaic_Menon2007_log` as (3, r1 − r0, W) float32 planes R, G, B.
+
+    Reads rows ``r0 − 13 … r1 + 13`` of ``mosaic`` (:data:`MENON_PAD`; clipped to the image,
+    borders reflected about the edge photosite), so chunks computed independently — e.g. in
+    parallel threads: OpenCV and numpy release the GIL — tile the image exactly, given the
+    same ``offset`` (:func:`log_offset` of the whole mosaic: compute it once and pass it; when
+    None it is computed here from the whole ``mosaic``). ``cfa`` is the tile at row 0.
+    """
+    import cv2
+
+    m = mosaic
+    h, w = m.shape
+    if offset is None:
+        offset = log_offset(m)
+    c = np.asarray(cfa, np.uint8).reshape(2, 2)
+    (ry, rx), = [(y, x) for y in (0, 1) for x in (0, 1) if c[y, x] == 0]
+    n = r1 - r0
+    pad = MENON_PAD
+    # pad so that the padded chunk starts on an R photosite and has even sides
+    top, left = pad + (r0 - ry) % 2, pad + rx
+    bot, right = pad + (top + n + pad) % 2, pad + (left + w + pad) % 2
+    a0, a1 = max(0, r0 - top), min(h, r1 + bot)
+    P = cv2.copyMakeBorder(np.ascontiguousarray(m[a0:a1], dtype=np.float32), top - (r0 - a0),
+                           bot - (a1 - r1), left, right, cv2.BORDER_REFLECT_101)
+    off = np.float32(offset)
+    L = P + off
+    np.maximum(L, off * np.float32(1e-3), out=L)
+    np.log(L, out=L)
+    sites = {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}  # RGGB phase → colour
+    Lp = {k: np.ascontiguousarray(L[k[0]::2, k[1]::2]) for k in sites}
+    del L
+    GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
+    interp = {(1, (0, 0)): GR, (1, (1, 1)): GB, (0, (0, 1)): R_gr, (0, (1, 0)): R_gb, (0, (1, 1)): R_b,
+              (2, (0, 1)): B_gr, (2, (1, 0)): B_gb, (2, (0, 0)): B_r}
+    lin = {k: P[k[0]::2, k[1]::2] for k in sites}
+    if clamp:
+        # a cheap superset of the clamp's contrast test (any colour, 7×7): most chunks hold no
+        # HDR edge and skip the per-plane test
+        k7 = np.ones((7, 7), np.uint8)
+        clamp = bool(np.any(cv2.dilate(P, k7) > np.float32(HDR_CONTRAST) * np.maximum(cv2.erode(P, k7), 0)))
+    res = np.empty((3, n, w), np.float32)
+    for (col, ph), v in interp.items():
+        np.exp(v, out=v)
+        v -= off
+        np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
+        if clamp:
+            _clamp_hdr(v, _neighbours(lin, col, ph))
+        _put(res[col], v, ph, top, left)
+    for ph, col in sites.items():
+        _put(res[col], lin[ph], ph, top, left)
+    return res
+
+
+def _put(dst: np.ndarray, plane: np.ndarray, ph: tuple[int, int], top: int, left: int) -> None:
+    """Write the site plane of phase ``ph`` (of the padded chunk) into its photosites of ``dst``."""
+    n, w = dst.shape
+    s, t = (ph[0] - top) % 2, (ph[1] - left) % 2
+    i0, j0 = (s + top) // 2, (t + left) // 2
+    dst[s::2, t::2] = plane[i0:i0 + (n - s + 1) // 2, j0:j0 + (w - t + 1) // 2]
+
+
+#: for colour → phase of an RGGB chunk: the same-colour photosites in its 3×3 neighbourhood,
+#: as (site phase, di, dj) with the neighbour at site-plane index (i + di, j + dj)
+_NEIGHBOURS = {
+    (0, (0, 1)): [((0, 0), 0, 0), ((0, 0), 0, 1)],
+    (0, (1, 0)): [((0, 0), 0, 0), ((0, 0), 1, 0)],
+    (0, (1, 1)): [((0, 0), 0, 0), ((0, 0), 0, 1), ((0, 0), 1, 0), ((0, 0), 1, 1)],
+    (1, (0, 0)): [((0, 1), 0, -1), ((0, 1), 0, 0), ((1, 0), -1, 0), ((1, 0), 0, 0)],
+    (1, (1, 1)): [((1, 0), 0, 0), ((1, 0), 0, 1), ((0, 1), 0, 0), ((0, 1), 1, 0)],
+    (2, (0, 1)): [((1, 1), -1, 0), ((1, 1), 0, 0)],
+    (2, (1, 0)): [((1, 1), 0, -1), ((1, 1), 0, 0)],
+    (2, (0, 0)): [((1, 1), -1, -1), ((1, 1), -1, 0), ((1, 1), 0, -1), ((1, 1), 0, 0)],
+}
+
+
+def _neighbours(lin: dict, col: int, ph: tuple[int, int]) -> list[np.ndarray]:
+    sh = {k: _shifter(np.ascontiguousarray(v)) for k, v in lin.items()
+          if any(k == s for s, _, _ in _NEIGHBOURS[col, ph])}
+    return [sh[s](di, dj) for s, di, dj in _NEIGHBOURS[col, ph]]
+
+
+def _clamp_hdr(v: np.ndarray, nb: list[np.ndarray]) -> None:
+    """Clamp ``v`` in place to its same-colour 3×3 neighbours' range where the local contrast
+    (the range over the 3×3 block of those neighbourhoods, ≈ the 5×5 same-colour photosites)
+    exceeds :data:`HDR_CONTRAST`: at HDR edges (the sun disk, its mirror reflection), where the
+    log-domain interpolation could overshoot by the edge's contrast."""
+    import cv2
+
+    lo, hi = nb[0], nb[0]
+    for q in nb[1:]:
+        lo, hi = np.minimum(lo, q), np.maximum(hi, q)
+    k = np.ones((3, 3), np.uint8)
+    lo5 = cv2.erode(lo, k, borderType=cv2.BORDER_REPLICATE)
+    hi5 = cv2.dilate(hi, k, borderType=cv2.BORDER_REPLICATE)
+    hdr = hi5 > np.float32(HDR_CONTRAST) * np.maximum(lo5, np.float32(0))
+    np.copyto(v, np.minimum(np.maximum(v, lo), hi), where=hdr)
+
+
+def demosaic_Menon2007_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: bool = True,
+                           offset: float | None = None, threads: int | None = 1) -> np.ndarray:
+    """Menon 2007 (DDFAPD) in the log domain, with a soft green decision and the HDR clamp —
+    the default (:data:`DEFAULT_METHOD`, docs/hdr.md "Demosaicing").
+
+    The mosaic is demosaiced as ``log(x + c)`` (``c`` = :func:`log_offset`, 10⁻³ of the median
+    photosite), then ``exp(·) − c``: colour *differences* in the log domain are colour
+    *ratios*, so Menon's colour-difference interpolation becomes the constant-hue assumption
+    (texture = albedo × shading is multiplicative), and the method is exactly
+    scale-equivariant (``f(kx) = k f(x)`` up to the offset, which scales too) and can never
+    go negative. Where the local contrast exceeds :data:`HDR_CONTRAST` (the sun, its mirror
+    reflection, a shadow edge) each interpolated value is clamped to its 3×3 same-colour
+    neighbours' range, so a 10⁵ edge does not ring. Measured photosites are kept exactly.
+
+    Parameters
+    ----------
+    mosaic : (H, W) float32 — one value per photosite (linear, any range; HDR)
+    cfa : (2, 2) — colour of the top-left tile, 0 = R, 1 = G, 2 = B
+    rows : int — rows per chunk (:func:`menon_planes`)
+    clamp : bool — the HDR clamp
+    offset : float, optional — the log offset (default :func:`log_offset` of ``mosaic``)
+    threads : int, optional — chunks in parallel threads (1: serial; None: the cores)
+
+    Returns
+    -------
+    (H, W, 3) float32, channels R, G, B (camera colour)
+
+    References
+    ----------
+    - D. Menon, S. Andriani, G. Calvagno, "Demosaicing with directional filtering and a
+      posteriori decision", IEEE Trans. Image Processing 16(1), 2007, doi:10.1109/TIP.2006.884928.
+    - I. Pekkucuksen, Y. Altunbasak, "Gradient based threshold free color filter array
+      interpolation", ICIP 2010 (the soft directional weights).
+    """
+    m, c = _check(mosaic, cfa)
+    h, w = m.shape
+    off = log_offset(m) if offset is None else offset
+    out = np.empty((h, w, 3), np.float32)
+    rows = max(2, rows - rows % 2)
+
+    def band(r0: int) -> None:
+        r1 = min(h, r0 + rows)
+        planes = menon_planes(m, c, r0, r1, offset=off, clamp=clamp)
+        for col in range(3):
+            out[r0:r1, :, col] = planes[col]
+
+    from calibrate.merge import _map
+
+    _map(band, range(0, h, rows), threads)
+    return out
+
+
+#: demosaicing methods by name (``calibrate hdr --demosaic NAME``): whole-image functions
+#: ``f(mosaic, cfa) → (H, W, 3)``
+METHODS = {
+    "menon-log": demosaic_Menon2007_log,
+    "hue": demosaic_hue_Cok1987,
+    "malvar": demosaic_Malvar2004,
+    "bilinear": demosaic_bilinear,
+}
+#: the default method
+DEFAULT_METHOD = "menon-log"
+#: what each chunked method is, for the EXR header's ``demosaic`` attribute
+DESCRIPTIONS = {
+    "menon-log": ("Menon 2007 DDFAPD in the log domain (colour ratios), soft green decision, HDR clamp "
+                  f"above {HDR_CONTRAST:g}x local contrast"),
+    "hue": ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition, Cok 1987 "
+            "(bilinear colour-ratio interpolation)"),
+}
+
+
+def demosaic(mosaic: np.ndarray, cfa, method: str = DEFAULT_METHOD) -> np.ndarray:
+    """Demosaic with the named method (:data:`METHODS`) → (H, W, 3) float32 camera RGB."""
+    if method not in METHODS:
+        raise DemosaicError(f"unknown demosaicing method {method!r} (expected one of {', '.join(METHODS)})")
+    return METHODS[method](mosaic, cfa)
+
+
+def demosaic_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, method: str = DEFAULT_METHOD,
+                    offset: float | None = None) -> np.ndarray:
+    """Rows ``r0:r1`` as (3, r1 − r0, W) float32 planes with a chunked method ("menon-log":
+    :func:`menon_planes`, "hue": :func:`hue_planes`): the HDR pipeline's entry. Chunks are
+    independent (run them in parallel threads) and tile the image exactly; for "menon-log"
+    pass the same ``offset`` (:func:`log_offset` of the whole mosaic, computed once) to each."""
+    if method == "menon-log":
+        return menon_planes(mosaic, cfa, r0, r1, offset=offset)
+    if method == "hue":
+        return hue_planes(mosaic, cfa, r0, r1)
+    raise DemosaicError(f"demosaicing method {method!r} has no chunked form (expected menon-log or hue)")

@@ -95,19 +95,20 @@ def mosaic_radiance(world, shot: int) -> np.ndarray:
     return img
 
 
-def demosaiced_radiance(world, shot: int, radiance: np.ndarray | None = None) -> np.ndarray:
+def demosaiced_radiance(world, shot: int, radiance: np.ndarray | None = None,
+                        method: str | None = None) -> np.ndarray:
     """The shot's true radiance (or ``radiance``) as the structure sensor's CFA samples it (its
-    colour matrix, no noise, no clipping) and calibrate demosaics it
-    (:func:`calibrate.demosaic.demosaic_hue_Cok1987`, then camera → Rec.709): the demosaicing
-    error alone."""
+    colour matrix, no noise, no clipping) and calibrate demosaics it (``method``, default
+    :data:`calibrate.demosaic.DEFAULT_METHOD`, the one ``calibrate hdr`` uses; then camera →
+    Rec.709): the demosaicing error alone."""
     from calibrate.color import apply_matrix, camera_to_rec709
-    from calibrate.demosaic import demosaic_hue_Cok1987
+    from calibrate.demosaic import DEFAULT_METHOD, demosaic
 
     sensor = world.sensor("structure")
     if radiance is None:
         radiance = world.radiance("structure", shot)
     mosaic = sensor.camera_signal(radiance).astype(np.float32)
-    rgb = demosaic_hue_Cok1987(mosaic, sensor.cfa_colors).astype(np.float32)
+    rgb = demosaic(mosaic, sensor.cfa_colors, method or DEFAULT_METHOD).astype(np.float32)
     apply_matrix(rgb, camera_to_rec709(sensor.color_matrix).astype(np.float32), out=rgb)
     return rgb
 
