@@ -299,14 +299,16 @@ def _malvar_green(sub: np.ndarray, c: np.ndarray, clamp: bool) -> np.ndarray:
 #: the log offset, as a fraction of the mosaic's median positive value (:func:`log_offset`)
 LOG_OFFSET = 1e-3
 #: rows (and columns) of context each side of a chunk :func:`menon_planes` reads: the
-#: directional green (2) + its classifier (2 + 2) + R/B (2) + the refining step (3), rounded up
-#: to an even count (keeps the CFA phase)
-MENON_PAD = 12  # (+1 to start on an R photosite)
+#: directional green (2) + its classifier (2 + 2) + R/B (2) + 3 per refining pass, rounded up
+MENON_PAD = 16  # (+1 to start on an R photosite)
 #: the local contrast (max / min of the same-colour photosites in the 5×5 block) above which a
 #: value is clamped to its 3×3 same-colour neighbours' range (HDR edges: the sun, its mirror)
 HDR_CONTRAST = 4.0
 #: the soft green decision's ε (log units, so dimensionless): ``w = 1 / (d + ε)²``
 SOFT_EPS = 1e-2
+#: passes of Menon's refining step (2: each pass re-imposes locally constant colour ratios;
+#: the second gains ≈ 6 % in error on the demo's photos and is neutral on real HDR images)
+REFINE_PASSES = 2
 
 _H5 = np.array([[-0.25, 0.5, 0.5, 0.5, -0.25]], np.float32)  # Menon's h0 + h1 (Hamilton–Adams)
 _DK = np.array([[0, 0, 1, 0, 1], [0, 0, 0, 1, 0], [0, 0, 3, 0, 3], [0, 0, 0, 1, 0], [0, 0, 1, 0, 1]],
@@ -346,6 +348,15 @@ def _blend(GH: np.ndarray, GV: np.ndarray, dH: np.ndarray, dV: np.ndarray, e: np
     return GV + wh * (GH - GV)
 
 
+def _sel(mf: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.where(mf, a, b)`` for a 0/1 float mask and finite values: ``b + mf (a − b)`` (exact
+    for 0/1; several times faster than ``np.where`` here)."""
+    d = a - b
+    d *= mf
+    d += b
+    return d
+
+
 def _menon_rggb(R, Gr, Gb, B):
     """Menon, Andriani & Calvagno 2007 on the four quarter-resolution site planes of an RGGB
     mosaic (R at (2i, 2j), Gr at (2i, 2j+1), Gb at (2i+1, 2j), B at (2i+1, 2j+1)).
@@ -377,7 +388,8 @@ def _menon_rggb(R, Gr, Gb, B):
     dVB = three * (DVB + dvb(-1, 0)) + dvb(0, -1) + dvb(0, 1) + dvb(-1, -1) + dvb(-1, 1) + dvr(0, 0) + dvr(0, 1)
     dHB = three * (DHB + dhb(0, -1)) + dhb(-1, 0) + dhb(1, 0) + dhb(-1, -1) + dhb(1, -1) + dhr(0, 0) + dhr(1, 0)
     del ch_r, cv_r, ch_b, cv_b, dhr, dvr, dhb, dvb, DHR, DVR, DHB, DVB
-    MR, MB = dVR >= dHR, dVB >= dHB  # True: horizontal (Menon's hard decision, for R and B)
+    # 1: horizontal (Menon's hard decision, for R and B), as float masks (_sel)
+    MR, MB = (dVR >= dHR).astype(np.float32), (dVB >= dHB).astype(np.float32)
     # green: the two directional estimates weighted by the inverse square of their classifier
     # sums (a soft decision, as GBTF: Pekkucuksen & Altunbasak 2010) — the hard decision's
     # 1D estimate is noisier than a 2D one where neither direction dominates
@@ -393,24 +405,27 @@ def _menon_rggb(R, Gr, Gb, B):
     B_gr = Gr + h * (cb(-1, 0) + cb(0, 0))
     # R at B, B at R: along the classifier's direction, through the green sites' R − B
     dgr, dgb = _shifter(R_gr - B_gr), _shifter(R_gb - B_gb)
-    R_b = B + h * np.where(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0))
-    B_r = R - h * np.where(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0))
-    # the refining step: green at R and B from the mean of R − G (B − G) along the direction
+    R_b = B + h * _sel(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0))
+    B_r = R - h * _sel(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0))
+    del cr, cb, dgr, dgb
     third = np.float32(1 / 3)
-    rgr, rgb_, bgr, bgb = (_shifter(x) for x in (R_gr - Gr, R_gb - Gb, B_gr - Gr, B_gb - Gb))
-    GRn = R - third * ((R - GR) + np.where(MR, rgr(0, -1) + rgr(0, 0), rgb_(-1, 0) + rgb_(0, 0)))
-    GBn = B - third * ((B - GB) + np.where(MB, bgb(0, 0) + bgb(0, 1), bgr(0, 0) + bgr(1, 0)))
-    del rgr, rgb_, bgr, bgb, cr, cb, dgr, dgb
-    cr, cb = _shifter(R - GRn), _shifter(B - GBn)
-    R_gb = Gb + h * (cr(0, 0) + cr(1, 0))
-    R_gr = Gr + h * (cr(0, 0) + cr(0, 1))
-    B_gr = Gr + h * (cb(-1, 0) + cb(0, 0))
-    B_gb = Gb + h * (cb(0, -1) + cb(0, 0))
-    # R − B at the green sites (refined) and at B (R) sites (before this update)
-    dgr, dgb = _shifter(R_gr - B_gr), _shifter(R_gb - B_gb)
-    R_bn = B + third * ((R_b - B) + np.where(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0)))
-    B_rn = R - third * ((R - B_r) + np.where(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0)))
-    return GRn, GBn, R_gr, R_gb, R_bn, B_gr, B_gb, B_rn
+    for _ in range(REFINE_PASSES):
+        # the refining step: green at R and B from the mean of R − G (B − G) along the direction
+        rgr, rgb_, bgr, bgb = (_shifter(x) for x in (R_gr - Gr, R_gb - Gb, B_gr - Gr, B_gb - Gb))
+        GR = R - third * ((R - GR) + _sel(MR, rgr(0, -1) + rgr(0, 0), rgb_(-1, 0) + rgb_(0, 0)))
+        GB = B - third * ((B - GB) + _sel(MB, bgb(0, 0) + bgb(0, 1), bgr(0, 0) + bgr(1, 0)))
+        del rgr, rgb_, bgr, bgb
+        cr, cb = _shifter(R - GR), _shifter(B - GB)
+        R_gb = Gb + h * (cr(0, 0) + cr(1, 0))
+        R_gr = Gr + h * (cr(0, 0) + cr(0, 1))
+        B_gr = Gr + h * (cb(-1, 0) + cb(0, 0))
+        B_gb = Gb + h * (cb(0, -1) + cb(0, 0))
+        # R − B at the green sites (refined) and at B (R) sites (before this update)
+        dgr, dgb = _shifter(R_gr - B_gr), _shifter(R_gb - B_gb)
+        R_b = B + third * ((R_b - B) + _sel(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0)))
+        B_r = R - third * ((R - B_r) + _sel(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0)))
+        del cr, cb, dgr, dgb
+    return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
 
 def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | None = None,
@@ -442,7 +457,7 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
     off = np.float32(offset)
     L = P + off
     np.maximum(L, off * np.float32(1e-3), out=L)
-    np.log(L, out=L)
+    cv2.log(L, L)  # OpenCV's SIMD log/exp: ~5× numpy's float32 ones here
     sites = {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}  # RGGB phase → colour
     Lp = {k: np.ascontiguousarray(L[k[0]::2, k[1]::2]) for k in sites}
     del L
@@ -451,17 +466,24 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
               (2, (0, 1)): B_gr, (2, (1, 0)): B_gb, (2, (0, 0)): B_r}
     lin = {k: P[k[0]::2, k[1]::2] for k in sites}
     if clamp:
-        # a cheap superset of the clamp's contrast test (any colour, 7×7): most chunks hold no
-        # HDR edge and skip the per-plane test
-        k7 = np.ones((7, 7), np.uint8)
-        clamp = bool(np.any(cv2.dilate(P, k7) > np.float32(HDR_CONTRAST) * np.maximum(cv2.erode(P, k7), 0)))
+        # the range of all photosites (any colour) in each 5×5 neighbourhood: no interpolated
+        # value leaves it (a bright photosite's log-domain colour ratios cannot undershoot the
+        # dark background beside it); dilated once more (7×7), a cheap superset of the
+        # same-colour contrast test of _clamp_hdr, so most chunks (no HDR edge) skip that test
+        k3 = np.ones((3, 3), np.uint8)
+        lo5 = cv2.erode(P, k3, iterations=2)
+        hi5 = cv2.dilate(P, k3, iterations=2)
+        hdr = bool(np.any(cv2.dilate(hi5, k3) > np.float32(HDR_CONTRAST) * np.maximum(cv2.erode(lo5, k3), 0)))
     res = np.empty((3, n, w), np.float32)
     for (col, ph), v in interp.items():
-        np.exp(v, out=v)
+        cv2.exp(v, v)
         v -= off
-        np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
         if clamp:
-            _clamp_hdr(v, _neighbours(lin, col, ph))
+            np.minimum(v, hi5[ph[0]::2, ph[1]::2], out=v)
+            np.maximum(v, lo5[ph[0]::2, ph[1]::2], out=v)
+            if hdr:
+                _clamp_hdr(v, _neighbours(lin, col, ph))
+        np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
         _put(res[col], v, ph, top, left)
     for ph, col in sites.items():
         _put(res[col], lin[ph], ph, top, left)

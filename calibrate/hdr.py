@@ -1,7 +1,7 @@
 """RAW bracket → linear HDR OpenEXR: the pipeline around the pure merge.
 
     decode (calibrate.raw) → merge in the mosaic domain (calibrate.merge) → demosaic once
-    (calibrate.demosaic: Malvar 2004 green + Cok 1987 hue) → camera → Rec.709 (calibrate.color) →
+    (calibrate.demosaic: Menon 2007 in the log domain) → camera → Rec.709 (calibrate.color) →
     [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
 
 Files are opened only here (and in the CLI); every numeric step is a function over arrays.
@@ -33,7 +33,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from calibrate.color import camera_neutral, camera_to_rec709
-from calibrate.demosaic import _check, hue_planes
+from calibrate.demosaic import DEFAULT_METHOD, DESCRIPTIONS, _check, demosaic_planes, log_offset
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, _map, merge_mosaic,
                              noise_weights_Granados2010, shared_exposure_warnings)
@@ -48,8 +48,7 @@ HDR_COMPRESSION = "none"
 #: rows per demosaic task (each reads 4 more rows each side): small enough to stay in cache
 DEMOSAIC_ROWS = 128
 
-DEMOSAIC = ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition, Cok 1987 "
-            "(bilinear colour-ratio interpolation)")
+DEMOSAIC = DESCRIPTIONS[DEFAULT_METHOD]
 
 
 @dataclass
@@ -245,12 +244,13 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
     m = np.asarray(m709, np.float32)
     cfa0 = np.asarray(frames[0].cfa)
+    off = log_offset(res.mosaic)  # the log-domain demosaic's offset: once, for every band
 
     def band(r0: int) -> None:
         # demosaic rows r0:r0+DEMOSAIC_ROWS (reading 4 rows of context each side) and
         # convert camera → Rec.709 plane by plane, straight into the output planes
         r1 = min(h, r0 + DEMOSAIC_ROWS)
-        cam = hue_planes(res.mosaic, cfa0, r0, r1)
+        cam = demosaic_planes(res.mosaic, cfa0, r0, r1, offset=off)
         for c in range(3):
             dst = planes[c, r0:r1]
             np.multiply(cam[0], m[c, 0], out=dst)
