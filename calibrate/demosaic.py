@@ -595,8 +595,11 @@ METHODS = {
     "malvar": demosaic_Malvar2004,
     "bilinear": demosaic_bilinear,
 }
-#: the default method
-DEFAULT_METHOD = "menon-log"
+#: the default method of ``calibrate hdr`` / ``calibrate session``: "hue" (the fastest);
+#: "menon-log" is more accurate (docs/hdr.md "Demosaicing") but costs ≈ 2× the CPU
+DEFAULT_METHOD = "hue"
+#: the methods with a chunked form (:func:`demosaic_planes`): the choices of ``--demosaic``
+CHUNKED = ("hue", "menon-log")
 #: what each chunked method is, for the EXR header's ``demosaic`` attribute
 DESCRIPTIONS = {
     "menon-log": ("Menon 2007 DDFAPD in the log domain (colour ratios), soft green decision, HDR clamp "
@@ -606,8 +609,9 @@ DESCRIPTIONS = {
 }
 
 
-def demosaic(mosaic: np.ndarray, cfa, method: str = DEFAULT_METHOD) -> np.ndarray:
-    """Demosaic with the named method (:data:`METHODS`) → (H, W, 3) float32 camera RGB."""
+def demosaic(mosaic: np.ndarray, cfa, method: str = "menon-log") -> np.ndarray:
+    """Demosaic with the named method (:data:`METHODS`; default the most accurate, "menon-log")
+    → (H, W, 3) float32 camera RGB."""
     if method not in METHODS:
         raise DemosaicError(f"unknown demosaicing method {method!r} (expected one of {', '.join(METHODS)})")
     return METHODS[method](mosaic, cfa)

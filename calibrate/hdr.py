@@ -1,7 +1,8 @@
 """RAW bracket → linear HDR OpenEXR: the pipeline around the pure merge.
 
     decode (calibrate.raw) → merge in the mosaic domain (calibrate.merge) → demosaic once
-    (calibrate.demosaic: Menon 2007 in the log domain) → camera → Rec.709 (calibrate.color) →
+    (calibrate.demosaic: Malvar 2004 green + Cok 1987 hue, or ``--demosaic menon-log``) →
+    camera → Rec.709 (calibrate.color) →
     [undistort] → OpenEXR with the bracket in the header (calibrate.exr)
 
 Files are opened only here (and in the CLI); every numeric step is a function over arrays.
@@ -33,7 +34,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from calibrate.color import camera_neutral, camera_to_rec709
-from calibrate.demosaic import DEFAULT_METHOD, DESCRIPTIONS, _check, demosaic_planes, log_offset
+from calibrate.demosaic import (CHUNKED, DEFAULT_METHOD, DESCRIPTIONS, DemosaicError, _check, demosaic_planes,
+                               log_offset)
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, _map, merge_mosaic,
                              noise_weights_Granados2010, shared_exposure_warnings)
@@ -196,7 +198,8 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
                   weighting_function=noise_weights_Granados2010, ratio_tolerance: float = 0.02,
                   check_ratios: bool = True, flat: np.ndarray | None = None,
                   color_matrix=None, camera=None,
-                  timings: dict | None = None, threads: int | None = None) -> HdrImage:
+                  timings: dict | None = None, threads: int | None = None,
+                  demosaic: str = DEFAULT_METHOD) -> HdrImage:
     """Merge a decoded bracket to a linear Rec.709 HDR image.
 
     Parameters
@@ -214,8 +217,11 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
         (cv2.undistort on the float image, same K)
     threads : int, optional — threads for the merge and the demosaic (default: the cores
         this process may use; 1 = serial); the image does not depend on it
+    demosaic : one of :data:`calibrate.demosaic.CHUNKED` ("hue", the default; "menon-log")
     """
     timings = {} if timings is None else timings
+    if demosaic not in CHUNKED:
+        raise DemosaicError(f"demosaic: unknown method {demosaic!r} (expected one of {', '.join(CHUNKED)})")
     check_bracket(frames)
     cm = color_matrix if color_matrix is not None else frames[0].color_matrix
     src = "override" if color_matrix is not None else frames[0].color_matrix_source
@@ -244,13 +250,13 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
     m = np.asarray(m709, np.float32)
     cfa0 = np.asarray(frames[0].cfa)
-    off = log_offset(res.mosaic)  # the log-domain demosaic's offset: once, for every band
+    off = log_offset(res.mosaic) if demosaic == "menon-log" else None  # once, for every band
 
     def band(r0: int) -> None:
         # demosaic rows r0:r0+DEMOSAIC_ROWS (reading 4 rows of context each side) and
         # convert camera → Rec.709 plane by plane, straight into the output planes
         r1 = min(h, r0 + DEMOSAIC_ROWS)
-        cam = demosaic_planes(res.mosaic, cfa0, r0, r1, offset=off)
+        cam = demosaic_planes(res.mosaic, cfa0, r0, r1, method=demosaic, offset=off)
         for c in range(3):
             dst = planes[c, r0:r1]
             np.multiply(cam[0], m[c, 0], out=dst)
@@ -277,6 +283,7 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
         res.clipped = cv2.remap(res.clipped.astype(np.uint8), mx, my, cv2.INTER_NEAREST) > 0
         timings["undistort_s"] = time.perf_counter() - t0
     attrs = hdr_attributes(frames, res, cm, src)
+    attrs["demosaic"] = DESCRIPTIONS[demosaic]
     if camera is not None and getattr(camera, "dist", None) is not None and np.any(camera.dist):
         attrs["undistorted"] = 1
     return HdrImage(planes, res.clipped, attrs, res, timings)

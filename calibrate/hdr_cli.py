@@ -48,6 +48,7 @@ def register(s):
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("--half", action="store_true", help="write half floats (previews only)")
     _compression_option(p)
+    _demosaic_option(p)
     p.add_argument("--exposure", nargs="+", action="extend", metavar="T",
                    help="exposure times overriding EXIF, one per RAW in order (e.g. 1/125), or one "
                    "for all; repeat the option or list the values")
@@ -96,6 +97,7 @@ def register(s):
                    help="colour corrections, each applied to the camera it was fitted for (default: "
                    "S/colour.json and S/colour/*.json when present; docs/colour.md)")
     _compression_option(q)
+    _demosaic_option(q)
     where = q.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="N",
                        help="merge brackets in parallel on a Dask LocalCluster of N worker processes "
@@ -112,6 +114,14 @@ def _compression_option(p) -> None:
     p.add_argument("--compression", choices=("none", "zip", "piz", "zips", "rle"),
                    help=f"RAW brackets: the EXR codec, all lossless (default {HDR_COMPRESSION}: a noisy float32 "
                    "HDR barely compresses; zip saves ~20%% of the file for ~8x the write time, docs/hdr.md)")
+
+
+def _demosaic_option(p) -> None:
+    from calibrate.demosaic import CHUNKED, DEFAULT_METHOD
+
+    p.add_argument("--demosaic", choices=CHUNKED, help=f"RAW brackets: the demosaicing method (default "
+                   f"{DEFAULT_METHOD}; menon-log: Menon 2007 in the log domain, more accurate on fine texture, "
+                   "about 2x the CPU; docs/hdr.md)")
 
 
 def _per_frame(values, n: int, what: str):
@@ -163,6 +173,8 @@ def cmd_hdr(args) -> int:
             ov["nd_transmittance"] = 10.0 ** (-d)
         overrides.append(ov)
     kw = {"ratio_tolerance": args.ratio_tolerance, "check_ratios": not args.no_ratio_check}
+    if args.demosaic is not None:
+        kw["demosaic"] = args.demosaic
     if _bracket_kind(args.raw) == "ldr":
         return _cmd_hdr_ldr(args, overrides, kw)
     if args.compression is None:
@@ -225,6 +237,8 @@ def _cmd_hdr_ldr(args, overrides: list[dict], kw: dict) -> int:
         raise HdrCliError("--flat: only for RAW brackets (the flat field is a RAW mosaic)")
     if args.compression is not None:
         raise HdrCliError("--compression: only for RAW brackets (LDR brackets are written uncompressed)")
+    if args.demosaic is not None:
+        raise HdrCliError("--demosaic: only for RAW brackets (JPEG frames are demosaiced by the camera)")
     if args.camera:
         from rigs.camera import load_camera
 
@@ -277,7 +291,8 @@ def cmd_session(args) -> int:
                                 lighting=not args.no_lighting, progress=cb,
                                 ratio_tolerance=args.ratio_tolerance, colour=args.colour,
                                 compression=args.compression or HDR_COMPRESSION, workers=args.workers,
-                                scheduler=args.scheduler)
+                                scheduler=args.scheduler,
+                                **({"demosaic": args.demosaic} if args.demosaic else {}))
     if args.json:
         print(json.dumps(res, indent=2, default=str))
     else:

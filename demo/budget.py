@@ -34,7 +34,7 @@ The photo of shot ``s`` is recognised by its image's file stem (``0003.exr`` →
 the calibrated session names them.
 
 Public objects: :func:`run_budget`, :func:`write_stage_scenes`, :func:`budget_notes`, :data:`STAGES`,
-:func:`demosaiced_radiance`, :func:`mosaic_radiance`, :func:`olpf_radiance`.
+:func:`demosaiced_radiance`, :func:`mosaic_radiance`, :func:`olpf_radiance`, :func:`calibrated_demosaic`.
 """
 
 from __future__ import annotations
@@ -99,8 +99,9 @@ def demosaiced_radiance(world, shot: int, radiance: np.ndarray | None = None,
                         method: str | None = None) -> np.ndarray:
     """The shot's true radiance (or ``radiance``) as the structure sensor's CFA samples it (its
     colour matrix, no noise, no clipping) and calibrate demosaics it (``method``, default
-    :data:`calibrate.demosaic.DEFAULT_METHOD`, the one ``calibrate hdr`` uses; then camera →
-    Rec.709): the demosaicing error alone."""
+    :data:`calibrate.demosaic.DEFAULT_METHOD`; :func:`write_stage_scenes` passes the one the
+    demo's calibrated photos were made with; then camera → Rec.709): the demosaicing error
+    alone."""
     from calibrate.color import apply_matrix, camera_to_rec709
     from calibrate.demosaic import DEFAULT_METHOD, demosaic
 
@@ -122,16 +123,35 @@ def _shot_of(photo: dict, k: int) -> int:
                         "(NNNN.exr): cannot find its true radiance") from None
 
 
+def calibrated_demosaic(scene_path: Path) -> str:
+    """The demosaicing method the scene's calibrated photos were made with (their EXR header's
+    ``demosaic``, :data:`calibrate.demosaic.DESCRIPTIONS`), so stage e measures the same one;
+    :data:`calibrate.demosaic.DEFAULT_METHOD` when no photo says."""
+    from calibrate.demosaic import DEFAULT_METHOD, DESCRIPTIONS
+    from calibrate.exr import ExrError, read_exr
+    from rigs.jsonio import read_json
+
+    doc = read_json(scene_path, error=DemoError, what="scene")
+    names = {v: k for k, v in DESCRIPTIONS.items()}
+    for ph in doc.get("photos", [])[:1]:
+        try:
+            _, attrs = read_exr(scene_path.parent / ph["image"], extra_channels=False)
+        except (OSError, ValueError, KeyError, ExrError):  # a missing photo is reported where it is used
+            break
+        return names.get(str(attrs.get("demosaic", "")), DEFAULT_METHOD)
+    return DEFAULT_METHOD
+
+
 _PHOTOS = {
-    "true": (lambda world, s: world.radiance("structure", s), "sim.world true radiance (demo budget)", ""),
-    "demosaiced": (lambda world, s: demosaiced_radiance(world, s),
+    "true": (lambda world, s, method: world.radiance("structure", s), "sim.world true radiance (demo budget)", ""),
+    "demosaiced": (lambda world, s, method: demosaiced_radiance(world, s, method=method),
                    "sim.world true radiance → CFA → demosaic (demo budget)", "_demosaiced"),
-    "mosaic": (lambda world, s: mosaic_radiance(world, s),
+    "mosaic": (lambda world, s, method: mosaic_radiance(world, s),
                "sim.world true radiance, each photosite's own CFA channel (NaN: not measured; demo budget)",
                "_mosaic"),
-    "olpf": (lambda world, s: olpf_radiance(world, s), "sim.world true radiance through the OLPF (demo budget)",
+    "olpf": (lambda world, s, method: olpf_radiance(world, s), "sim.world true radiance through the OLPF (demo budget)",
              "_olpf"),
-    "olpf-demosaiced": (lambda world, s: demosaiced_radiance(world, s, olpf_radiance(world, s)),
+    "olpf-demosaiced": (lambda world, s, method: demosaiced_radiance(world, s, olpf_radiance(world, s), method),
                         "sim.world true radiance through the OLPF → CFA → demosaic (demo budget)",
                         "_olpf_demosaiced"),
 }
@@ -153,6 +173,7 @@ def write_stage_scenes(out: Path, world, scene_path: Path, stages=DEFAULT_STAGES
     rad_dir = root / "radiance"
     rad_dir.mkdir(parents=True, exist_ok=True)
     kinds = {STAGES[st][0] for st in stages} - {"calibrated"}
+    method = calibrated_demosaic(scene_path)
     photo_files: dict[str, dict[int, Path]] = {k: {} for k in kinds}
     truth_light: dict[int, dict[str, Path | None]] = {}
     for k, ph in enumerate(doc["photos"]):
@@ -160,7 +181,8 @@ def write_stage_scenes(out: Path, world, scene_path: Path, stages=DEFAULT_STAGES
         for kind in kinds:
             make, source, suffix = _PHOTOS[kind]
             p = rad_dir / f"{s:04d}{suffix}.exr"
-            write_exr(p, np.ascontiguousarray(make(world, s), np.float32), attributes={"unlight_source": source})
+            write_exr(p, np.ascontiguousarray(make(world, s, method), np.float32),
+                      attributes={"unlight_source": source, "demosaic": method})
             photo_files[kind][k] = p
         name = world.shots[s].lighting
         truth_light[k] = world.lighting(s).save(root / "lighting" / name)

@@ -290,7 +290,9 @@ def test_small_images_and_bad_input():
         demosaic(m, [[0, 0], [1, 2]])
     with pytest.raises(DemosaicError, match="no chunked form"):
         demosaic_planes(m, PATTERNS["RGGB"], 0, 4, method="malvar")
-    assert DEFAULT_METHOD == "menon-log"
+    # calibrate's default (the fastest) is "hue"; demosaic() defaults to the most accurate
+    assert DEFAULT_METHOD == "hue"
+    assert np.array_equal(demosaic_planes(m, PATTERNS["RGGB"], 0, 4), D.hue_planes(m, PATTERNS["RGGB"], 0, 4))
 
 
 @pytest.mark.skipif(not (REAL / "city.exr").exists(), reason="real HDR fixture absent")
