@@ -262,7 +262,8 @@ def test_chunks_tile_the_image_exactly():
     off = log_offset(m)
     whole = menon_planes(m, PATTERNS["GBRG"], 0, 90, offset=off)
     cuts = [0, 1, 8, 31, 32, 57, 90]
-    parts = np.concatenate([demosaic_planes(m, PATTERNS["GBRG"], a, b, offset=off) for a, b in zip(cuts, cuts[1:])],
+    parts = np.concatenate([demosaic_planes(m, PATTERNS["GBRG"], a, b, method="menon-log", offset=off)
+                            for a, b in zip(cuts, cuts[1:])],
                            axis=1)
     assert np.array_equal(whole, parts)
     threaded = demosaic_Menon2007_log(m, PATTERNS["GBRG"], rows=16, threads=3)
