@@ -474,6 +474,8 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
         lo5 = cv2.erode(P, k3, iterations=2)
         hi5 = cv2.dilate(P, k3, iterations=2)
         hdr = bool(np.any(cv2.dilate(hi5, k3) > np.float32(HDR_CONTRAST) * np.maximum(cv2.erode(lo5, k3), 0)))
+        if hdr:
+            sh = {k: _shifter(np.ascontiguousarray(v)) for k, v in lin.items()}
     res = np.empty((3, n, w), np.float32)
     for (col, ph), v in interp.items():
         cv2.exp(v, v)
@@ -482,7 +484,7 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
             np.minimum(v, hi5[ph[0]::2, ph[1]::2], out=v)
             np.maximum(v, lo5[ph[0]::2, ph[1]::2], out=v)
             if hdr:
-                _clamp_hdr(v, _neighbours(lin, col, ph))
+                _clamp_hdr(v, _neighbours(sh, col, ph))
         np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
         _put(res[col], v, ph, top, left)
     for ph, col in sites.items():
@@ -512,9 +514,9 @@ _NEIGHBOURS = {
 }
 
 
-def _neighbours(lin: dict, col: int, ph: tuple[int, int]) -> list[np.ndarray]:
-    sh = {k: _shifter(np.ascontiguousarray(v)) for k, v in lin.items()
-          if any(k == s for s, _, _ in _NEIGHBOURS[col, ph])}
+def _neighbours(sh: dict, col: int, ph: tuple[int, int]) -> list[np.ndarray]:
+    """The same-colour 3×3 neighbours of phase ``ph`` (:data:`_NEIGHBOURS`) as views of the
+    site planes' shifters ``sh`` (phase → :func:`_shifter`)."""
     return [sh[s](di, dj) for s, di, dj in _NEIGHBOURS[col, ph]]
 
 
