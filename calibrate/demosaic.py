@@ -1,37 +1,44 @@
 """Demosaicing of a float HDR Bayer mosaic (done once, after the merge).
 
-Algorithm: Malvar, He & Cutler 2004 ("high-quality linear interpolation"): bilinear
-interpolation corrected by the Laplacian of the photosite's own colour, with their 5×5
-gain-optimised filters (Fig. 2 of the paper). Why this one: it is linear — so it commutes
-with the HDR scale and works on float data of any range, unlike LibRaw's AHD/VNG/DCB which
-run on 16-bit integers — it is ~5.5 dB better than bilinear on Kodak images, it costs four
-float32 5×5 convolutions (OpenCV ``filter2D``, multi-threaded), and it needs no iteration.
-OpenCV's own ``demosaicing`` (edge-aware / VNG) accepts only 8/16-bit integers, which would
-quantise the HDR values.
+Two methods, by name (``calibrate hdr --demosaic NAME``, :data:`METHODS`):
 
-HDR safeguard: a linear filter with negative lobes rings at edges of 10⁴–10⁵ contrast (the
-sun disk, its reflection in a mirror ball) and can go negative. Each interpolated value is
-clamped to the range of its same-colour neighbours in the 3×3 neighbourhood (the samples
-bilinear interpolation would use), which removes overshoot while keeping MHC's accuracy in
-smooth and textured regions. Measured samples are kept unchanged.
+- ``hue`` (the default, the fastest): Malvar, He & Cutler 2004 green ("high-quality linear
+  interpolation": bilinear corrected by the photosite colour's Laplacian, their 5×5
+  gain-optimised filters), then R and B by colour-ratio (smooth hue, Cok 1987) interpolation.
+  Linear green, so it commutes with the HDR scale and works on float data of any range,
+  unlike LibRaw's AHD/VNG/DCB (16-bit integers) and OpenCV's ``demosaicing`` (8/16-bit).
+- ``menon-log`` (:func:`demosaic_Menon2007_log`, about half the error on texture near the
+  Nyquist rate, about twice the CPU): Menon, Andriani & Calvagno 2007 (DDFAPD) in the log
+  domain, with a soft green decision and two refining passes (docs/hdr.md "Demosaicing").
 
-The image is processed in row chunks with a 2-row halo, so memory stays at the output plus
-a few chunk-sized temporaries. Borders are reflected about the edge photosite
+HDR safeguard: a filter with negative lobes rings at edges of 10⁴–10⁵ contrast (the sun disk,
+its reflection in a mirror ball) and can go negative. In ``hue`` each interpolated value is
+clamped to the range of its same-colour 3×3 neighbours; in ``menon-log`` to the range of the
+5×5 photosites around it, and to its same-colour 3×3 neighbours' where their contrast exceeds
+:data:`HDR_CONTRAST`. Measured samples are kept unchanged.
+
+Both work in row chunks with a few rows of context (:func:`hue_planes`, :func:`menon_planes`,
+:func:`demosaic_planes`: what ``calibrate.hdr`` runs in parallel threads), so memory stays at
+the output plus a few chunk-sized temporaries. Borders are reflected about the edge photosite
 (``BORDER_REFLECT_101``), which preserves the CFA phase.
 
 Public objects
 --------------
-- :func:`demosaic_hue_Cok1987` — the default: Malvar 2004 green, R/B by colour-ratio
-  (smooth hue) interpolation; (H, W) float32 mosaic + (2, 2) CFA → (H, W, 3) float32
-- :func:`hue_planes` — the same for rows r0:r1 as (3, n, W) planes (the HDR pipeline's
-  entry: independent chunks, run in parallel threads)
-- :func:`demosaic_Malvar2004` — the linear 5×5 method (green stage of the default)
+- :func:`demosaic` — by name; :data:`METHODS`, :data:`DEFAULT_METHOD`, :data:`CHUNKED`,
+  :data:`DESCRIPTIONS` (the EXR header's ``demosaic`` attribute)
+- :func:`demosaic_planes` — rows r0:r1 as (3, n, W) planes with a chunked method (the HDR
+  pipeline's entry); :func:`log_offset` — the one offset every ``menon-log`` chunk needs
+- :func:`demosaic_Menon2007_log`, :func:`menon_planes` — ``menon-log``
+- :func:`demosaic_hue_Cok1987`, :func:`hue_planes` — ``hue``
+- :func:`demosaic_Malvar2004` — the linear 5×5 method (green stage of ``hue``)
 - :func:`demosaic_bilinear` — the plain bilinear reference
 
 References
 ----------
 - H. S. Malvar, L.-W. He, R. Cutler, "High-quality linear interpolation for demosaicing of
   Bayer-patterned color images", ICASSP 2004, doi:10.1109/ICASSP.2004.1326587.
+- D. Menon, S. Andriani, G. Calvagno, "Demosaicing with directional filtering and a posteriori
+  decision", IEEE Trans. Image Processing 16(1), 2007, doi:10.1109/TIP.2006.884928.
 """
 
 from __future__ import annotations
