@@ -439,7 +439,7 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
                  clamp: bool = True) -> np.ndarray:
     """Rows ``r0:r1`` of :func:`demosaic_Menon2007_log` as (3, r1 − r0, W) float32 planes R, G, B.
 
-    Reads rows ``r0 − 13 … r1 + 13`` of ``mosaic`` (:data:`MENON_PAD`; clipped to the image,
+    Reads rows ``r0 − 17 … r1 + 17`` of ``mosaic`` (:data:`MENON_PAD` + 1; clipped to the image,
     borders reflected about the edge photosite), so chunks computed independently — e.g. in
     parallel threads: OpenCV and numpy release the GIL — tile the image exactly, given the
     same ``offset`` (:func:`log_offset` of the whole mosaic: compute it once and pass it; when
