@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
@@ -52,8 +52,8 @@ import numpy as np
 from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.io import SolveInput
-from solve.iterate import MAX_SEED, SolveResult, SolveSettings, prepare_photos, stop_rule
-from solve.voxels import VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, load_plan, proxy_atlas
+from solve.iterate import MAX_SEED, SolveResult, SolveSettings, peak_rss_bytes, prepare_photos, rss_bytes, stop_rule
+from solve.voxels import VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, proxy_atlas
 
 LS_FLOOR = 1e-3
 TASK_RETRIES = 3
@@ -78,7 +78,8 @@ def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_work
 
 # --------------------------------------------------------------------------- driver side
 
-def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: SolveSettings) -> dict:
+def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: SolveSettings,
+                  conf: np.ndarray | None = None) -> dict:
     """Write each cell's photo data (``cell_XXX_data.npz``) and return the pixel owners.
 
     A pixel belongs to cell c's data when its coverage touches a texel c owns; it is *owned*
@@ -136,11 +137,11 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
     for pp in prepared:
         seen[pp.footprint.texel] = True
     pairs = None
-    if settings.ls_smoothing > 0:
-        from solve.smooth import surface_neighbours
+    if settings.ls_smoothing > 0:  # the monolithic solve's pairs (solve.iterate), whole or tiled photos
+        from solve.iterate import _surface_pairs
 
         tw, th = inp.texture_size
-        pairs = surface_neighbours([pp.hits for pp in prepared], tw, th)
+        pairs = _surface_pairs(prepared, tw, th)
     import io
 
     from rigs.atomic import atomic_write_bytes
@@ -148,7 +149,9 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
     for c in range(K):
         d = per_cell[c]
         d["photos"] = np.array(cells_photos[c], dtype=np.int64)
-        d["owned_texels"] = np.flatnonzero(tcell == c)
+        d["owned_texels"] = np.flatnonzero(np.asarray(tcell) == c)
+        if conf is not None:  # the confidence-aware prior's evidence (pixels) of the owned texels
+            d["evidence"] = conf[d["owned_texels"]]
         d["norm"] = np.array(norms)
         d["ref"] = np.array(refs)
         if pairs is not None:
@@ -160,6 +163,12 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
             xb = cb & ~ca & seen[a]
             d["pairs_x"] = np.stack([np.concatenate([a[xa], b[xb]]), np.concatenate([b[xa], a[xb]])]) \
                 if len(a) else np.zeros((2, 0), np.int64)
+            if conf is not None:
+                d["pairs_x_evidence"] = conf[d["pairs_x"][1]]
+        # the texels whose albedo the cell's update reads: those its pixels see, the far ends of
+        # its prior's pairs (the task gets only these, never the atlas)
+        parts = [d[f"k{k}_cov_t"] for k in cells_photos[c]] + ([d["pairs_x"][1]] if "pairs_x" in d else [])
+        d["support"] = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
         buf = io.BytesIO()
         np.savez(buf, **d)
         atomic_write_bytes(plan.workdir / f"cell_{c:03d}_data.npz", buf.getvalue())
@@ -183,26 +192,27 @@ def _cell_scenes(job: dict) -> dict:
     with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
         photos = [int(k) for k in z["photos"]]
         crops = {k: z[f"k{k}_crop"] for k in photos}
-    tw, th = plan.texture
-    grey = np.full((th, tw, 3), 0.5, dtype=np.float32)
+    def grey(j: int) -> np.ndarray:  # a placeholder of cell j's page size (the albedo comes per iteration)
+        wp, hp = (int(v) for v in plan.pages[j])
+        return np.full((hp, wp, 3), 0.5, dtype=np.float32)
+
     groups: dict[tuple, list[int]] = {}
     for k in photos:
         groups.setdefault(inp.photos[k].lighting.key, []).append(k)
     proxies = [j for j in range(plan.n_cells) if j != c]
-    bakes = {j: np.load(plan.proxy_bake(j)) for j in proxies}
     # a proxy that could not be decimated within its tolerance is the cell's own mesh: then it
     # carries the full-resolution albedo too (a coarse copy of the same triangles gains nothing)
     exact = {j for j in proxies if plan.cell_proxy_faces[j] >= plan.cell_faces[j]}
-    entry: dict[str, Any] = {"scenes": [], "where": {}, "bakes": bakes, "proxies": proxies, "exact": exact}
+    entry: dict[str, Any] = {"scenes": [], "where": {}, "proxies": proxies, "exact": exact}
     filt = job["filter_type"]
     for g, ks in enumerate(groups.values()):
         light = inp.photos[ks[0]].lighting
-        shapes = {"building": msc.mesh_dict(plan.cell_mesh(c), albedo=grey, filter_type=filt)}
+        shapes = {"building": msc.mesh_dict(plan.cell_mesh(c), albedo=grey(c), filter_type=filt)}
         for j in proxies:
             if j in entry["exact"]:  # not decimated: the cell itself, with the albedo at full resolution
-                shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.cell_mesh(j), albedo=grey, filter_type=filt)
+                shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.cell_mesh(j), albedo=grey(j), filter_type=filt)
                 continue
-            pw, ph = proxy_atlas(len(bakes[j]))
+            pw, ph = proxy_atlas(int(plan.cell_proxy_faces[j]))
             shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.proxy_mesh(j), albedo=np.full((ph, pw, 3), 0.5, np.float32),
                                                       filter_type="nearest")
         d = msc.scene_dict(shapes=shapes, cameras=[inp.photos[k].camera for k in ks], env=light.env_path,
@@ -221,17 +231,16 @@ def _cell_scenes(job: dict) -> dict:
     return entry
 
 
-def _set_albedo(entry: dict, rho32: np.ndarray, tex: tuple[int, int]) -> None:
+def _set_albedo(entry: dict, inputs: Path, c: int) -> None:
+    """The iteration's albedo into the cell's scenes: its own page, the pages of the proxies that
+    are the other cells' own meshes, the others' coarse bakes (all from the iteration's folder)."""
     mi = entry["mi"]
-    tw, th = tex
-    t = mi.TensorXf(np.ascontiguousarray(rho32.reshape(th, tw, 3)))
-    proxy_tex = {}
-    for j in entry["proxies"]:
-        if j in entry["exact"]:
-            proxy_tex[j] = t
-            continue
-        g = entry["bakes"][j]
-        proxy_tex[j] = mi.TensorXf(bake_proxy(rho32, g, proxy_atlas(len(g))))
+    t = mi.TensorXf(np.load(inputs / f"page_{c:03d}.npy"))
+    proxy_tex = {j: mi.TensorXf(np.load(inputs / f"page_{j:03d}.npy")) for j in entry["exact"]}
+    with np.load(inputs / "proxies.npz") as z:
+        for j in entry["proxies"]:
+            if j not in entry["exact"]:
+                proxy_tex[j] = mi.TensorXf(z[f"p{j:03d}"])
     for _, p in entry["scenes"]:
         p["building.bsdf.reflectance.data"] = t
         for j, pt in proxy_tex.items():
@@ -239,22 +248,58 @@ def _set_albedo(entry: dict, rho32: np.ndarray, tex: tuple[int, int]) -> None:
         p.update()
 
 
-def run_cell(job: dict, rho: np.ndarray) -> dict:
+def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Path) -> None:
+    """One iteration's task inputs in ``folder`` (on the shared work path): every cell's texture
+    page (``page_XXX.npy``), the albedo at each task's support texels (``support_XXX.npy``) and
+    every proxy's coarse bake (``proxies.npz``). ``rho`` (texels, 3) is the atlas albedo."""
+    import io
+
+    from rigs.atomic import atomic_write_bytes
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tw, th = plan.texture
+    atlas = rho.reshape(th, tw, 3)
+
+    def save(name: str, a: np.ndarray) -> None:
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(a, dtype=np.float32))
+        atomic_write_bytes(folder / name, buf.getvalue())
+
+    exact = [j for j in range(plan.n_cells) if plan.cell_proxy_faces[j] >= plan.cell_faces[j]]
+    for c in sorted(set(cells) | set(exact)):
+        save(f"page_{c:03d}.npy", cell_page(atlas, plan.page_rects(c), tuple(int(v) for v in plan.pages[c])))
+    for c in cells:
+        with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
+            save(f"support_{c:03d}.npy", rho[z["support"]])
+    bakes = {}
+    for j in range(plan.n_cells):
+        if j not in exact:
+            g = np.load(plan.proxy_bake(j))
+            bakes[f"p{j:03d}"] = bake_proxy(rho, g, proxy_atlas(len(g)))
+    buf = io.BytesIO()
+    np.savez(buf, **bakes)
+    atomic_write_bytes(folder / "proxies.npz", buf.getvalue())
+
+
+def run_cell(job: dict) -> dict:
     """One cell's task of one iteration (module docstring): render its crops, update its texels.
 
-    ``job``: workdir, scene, cell, iteration, spp, seeds (per photo), max_depth, filter_type,
-    variant, noise_floor, damping, smoothing, median (global diagonal medians or None), final.
-    ``rho``: (texels, 3) float32, the current albedo.
-    Returns the cell's new texel values, residual sums per photo, and (final) its owned renders.
+    ``job``: workdir, scene, cell, iteration, inputs (the iteration's folder of
+    :func:`write_inputs`), spp, seeds (per photo), max_depth, filter_type, variant,
+    noise_floor, damping, smoothing, low_evidence, median (global diagonal medians or None),
+    final. The task reads only its cell's page and support texels, never the atlas.
+    Returns the cell's new texel values (float32), residual sums per photo, (final) its owned
+    renders, and the worker process's id and peak RSS.
     """
+    from solve.iterate import peak_rss_bytes
     from solve.variant import use_variant
 
     use_variant(job["variant"])
     t0 = time.perf_counter()
     entry = _cell_scenes(job)
-    rho32 = np.asarray(rho, dtype=np.float32)
-    _set_albedo(entry, rho32, tuple(job["texture"]))
     c = job["cell"]
+    inputs = Path(job["inputs"])
+    _set_albedo(entry, inputs, c)
     out: dict[str, Any] = {"cell": c, "residual": {}, "renders": {}}
     data = np.load(Path(job["workdir"]) / f"cell_{c:03d}_data.npz")
     rows: list[dict] = []
@@ -285,22 +330,39 @@ def run_cell(job: dict, rho: np.ndarray) -> dict:
     out["render_s"] = render_s
     t2 = time.perf_counter()
     if not job["final"]:
+        support = data["support"]
+        sup_vals = np.load(inputs / f"support_{c:03d}.npy").astype(np.float64)
+
+        def rho_at(t: np.ndarray) -> np.ndarray:  # the albedo at atlas texels t (all in the support)
+            return sup_vals[np.searchsorted(support, t)]
+
         owned = data["owned_texels"]
         pairs_in = data["pairs_in"] if "pairs_in" in data else None
         pairs_x = data["pairs_x"] if "pairs_x" in data else None
-        tex, new, diag = _cell_ls(rho.astype(np.float64), rows, owned, job["damping"], job["smoothing"],
-                                  pairs_in, pairs_x, job.get("median"))
-        out.update(texels=tex, values=new, diag=diag)
+        ev = data["evidence"] if "evidence" in data else None
+        tex, new, diag = _cell_ls(rho_at, rows, owned, job["damping"], job["smoothing"],
+                                  pairs_in, pairs_x, job.get("median"), ev, float(job.get("low_evidence", 0.0)),
+                                  data["pairs_x_evidence"] if "pairs_x_evidence" in data else None)
+        out.update(texels=tex, values=new.astype(np.float32), diag=diag)
     out["update_s"] = time.perf_counter() - t2
+    out["pid"] = os.getpid()
+    out["peak_rss_bytes"] = peak_rss_bytes()
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
-def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: float, smoothing: float,
-             pairs_in: np.ndarray | None, pairs_x: np.ndarray | None, median: list | None
+def _cell_ls(rho_at: Callable[[np.ndarray], np.ndarray], rows: list[dict], owned: np.ndarray, damping: float,
+             smoothing: float,
+             pairs_in: np.ndarray | None, pairs_x: np.ndarray | None, median: list | None,
+             evidence: np.ndarray | None = None, low_evidence: float = 0.0,
+             pairs_x_evidence: np.ndarray | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The "ls" update (:func:`solve.iterate._ls_update`) restricted to the cell's texels, the
-    other texels of its pixels held at ``rho``. Returns (texels, new values, diagonal)."""
+    other texels of its pixels held at their current albedo (``rho_at(texels)``); the membrane
+    prior is :func:`solve.smooth.membrane` (``evidence``: the owned texels' confidence, for the
+    confidence-aware prior), a pair with one end in another cell holding that end at its current
+    albedo.
+    Returns (texels, new values, diagonal)."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import cg
 
@@ -310,7 +372,7 @@ def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: floa
     n_loc = len(all_t)
     Ms: list = [None, None, None]
     bs = [np.zeros(n_loc) for _ in range(3)]
-    rl = rho[all_t]
+    rl = rho_at(all_t)
     for r in rows:
         cp, ct, cw = r["cov"]
         fpp, fpw = r["fp"]
@@ -340,44 +402,57 @@ def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: floa
     L = None
     xd = xr = None
     g_idx = all_t[idx]
+    rg = rl[idx]
     if smoothing > 0 and pairs_in is not None and pairs_in.shape[1]:
+        from solve.smooth import LOW_EVIDENCE_PX
+
         def local(v):
             v = np.asarray(v)
             q = np.minimum(np.searchsorted(g_idx, v), len(g_idx) - 1)
             return np.where(g_idx[q] == v, q, -1)
 
+        def strength(ev):  # solve.smooth.membrane's per-texel λ, in units of the median data weight
+            if ev is None or low_evidence <= 0:
+                return np.full(len(ev) if ev is not None else 0, smoothing)
+            ev = np.maximum(np.asarray(ev, np.float64), 0.0)
+            return smoothing + low_evidence * (LOW_EVIDENCE_PX / (LOW_EVIDENCE_PX + ev)) ** 2
+
+        n = len(idx)
+        own_ev = evidence[np.searchsorted(owned, g_idx)] if evidence is not None else np.zeros(n)
+        lam_t = strength(own_ev) if evidence is not None else np.full(n, smoothing)
         pa, pb = local(pairs_in[0]), local(pairs_in[1])
         k = (pa >= 0) & (pb >= 0)
-        n = len(idx)
-        adj = sp.csr_matrix((np.ones(int(k.sum())), (pa[k], pb[k])), shape=(n, n))
+        adj = sp.csr_matrix((np.maximum(lam_t[pa[k]], lam_t[pb[k]]), (pa[k], pb[k])), shape=(n, n))
         adj = adj + adj.T
         L = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
         if pairs_x is not None and pairs_x.shape[1]:
             xa = local(pairs_x[0])
             kx = xa >= 0
-            xd = np.bincount(xa[kx], minlength=n).astype(np.float64)
-            xr = (xa[kx], pairs_x[1][kx])
+            far_ev = pairs_x_evidence[kx] if pairs_x_evidence is not None and evidence is not None else None
+            lam_far = strength(far_ev) if far_ev is not None else np.full(int(kx.sum()), smoothing)
+            wx = np.maximum(lam_t[xa[kx]], lam_far)
+            xd = np.bincount(xa[kx], weights=wx, minlength=n)
+            xr = (xa[kx], rho_at(pairs_x[1][kx]), wx)
     for ch in range(3):
         M = Ms[ch].tocsr()
         A = M[idx][:, idx]
         d = diag[idx, ch]
         med = float(median[ch]) if median is not None else float(np.median(d))
         lam = damping * med
-        rhs = bs[ch][idx] + lam * rho[g_idx, ch]
+        rhs = bs[ch][idx] + lam * rg[:, ch]
         if len(rest):
             rhs = rhs - M[idx][:, rest] @ rl[rest, ch]
         A = A + sp.diags(np.full(len(idx), lam))
         if L is not None:
-            sm = smoothing * med
-            A = A + sm * L
-            dd = d + sm * L.diagonal()
+            A = A + med * L
+            dd = d + med * L.diagonal()
             if xd is not None:
-                A = A + sp.diags(sm * xd)
-                dd = dd + sm * xd
-                rhs = rhs + sm * np.bincount(xr[0], weights=rho[xr[1], ch], minlength=len(idx))
+                A = A + sp.diags(med * xd)
+                dd = dd + med * xd
+                rhs = rhs + med * np.bincount(xr[0], weights=xr[2] * xr[1][:, ch], minlength=len(idx))
             d = dd
         pre = sp.diags(1.0 / (d + lam))
-        x, _ = cg(A, rhs, x0=rho[g_idx, ch], M=pre, rtol=1e-7, maxiter=1000)
+        x, _ = cg(A, rhs, x0=rg[:, ch], M=pre, rtol=1e-7, maxiter=1000)
         new[:, ch] = np.clip(x, LS_FLOOR, 1.0)
     return g_idx, new, diag[idx]
 
@@ -387,31 +462,30 @@ def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: floa
 class _InProcess:
     """Runs the cell tasks here, one after the other (``client=None``: tests, one core)."""
 
-    def run(self, jobs: list[dict], rho: np.ndarray, description: str, show: bool):
+    def run(self, jobs: list[dict], description: str, show: bool):
         for j in jobs:
-            yield run_cell(j, rho)
+            yield run_cell(j)
 
 
 class _OnDask:
     def __init__(self, client):
         self.client = client
 
-    def run(self, jobs: list[dict], rho: np.ndarray, description: str, show: bool):
+    def run(self, jobs: list[dict], description: str, show: bool):
         from calibrate.cluster import as_completed
 
-        fut_rho = self.client.scatter(np.asarray(rho, dtype=np.float32), broadcast=True, hash=False)
         # a cell prefers the same worker every iteration (its Mitsuba scene stays cached there);
-        # any other worker may take it (a dead or busy one)
+        # any other worker may take it (a dead or busy one). A task's inputs are files on the
+        # shared work path, so a retried task reads the same ones.
         names = sorted(self.client.scheduler_info().get("workers", {}))
         futs = []
         for j in jobs:
             pref = [names[j["cell"] % len(names)]] if names else None
-            futs.append(self.client.submit(run_cell, j, fut_rho, retries=TASK_RETRIES, pure=False,
+            futs.append(self.client.submit(run_cell, j, retries=TASK_RETRIES, pure=False,
                                            workers=pref, allow_other_workers=True,
                                            key=f"unlight-cell-{j['iteration']}-{j['cell']}-{os.urandom(4).hex()}"))
         for _, res in as_completed(futs, description, show=show):
             yield res
-        del fut_rho
 
 
 def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxels: int,
@@ -446,7 +520,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
     t_b = time.perf_counter()
     plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
-    info = prepare_cells(inp, prepared, plan, s)
+    info = prepare_cells(inp, prepared, plan, s, conf)
     build_s = time.perf_counter() - t_b
     plan_id = os.urandom(8).hex()  # a worker's cached scenes are of this plan only
     engine = _InProcess() if client is None else _OnDask(client)
@@ -457,15 +531,22 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     def jobs(it: int, final: bool, median) -> list[dict]:
         spp = s.spp if final or it >= s.warmup_iterations else max(4, s.spp // 4)
         seeds = [(s.seed * 977 + it * n + k) % MAX_SEED for k in range(n)]
+        folder = plan.workdir / f"it_{it:03d}"
+        write_inputs(rho, plan, cells, folder)
         return [{"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": it,
+                 "inputs": str(folder),
                  "spp": spp, "seeds": seeds, "max_depth": s.max_depth, "filter_type": s.filter_type,
                  "variant": variant, "noise_floor": s.weights.noise_floor, "damping": s.ls_damping,
-                 "smoothing": s.ls_smoothing, "median": median, "final": final, "widths": widths,
+                 "smoothing": s.ls_smoothing, "low_evidence": s.ls_low_evidence, "median": median, "final": final,
+                 "widths": widths,
                  "texture": [tw, th], "plan_id": plan_id, "passes": s.passes} for c in cells]
 
-    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float64)
+    # the atlas albedo as float32 (a 16k² atlas: 3.2 GB); only the last iterates' seen texels are kept
+    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float32)
+    seen_idx = np.flatnonzero(conf > 0)
     history: list[dict] = []
-    iterates: list[np.ndarray] = []
+    iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
+    workers_rss: dict[int, int] = {}
     stop_reason, converged = "max_iterations", False
     median = None
     last: list[dict] = []
@@ -484,29 +565,35 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     for it in range(s.iterations):
         t_it = time.perf_counter()
         results = []
-        for r in engine.run(jobs(it, False, median), rho, f"iteration {it + 1}: cells", show):
+        for r in engine.run(jobs(it, False, median), f"iteration {it + 1}: cells", show):
             results.append(r)
             note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
-        new = rho.copy()
+        _drop_inputs(plan, it)
         upd = np.zeros(n_tex, dtype=bool)
         diags = []
-        for r in results:
-            new[r["texels"]] = r["values"]
+        num = den = 0.0
+        for r in results:  # merged in place: the cells' texels are disjoint
+            old = rho[r["texels"]].astype(np.float64)
+            num += float(np.sum(np.abs(r["values"] - old)))
+            den += float(np.sum(old))
+            rho[r["texels"]] = r["values"]
             upd[r["texels"]] = True
             diags.append(r["diag"])
+            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
         dg = np.concatenate(diags) if diags else np.zeros((0, 3))
         median = [float(np.median(dg[:, ch])) for ch in range(3)] if len(dg) else None
-        new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
-        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
-        rho = new
-        iterates.append(rho)
+        rho = push_pull_fill(rho.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        n_upd = int(upd.sum())
+        del upd
+        change = num / max(den, 1e-30)
+        iterates.append(rho[seen_idx])
         res = residuals(results)
         residual = mean_res(res)
         spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
         rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change, "spp": spp,
-               "updated_texels": int(upd.sum()), "render_s": [r["render_s"] for r in results],
+               "updated_texels": n_upd, "render_s": [r["render_s"] for r in results],
                "cell_s": [r["seconds"] for r in results], "update_s": float(sum(r["update_s"] for r in results)),
-               "seconds": time.perf_counter() - t_it}
+               "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()}
         history.append(rec)
         note("iteration", rec)
         last = results
@@ -517,7 +604,13 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     averaged = 1
     if stop_reason == "residual stopped improving" and s.average_last > 1:
         averaged = min(s.average_last, len(iterates))
-        rho = np.mean(iterates[-averaged:], axis=0)
+        rho[seen_idx] = np.mean(list(iterates)[-averaged:], axis=0)
+        if averaged > 1:  # the unseen texels: a fill of the averaged seen ones
+            known = np.zeros(n_tex, dtype=bool)
+            known[seen_idx] = True
+            rho = push_pull_fill(rho.reshape(th, tw, 3), known.reshape(th, tw), inplace=True).reshape(-1, 3)
+            del known
+    iterates.clear()
     if history:
         history[-1]["averaged_iterates"] = averaged
     renders = [np.zeros((pp.photo.camera.height * pp.photo.camera.width, 3), np.float32) for pp in prepared]
@@ -525,7 +618,10 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     final_res = None
     if s.final_render:
         t_it = time.perf_counter()
-        last = list(engine.run(jobs(len(history), True, median), rho, "final render: cells", show))
+        last = list(engine.run(jobs(len(history), True, median), "final render: cells", show))
+        _drop_inputs(plan, len(history))
+        for r in last:
+            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
         for r in last:
             for k, (pix, R, ok) in r["renders"].items():
                 renders[k][pix] = R
@@ -555,9 +651,21 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         "voxels": dict(plan.summary(), workers=_n_workers(client), engine="dask" if client else "in-process",
                        workdir=str(plan.workdir)),
     }
-    albedo = rho.reshape(th, tw, 3).astype(np.float32)
+    albedo = rho.reshape(th, tw, 3)
+    memory = {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(),
+              "workers_peak_rss_bytes": {str(k): v for k, v in sorted(workers_rss.items())},
+              "photo_pixels": int(sum(len(pp.values) for pp in prepared)),
+              "cells": {"faces": plan.cell_faces.tolist(), "proxy_faces": plan.cell_proxy_faces.tolist(),
+                        "page_texels": [int(w) * int(h) for w, h in plan.pages]}}
     return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps, out_renders,
-                       timings, variant_info(), converged, stop_reason, final_res, [])
+                       timings, variant_info(), converged, stop_reason, final_res, [], memory)
+
+
+def _drop_inputs(plan: VoxelPlan, it: int) -> None:
+    """Remove an iteration's task inputs once all its tasks are back."""
+    import shutil
+
+    shutil.rmtree(plan.workdir / f"it_{it:03d}", ignore_errors=True)
 
 
 def _n_workers(client) -> int:

@@ -59,7 +59,13 @@ PROXY_MIN_FACES = 64
 #: diagonal of the surface (95th percentile): a proxy casts the sun's shadows and occludes,
 #: so a coarse one moves shadow edges onto texels the geometry pass calls lit
 PROXY_TOLERANCE = 0.002
-PLAN_VERSION = 1
+PLAN_VERSION = 2
+#: atlas rows rasterised at once (:func:`atlas_charts`) and the rows either side a gutter
+#: texel looks for its chart in
+BAND_ROWS = 1024
+BAND_MARGIN = 16
+#: texels around a chart's rectangle in its cell's texture page (a bilinear lookup reads one)
+PAGE_MARGIN = 1
 
 
 @dataclass(frozen=True)
@@ -135,19 +141,36 @@ def uv_charts(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return chart.astype(np.int64)
 
 
-def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, width: int, height: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def _texel_triangles(uvs: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(M, 3, 2) the faces' corners in texel-centre coordinates (column, row)."""
+    px = np.stack([uvs[:, 0] * width - 0.5, (1.0 - uvs[:, 1]) * height - 0.5], axis=1)
+    return px[faces]
+
+
+def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, width: int, height: int,
+                 rows: tuple[int, int] | None = None, *, with_bary: bool = True,
+                 T: np.ndarray | None = None, select: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Which face covers each texel centre of a ``width`` × ``height`` atlas.
 
     Texel (i, j) has its centre at file uv ((j+0.5)/W, 1 − (i+0.5)/H) (docs/conventions.md,
-    "Textures"). Returns ``tri`` (H·W,) int64 (−1: no face) and ``bary`` (H·W, 3).
+    "Textures"). Returns ``tri`` (H·W,) int64 (−1: no face) and ``bary`` (H·W, 3) (None
+    without ``with_bary``). ``rows`` = (r0, r1) rasterises only those atlas rows (the arrays
+    are then (r1 − r0)·W long): a 16k² atlas is done in bands. ``T`` (:func:`_texel_triangles`)
+    and ``select`` (the faces that may touch the rows) save recomputing them per band.
     """
-    px = np.stack([uvs[:, 0] * width - 0.5, (1.0 - uvs[:, 1]) * height - 0.5], axis=1)
-    T = px[faces]  # (M, 3, 2) (col, row) in texel-centre coordinates
-    tri = np.full(width * height, -1, np.int64)
-    bary = np.zeros((width * height, 3))
-    lo = np.clip(np.ceil(T.min(axis=1)).astype(np.int64), 0, [width - 1, height - 1])
-    hi = np.clip(np.floor(T.max(axis=1)).astype(np.int64), -1, [width - 1, height - 1])
+    r0, r1 = rows if rows is not None else (0, height)
+    if T is None:
+        T = _texel_triangles(uvs, faces, width, height)
+    ids = np.arange(len(T)) if select is None else np.asarray(select, dtype=np.int64)
+    Ts = T[ids]
+    n_rows = r1 - r0
+    tri = np.full(width * n_rows, -1, np.int64)
+    bary = np.zeros((width * n_rows, 3)) if with_bary else None
+    lo = np.ceil(Ts.min(axis=1)).astype(np.int64)
+    hi = np.floor(Ts.max(axis=1)).astype(np.int64)
+    lo = np.stack([np.clip(lo[:, 0], 0, width - 1), np.clip(lo[:, 1], r0, r1 - 1)], axis=1)
+    hi = np.stack([np.clip(hi[:, 0], -1, width - 1), np.clip(hi[:, 1], r0 - 1, r1 - 1)], axis=1)
     ext = np.maximum(hi - lo + 1, 0)
     n_cand = ext[:, 0] * ext[:, 1]
     order = np.flatnonzero(n_cand > 0)
@@ -166,7 +189,7 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, width: int, height: int
         w = ext[f, 0]
         col = lo[f, 0] + k % w
         row = lo[f, 1] + k // w
-        a, b, c = T[f, 0], T[f, 1], T[f, 2]
+        a, b, c = Ts[f, 0], Ts[f, 1], Ts[f, 2]
         den = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
         okd = np.abs(den) > 1e-12
         den = np.where(okd, den, 1.0)
@@ -174,9 +197,10 @@ def rasterize_uv(uvs: np.ndarray, faces: np.ndarray, width: int, height: int
         w1 = ((c[:, 1] - a[:, 1]) * (col - c[:, 0]) + (a[:, 0] - c[:, 0]) * (row - c[:, 1])) / den
         w2 = 1.0 - w0 - w1
         ins = okd & (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
-        t = row[ins] * width + col[ins]
-        tri[t] = f[ins]
-        bary[t] = np.stack([w0[ins], w1[ins], w2[ins]], axis=1)
+        t = (row[ins] - r0) * width + col[ins]
+        tri[t] = ids[f[ins]]
+        if bary is not None:
+            bary[t] = np.stack([w0[ins], w1[ins], w2[ins]], axis=1)
     return tri, bary
 
 
@@ -189,6 +213,44 @@ def texel_charts(tri: np.ndarray, face_chart: np.ndarray, width: int, height: in
         raise SceneError("the mesh's UVs cover no texel centre of the atlas")
     _, (ii, jj) = distance_transform_edt(lab < 0, return_indices=True)
     return lab[ii, jj].ravel()
+
+
+def atlas_charts(uvs: np.ndarray, faces: np.ndarray, face_chart: np.ndarray, width: int, height: int, *,
+                 band: int | None = None, margin: int | None = None) -> np.ndarray:
+    """(H·W,) int32 chart of every texel (:func:`texel_charts`), the atlas rasterised in bands of
+    ``band`` rows so that memory is bounded by a band, not the atlas (a 16k² atlas: 268 M texels).
+
+    A gutter texel takes the chart of the nearest covered texel within its band and ``margin``
+    rows either side (a texture lookup only reads texels next to a triangle; one band is
+    exactly :func:`texel_charts`); a band with no covered texel at all is given chart 0.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    band = BAND_ROWS if band is None else int(band)
+    margin = BAND_MARGIN if margin is None else int(margin)
+    T = _texel_triangles(uvs, faces, width, height)
+    rmin, rmax = T[:, :, 1].min(axis=1), T[:, :, 1].max(axis=1)
+    out = np.zeros(width * height, np.int32)
+    covered = False
+    for r0 in range(0, height, band):
+        r1 = min(height, r0 + band)
+        a0, a1 = max(0, r0 - margin), min(height, r1 + margin)
+        sel = np.flatnonzero((rmax >= a0 - 1) & (rmin <= a1))
+        tri, _ = rasterize_uv(uvs, faces, width, height, (a0, a1), with_bary=False, T=T, select=sel)
+        lab = np.where(tri >= 0, face_chart[np.maximum(tri, 0)], -1).astype(np.int32).reshape(a1 - a0, width)
+        del tri
+        if (lab >= 0).any():
+            covered = True
+            if (lab < 0).any():
+                _, (ii, jj) = distance_transform_edt(lab < 0, return_indices=True)
+                lab = lab[ii, jj]
+                del ii, jj
+        else:
+            lab[:] = 0
+        out[r0 * width:r1 * width] = lab[r0 - a0:r1 - a0].ravel()
+    if not covered:
+        raise SceneError("the mesh's UVs cover no texel centre of the atlas")
+    return out
 
 
 def split_cells(centroids: np.ndarray, cost: np.ndarray, k: int) -> np.ndarray:
@@ -262,7 +324,9 @@ class VoxelPlan:
     cell_faces, cell_texels : (K,) counts; cell_proxy_faces : (K,) proxy triangles
     bounds : (K, 2, 3) axis-aligned box of each cell's faces
     texture : (W, H)
-    workdir : the folder with ``cell_XXX.ply``, ``proxy_XXX.ply``, ``proxy_XXX_bake.npy``
+    workdir : the folder with ``cell_XXX.ply`` (page uvs), ``cell_XXX_page.npy``, ``proxy_XXX.ply``,
+        ``proxy_XXX_bake.npy``
+    pages : (K, 2) size (Wp, Hp) of each cell's texture page
     """
 
     n_cells: int
@@ -275,6 +339,11 @@ class VoxelPlan:
     bounds: np.ndarray
     texture: tuple[int, int]
     workdir: Path
+    pages: np.ndarray  # (K, 2) (Wp, Hp) of each cell's texture page
+
+    def page_rects(self, c: int) -> np.ndarray:
+        """(n, 6) x0 y0 w h X0 Y0: cell c's chart rectangles in the atlas and in its page."""
+        return np.load(self.workdir / f"cell_{c:03d}_page.npy")
 
     def cell_mesh(self, c: int) -> Path:
         return self.workdir / f"cell_{c:03d}.ply"
@@ -288,20 +357,21 @@ class VoxelPlan:
     def summary(self) -> dict:
         return {"cells": int(self.n_cells), "charts": int(self.face_chart.max() + 1),
                 "faces": self.cell_faces.tolist(), "texels": self.cell_texels.tolist(),
-                "proxy_faces": self.cell_proxy_faces.tolist()}
+                "proxy_faces": self.cell_proxy_faces.tolist(),
+                "page_texels": [int(w) * int(h) for w, h in self.pages]}
 
 
 def plan_voxels(mesh: MeshArrays, texture: tuple[int, int], k: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Charts, texel owners and cells: (face_chart, face_cell, texel_cell, tri, bary)."""
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Charts, texel owners and cells: (face_chart, face_cell, texel_cell int32)."""
     W, H = texture
     face_chart = uv_charts(mesh.faces, len(mesh.vertices))
-    tri, bary = rasterize_uv(mesh.uvs, mesh.faces, W, H)
-    tchart = texel_charts(tri, face_chart, W, H)
+    tchart = atlas_charts(mesh.uvs, mesh.faces, face_chart, W, H)
     n_ch = int(face_chart.max()) + 1
     v = mesh.vertices[mesh.faces]
     area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
     cen = v.mean(axis=1)
+    del v
     aw = np.bincount(face_chart, weights=area, minlength=n_ch)
     wts = np.where(aw[face_chart] > 0, area, 1.0)
     cent = np.stack([np.bincount(face_chart, weights=cen[:, d] * wts, minlength=n_ch) for d in range(3)], axis=1)
@@ -309,8 +379,61 @@ def plan_voxels(mesh: MeshArrays, texture: tuple[int, int], k: int
     n_f = np.bincount(face_chart, minlength=n_ch).astype(np.float64)
     n_t = np.bincount(tchart, minlength=n_ch).astype(np.float64)
     cost = n_f / n_f.sum() + n_t / max(n_t.sum(), 1.0)
-    chart_cell = split_cells(cent, cost, k)
-    return face_chart, chart_cell[face_chart], chart_cell[tchart], tri, bary
+    chart_cell = split_cells(cent, cost, k).astype(np.int32)
+    for a in range(0, len(tchart), 1 << 24):  # in place, in chunks: no second atlas-sized array
+        tchart[a:a + (1 << 24)] = chart_cell[tchart[a:a + (1 << 24)]]
+    return face_chart, chart_cell[face_chart].astype(np.int64), tchart
+
+
+def chart_rects(uvs: np.ndarray, faces: np.ndarray, face_chart: np.ndarray, width: int, height: int,
+                margin: int = PAGE_MARGIN) -> tuple[np.ndarray, np.ndarray]:
+    """The atlas rectangle of every chart of ``faces``: (charts (n,), rects (n, 4) x0 y0 w h in
+    texels, with ``margin`` texels around the chart's uv extent, clipped to the atlas)."""
+    cx = uvs[faces, 0] * width  # (M, 3) texel units (texel j spans [j, j + 1))
+    cy = (1.0 - uvs[faces, 1]) * height
+    charts, inv = np.unique(face_chart, return_inverse=True)
+    n = len(charts)
+    xmin = np.full(n, np.inf)
+    ymin = np.full(n, np.inf)
+    xmax = np.full(n, -np.inf)
+    ymax = np.full(n, -np.inf)
+    np.minimum.at(xmin, inv, cx.min(axis=1))
+    np.minimum.at(ymin, inv, cy.min(axis=1))
+    np.maximum.at(xmax, inv, cx.max(axis=1))
+    np.maximum.at(ymax, inv, cy.max(axis=1))
+    x0 = np.clip(np.floor(xmin).astype(np.int64) - margin, 0, width - 1)
+    y0 = np.clip(np.floor(ymin).astype(np.int64) - margin, 0, height - 1)
+    x1 = np.clip(np.floor(xmax).astype(np.int64) + 1 + margin, 1, width)
+    y1 = np.clip(np.floor(ymax).astype(np.int64) + 1 + margin, 1, height)
+    return charts, np.stack([x0, y0, np.maximum(x1 - x0, 1), np.maximum(y1 - y0, 1)], axis=1)
+
+
+def pack_rects(sizes: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """Shelf packing of (n, 2) rectangle sizes (w, h), tallest first: their (n, 2) offsets
+    (X0, Y0) in a page of (Wp, Hp) texels, about square."""
+    w, h = sizes[:, 0].astype(np.int64), sizes[:, 1].astype(np.int64)
+    area = float(np.sum(w * h))
+    wp = int(max(int(w.max()), math.ceil(math.sqrt(area) * 1.05)))
+    off = np.zeros((len(w), 2), np.int64)
+    x = y = shelf = 0
+    for i in np.argsort(-h, kind="stable"):
+        if x + w[i] > wp:
+            y += shelf
+            x = shelf = 0
+        off[i] = x, y
+        x += int(w[i])
+        shelf = max(shelf, int(h[i]))
+    return off, (wp, int(y + shelf))
+
+
+def cell_page(albedo: np.ndarray, rects: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """A cell's texture page (Hp, Wp, 3) float32 from the atlas ``albedo`` (H, W, 3): every
+    chart rectangle of ``rects`` (n, 6: x0 y0 w h X0 Y0) copied to its place in the page."""
+    wp, hp = size
+    out = np.full((hp, wp, 3), 0.5, np.float32)
+    for x0, y0, w, h, X0, Y0 in rects:
+        out[Y0:Y0 + h, X0:X0 + w] = albedo[y0:y0 + h, x0:x0 + w]
+    return out
 
 
 def _submesh(mesh: MeshArrays, faces_sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -415,9 +538,16 @@ def proxy_atlas(n_faces: int) -> tuple[int, int]:
 
 def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int, workdir: str | os.PathLike,
                  *, proxy_ratio: float = PROXY_RATIO) -> VoxelPlan:
-    """Split the mesh into ``k`` cells and write every cell's mesh and proxy into ``workdir``.
+    """Split the mesh into ``k`` cells and write every cell's mesh, texture-page layout and proxy
+    into ``workdir``.
 
-    Returns the :class:`VoxelPlan` (also written as ``workdir/plan.npz``).
+    A cell's mesh (``cell_XXX.ply``) carries *page* uvs: each of its charts' atlas rectangle
+    (:func:`chart_rects`) is moved by whole texels to its place in the cell's own texture page
+    (:func:`pack_rects`; layout in ``cell_XXX_page.npy``, rows x0 y0 w h X0 Y0), so a cell's
+    render needs only its page (:func:`cell_page`), not the atlas, and a ``nearest`` lookup
+    reads exactly the texel it read in the atlas. Returns the :class:`VoxelPlan` (also written
+    to the folder: ``plan.npz`` and the memory-mapped ``texel_cell.npy``, ``face_cell.npy``,
+    ``face_chart.npy``).
     """
     from scipy.spatial import cKDTree
 
@@ -425,21 +555,29 @@ def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int,
     wd.mkdir(parents=True, exist_ok=True)
     mesh = read_mesh(mesh_path)
     W, H = texture
-    face_chart, face_cell, texel_cell, tri, bary = plan_voxels(mesh, texture, k)
+    face_chart, face_cell, texel_cell = plan_voxels(mesh, texture, k)
     K = int(face_cell.max()) + 1
-    # 3D point of every covered texel centre (for the proxies' bake)
-    cov = np.flatnonzero(tri >= 0)
-    tpts = np.einsum("nk,nkd->nd", bary[cov], mesh.vertices[mesh.faces[tri[cov]]])
-    tcell = texel_cell[cov]
     cell_faces = np.bincount(face_cell, minlength=K)
     cell_texels = np.bincount(texel_cell, minlength=K)
     proxy_faces = np.zeros(K, dtype=np.int64)
     bounds = np.zeros((K, 2, 3))
+    pages = np.zeros((K, 2), np.int64)
+    bw = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
     for c in range(K):
         sel = np.flatnonzero(face_cell == c)
         V, F, U, N = _submesh(mesh, sel)
         bounds[c] = V.min(axis=0), V.max(axis=0)
-        write_ply(wd / f"cell_{c:03d}.ply", V, F, U, N)
+        # the texture page: the cell's chart rectangles, packed
+        fch = face_chart[sel]
+        charts, rects = chart_rects(U, F, fch, W, H)
+        off, (wp, hp) = pack_rects(rects[:, 2:])
+        pages[c] = wp, hp
+        np.save(wd / f"cell_{c:03d}_page.npy", np.concatenate([rects, off], axis=1).astype(np.int64))
+        vchart = np.empty(len(V), np.int64)
+        vchart[F.ravel()] = np.repeat(np.searchsorted(charts, fch), 3)
+        shift = off[vchart] - rects[vchart, :2]  # whole texels: (ΔX, ΔY)
+        PU = np.stack([(U[:, 0] * W + shift[:, 0]) / wp, 1.0 - ((1.0 - U[:, 1]) * H + shift[:, 1]) / hp], axis=1)
+        write_ply(wd / f"cell_{c:03d}.ply", V, F, PU, N)
         PV, PF = _proxy(V, F, proxy_ratio)
         proxy_faces[c] = len(PF)
         pw, ph = proxy_atlas(len(PF))
@@ -451,19 +589,17 @@ def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int,
         uv = np.repeat(np.stack([u, v], axis=1), 3, axis=0)
         normals = _transfer_normals(PV, PF, V, F, N)
         write_ply(wd / f"proxy_{c:03d}.ply", verts, np.arange(3 * len(PF)).reshape(-1, 3), uv, normals)
-        # bake: the texels of this cell nearest to 4 points of each proxy triangle
-        mine = tcell == c
-        tri_pts = PV[PF]
-        bw = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
-        samples = np.einsum("sk,fkd->fsd", bw, tri_pts).reshape(-1, 3)
-        if mine.any():
-            _, nn = cKDTree(tpts[mine]).query(samples)
-            gather = cov[mine][nn].reshape(len(PF), 4)
-        else:  # a cell whose charts cover no texel centre: a neutral grey proxy
-            gather = np.full((len(PF), 4), -1, np.int64)
+        # bake: at 4 points of each proxy triangle, the atlas texel at the uv centroid of the
+        # nearest of the cell's triangles (by centroid)
+        fuv = U[F].mean(axis=1)
+        col = np.clip(np.floor(fuv[:, 0] * W).astype(np.int64), 0, W - 1)
+        row = np.clip(np.floor((1.0 - fuv[:, 1]) * H).astype(np.int64), 0, H - 1)
+        samples = np.einsum("sk,fkd->fsd", bw, PV[PF]).reshape(-1, 3)
+        _, nn = cKDTree(V[F].mean(axis=1)).query(samples)
+        gather = (row * W + col)[nn].reshape(len(PF), 4)
         np.save(wd / f"proxy_{c:03d}_bake.npy", gather.astype(np.int64))
     plan = VoxelPlan(K, face_cell, texel_cell, face_chart, cell_faces, cell_texels, proxy_faces, bounds,
-                     (W, H), wd)
+                     (W, H), wd, pages)
     _save_plan(plan)
     return plan
 
@@ -473,24 +609,33 @@ def _save_plan(plan: VoxelPlan) -> None:
 
     from rigs.atomic import atomic_write_bytes
 
+    for name in ("face_cell", "texel_cell", "face_chart"):
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(getattr(plan, name)))
+        atomic_write_bytes(plan.workdir / f"{name}.npy", buf.getvalue())
     buf = io.BytesIO()
-    np.savez(buf, face_cell=plan.face_cell, texel_cell=plan.texel_cell, face_chart=plan.face_chart,
-             cell_faces=plan.cell_faces, cell_texels=plan.cell_texels, cell_proxy_faces=plan.cell_proxy_faces,
-             bounds=plan.bounds, meta=np.array(json.dumps({"version": PLAN_VERSION, "n_cells": plan.n_cells,
-                                                           "texture": list(plan.texture)})))
+    np.savez(buf, cell_faces=plan.cell_faces, cell_texels=plan.cell_texels, cell_proxy_faces=plan.cell_proxy_faces,
+             bounds=plan.bounds, pages=plan.pages,
+             meta=np.array(json.dumps({"version": PLAN_VERSION, "n_cells": plan.n_cells,
+                                       "texture": list(plan.texture)})))
     atomic_write_bytes(plan.workdir / "plan.npz", buf.getvalue())
 
 
 def load_plan(workdir: str | os.PathLike) -> VoxelPlan:
-    """Read ``workdir/plan.npz`` (written by :func:`build_voxels`)."""
+    """Read the plan written by :func:`build_voxels`; the per-face and per-texel arrays are
+    memory-mapped (a worker reads only the counts and page sizes)."""
     wd = Path(workdir)
     p = wd / "plan.npz"
     if not p.is_file():
         raise SceneError(f"{p}: no voxel plan (is the work folder on a path this worker sees?)")
     with np.load(p) as z:
         meta = json.loads(str(z["meta"]))
-        return VoxelPlan(int(meta["n_cells"]), z["face_cell"], z["texel_cell"], z["face_chart"], z["cell_faces"],
-                         z["cell_texels"], z["cell_proxy_faces"], z["bounds"], tuple(meta["texture"]), wd)
+        if meta.get("version") != PLAN_VERSION:
+            raise SceneError(f"{p}: voxel plan version {meta.get('version')}, expected {PLAN_VERSION}")
+        big = {n: np.load(wd / f"{n}.npy", mmap_mode="r") for n in ("face_cell", "texel_cell", "face_chart")}
+        return VoxelPlan(int(meta["n_cells"]), big["face_cell"], big["texel_cell"], big["face_chart"],
+                         z["cell_faces"], z["cell_texels"], z["cell_proxy_faces"], z["bounds"],
+                         tuple(meta["texture"]), wd, z["pages"])
 
 
 def bake_proxy(albedo_flat: np.ndarray, gather: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -121,6 +121,12 @@ def test_bake_carries_the_albedo(plan, temple):
     y = np.zeros(TEX * TEX)
     ok = tri >= 0
     y[ok] = np.einsum("nk,nk->n", bary[ok], mesh.vertices[mesh.faces[tri[ok]], 1])
+    # a texel no centre-sample covers (the bake may read one: the texel under a triangle's
+    # centroid) holds what a solve's fill gives it: its nearest covered texel's value
+    from scipy.ndimage import distance_transform_edt
+
+    _, (ii, jj) = distance_transform_edt(~ok.reshape(TEX, TEX), return_indices=True)
+    y = y.reshape(TEX, TEX)[ii, jj].ravel()
     lo, hi = mesh.vertices[:, 1].min(), mesh.vertices[:, 1].max()
     alb = np.repeat((0.2 + 0.6 * (y - lo) / (hi - lo))[:, None], 3, axis=1).astype(np.float32)
     for c in range(plan.n_cells):
@@ -144,7 +150,12 @@ def test_cell_meshes_together_render_the_mesh(plan, temple, mitsuba_variant):
     env = np.full((16, 32, 3), 0.3, np.float32)
     whole = msc.load_scene(msc.scene_dict(shapes={"b": msc.mesh_dict(path, albedo=alb, filter_type="nearest")},
                                           cameras=[cam], env=env, sun=sun, max_depth=4, spp=64))
-    parts = {f"c{k}": msc.mesh_dict(plan.cell_mesh(k), albedo=alb, filter_type="nearest")
+    from solve.voxels import cell_page
+
+    # each cell with its own texture page (its charts' rectangles moved by whole texels)
+    parts = {f"c{k}": msc.mesh_dict(plan.cell_mesh(k), albedo=cell_page(alb, plan.page_rects(k),
+                                                                          tuple(plan.pages[k])),
+                                    filter_type="nearest")
              for k in range(plan.n_cells)}
     split = msc.load_scene(msc.scene_dict(shapes=parts, cameras=[cam], env=env, sun=sun, max_depth=4, spp=64))
     a = msc.render(whole, spp=64, seed=1)
@@ -173,3 +184,59 @@ def test_crop_window_is_the_same_pixels(temple, mitsuba_variant):
     err = np.linalg.norm(crop - win, axis=-1)[hit]
     shifted = np.linalg.norm(full[7:29, 14:45] - win, axis=-1)[hit]
     assert np.median(err) < 0.1 * np.median(shifted)
+
+
+def test_banded_texel_owners_are_the_whole_atlas_ones(temple):
+    from solve.voxels import atlas_charts, rasterize_uv, read_mesh, texel_charts, uv_charts
+
+    _, _, path = temple
+    m = read_mesh(path)
+    fc = uv_charts(m.faces, len(m.vertices))
+    tri, _ = rasterize_uv(m.uvs, m.faces, TEX, TEX)
+    whole = texel_charts(tri, fc, TEX, TEX)
+    banded = atlas_charts(m.uvs, m.faces, fc, TEX, TEX, band=16, margin=4)
+    from scipy.ndimage import distance_transform_edt
+
+    covered = tri >= 0
+    near = distance_transform_edt(~covered.reshape(TEX, TEX)).ravel() <= 2  # the texels a lookup can read
+    # a covered texel's chart is its face's in any band; a gutter texel next to a chart finds the
+    # same nearest covered texel within its band's margin (ties aside)
+    assert np.array_equal(banded[covered], whole[covered])
+    assert np.mean(banded[near] == whole[near]) > 0.995
+    assert np.array_equal(atlas_charts(m.uvs, m.faces, fc, TEX, TEX), whole)  # one band: identical
+
+
+def test_a_cell_page_reads_the_texels_the_atlas_read(plan, temple):
+    from solve.voxels import cell_page, read_mesh
+
+    _, mesh, path = temple
+    full = read_mesh(path)
+    rng = np.random.default_rng(3)
+    alb = rng.uniform(0.1, 0.9, (TEX, TEX, 3)).astype(np.float32)
+
+    def lookup(img, uv):  # a nearest lookup (docs/conventions.md, "Textures")
+        h, w = img.shape[:2]
+        j = np.clip(np.floor(uv[:, 0] * w).astype(int), 0, w - 1)
+        i = np.clip(np.floor((1 - uv[:, 1]) * h).astype(int), 0, h - 1)
+        return img[i, j]
+
+    # points inside every face of the original mesh, found again in the cells' meshes by position
+    from scipy.spatial import cKDTree
+
+    bw = np.array([0.6, 0.3, 0.1])
+    want_p = np.einsum("k,fkd->fd", bw, full.vertices[full.faces])
+    want = lookup(alb, np.einsum("k,fkd->fd", bw, full.uvs[full.faces]))
+    got = np.zeros_like(want)
+    n_pages = 0
+    for c in range(plan.n_cells):
+        cm = read_mesh(plan.cell_mesh(c))
+        page = cell_page(alb, plan.page_rects(c), tuple(plan.pages[c]))
+        n_pages += page.shape[0] * page.shape[1]
+        p = np.einsum("k,fkd->fd", bw, cm.vertices[cm.faces])
+        d, nn = cKDTree(want_p).query(p)
+        assert np.max(d) < 1e-5
+        got[nn] = lookup(page, np.einsum("k,fkd->fd", bw, cm.uvs[cm.faces]))
+    # float32 uvs in the PLY: a point within 1e-6 of a texel edge may read the neighbour
+    assert np.mean(np.all(got == want, axis=1)) > 0.999
+    # the pages together are about the atlas, not K atlases
+    assert n_pages < 2.5 * TEX * TEX
