@@ -202,8 +202,17 @@ def _solve(args) -> int:
     if fit is not None and _voxels_for(args, shallow, None) > 1:
         raise UsageError("solve: --fit-lobe runs on the whole scene, not in voxels: drop --voxels/--workers/"
                          "--scheduler, or fit the lobe on a sample first (docs/brdf.md)")
-    check_memory(estimate_solve_memory(shallow, rays_per_axis=args.rays_per_pixel, spp=args.spp,
-                                       tile=args.tile), args.max_memory, f"solve {args.scene}")
+    n_cells = _voxels_for(args, shallow, None)
+    if n_cells > 1:  # the voxel solve: the driver's atlas plus each local worker's cell (solve.distributed)
+        from calibrate.cluster import default_workers
+        from solve.distributed import estimate_voxel_memory
+
+        local = 0 if args.scheduler is not None else (args.workers or default_workers())
+        est = estimate_voxel_memory(shallow, max(n_cells, 2 * local), local, rays_per_axis=args.rays_per_pixel,
+                                    spp=args.spp, tile=args.tile)["total"]
+    else:
+        est = estimate_solve_memory(shallow, rays_per_axis=args.rays_per_pixel, spp=args.spp, tile=args.tile)
+    check_memory(est, args.max_memory, f"solve {args.scene}")
     variant = use_variant(args.variant)
     if args.json:
         _quiet_mitsuba()

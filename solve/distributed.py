@@ -61,7 +61,85 @@ TASK_RETRIES = 3
 #: holds its cell's mesh, the proxies and a full-size albedo bitmap); the driver sends a cell to
 #: the same worker every iteration, so a worker needs about K / workers of them
 SCENE_CACHE = int(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE", "32"))
+#: … and at most about this many bytes of them (pages and triangles; the newest is always kept)
+SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(3 * 2**30))))
+#: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit:
+#: the driver per atlas texel — the float32 albedo (12), the confidence (8), the texel owners
+#: (4), the push-pull fill's pyramid (14), masks, the outputs' copies …
+DRIVER_PER_TEXEL = 44
+#: a worker per texel of its cell's page: the page as loaded, its Dr.Jit tensor, Mitsuba's
+#: bitmap and the transient of the next iteration's page
+WORKER_PER_PAGE_TEXEL = 48
+#: pages hold their charts' bounding rectangles: about this many texels per owned texel
+PAGE_OVERHEAD = 2.0
+#: side in pixels of the render blocks of a cell's footprint in a photo (:func:`render_blocks`)
+BLOCK = int(os.environ.get("UNLIGHT_VOXEL_BLOCK", "96"))
 _SCENES: OrderedDict = OrderedDict()
+
+
+def render_blocks(pix: np.ndarray, width: int, height: int, block: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The render windows of a cell in one photo: the ``block`` × ``block`` squares of a grid
+    over the photo that hold one of its pixels ``pix`` (flat indices), each moved inside the
+    photo at its edges so that all have one size. Returns (windows (n, 4) x0 y0 w h, the window
+    of each pixel). A cell's footprint is a band across the photo more often than a box: the
+    blocks render a fraction of its bounding box, and windows of one size share one compiled
+    kernel (the window's place is in the camera's principal point, not a film crop)."""
+    b = BLOCK if block is None else int(block)
+    bw, bh = min(b, width), min(b, height)
+    rows, cols = pix // width, pix % width
+    nbx = -(-width // b)
+    key = (rows // b) * nbx + cols // b
+    blocks, which = np.unique(key, return_inverse=True)
+    x0 = np.minimum((blocks % nbx) * b, width - bw)
+    y0 = np.minimum((blocks // nbx) * b, height - bh)
+    win = np.stack([x0, y0, np.full_like(x0, bw), np.full_like(x0, bh)], axis=1).astype(np.int64)
+    return win, which.astype(np.int64)
+
+
+def _window_camera(camera, window):
+    """The pinhole camera whose image is ``window`` (x0, y0, w, h) of ``camera``'s: the principal
+    point moved by (−x0, −y0) (the scale slice's ``solve.raycast.tile_camera``, once merged)."""
+    from rigs.camera import Camera
+
+    x0, y0, w, h = (int(v) for v in window)
+    K = np.array(camera.K, dtype=np.float64)
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return Camera(w, h, K, np.array(camera.world_from_camera, dtype=np.float64), np.array(camera.dist))
+
+
+def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per_axis: int, spp: int,
+                          tile: int | None) -> dict:
+    """The voxel solve's memory before it starts: ``{"driver", "worker", "total"}``
+    (:class:`solve.memory.MemoryEstimate` each; total = driver + ``workers`` × worker, the
+    workers on this machine: 0 with ``--scheduler`` elsewhere).
+
+    The driver holds the atlas (:data:`DRIVER_PER_TEXEL`), the geometry pass (one tile's rays,
+    the whole mesh in Mitsuba) and every photo's footprints; a worker holds one cell's scene —
+    its triangles, the other cells' proxies, its texture page (≈ :data:`PAGE_OVERHEAD` × the
+    atlas / cells texels) — and its share of the photos' pixels.
+    """
+    from solve.memory import BASE, PER_LANE, PER_PIXEL, PER_RAY, PER_TRIANGLE, MemoryEstimate, tile_pixels
+    from solve.voxels import PROXY_RATIO, mesh_triangles
+
+    tw, th = inp.texture_size
+    n_tex = int(tw) * int(th)
+    tris = mesh_triangles(inp.mesh_path)
+    k = max(1, int(cells))
+    pixels = [int(p.camera.width) * int(p.camera.height) for p in inp.photos]
+    tiles = [tile_pixels(p.camera.width, p.camera.height, tile) for p in inp.photos]
+    driver = {"base": BASE, "mesh": PER_TRIANGLE * tris, "texture": DRIVER_PER_TEXEL * n_tex,
+              "rays": PER_RAY * max(tiles, default=0) * int(rays_per_axis) ** 2, "pixels": PER_PIXEL * sum(pixels)}
+    # proxies: PROXY_RATIO of the triangles, up to 4× that where the tolerance asks for more
+    cell_tris = tris / k + 4 * PROXY_RATIO * tris * (k - 1) / k
+    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris),
+              "texture": int(WORKER_PER_PAGE_TEXEL * PAGE_OVERHEAD * n_tex / k),
+              "pixels": PER_PIXEL * sum(pixels) // k * 2, "render": PER_LANE * max(pixels, default=0) * int(spp)}
+    d = MemoryEstimate(sum(driver.values()), driver)
+    w = MemoryEstimate(sum(worker.values()), worker)
+    terms = {"driver": d.total, "workers": int(workers) * w.total}
+    return {"driver": d, "worker": w, "total": MemoryEstimate(sum(terms.values()), terms)}
 
 
 def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_workers: int | None = None) -> int:
@@ -122,6 +200,7 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
             d = per_cell[c]
             p = f"k{k}_"
             d[p + "crop"] = np.array([x0, y0, x1 - x0 + 1, y1 - y0 + 1], dtype=np.int64)
+            d[p + "windows"], d[p + "win"] = render_blocks(pix, W, H)
             d[p + "pix"] = pix
             d[p + "cov_p"] = np.searchsorted(pix, cov.pixel[in_cov])
             d[p + "cov_t"] = cov.texel[in_cov]
@@ -149,9 +228,6 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
     for c in range(K):
         d = per_cell[c]
         d["photos"] = np.array(cells_photos[c], dtype=np.int64)
-        d["owned_texels"] = np.flatnonzero(np.asarray(tcell) == c)
-        if conf is not None:  # the confidence-aware prior's evidence (pixels) of the owned texels
-            d["evidence"] = conf[d["owned_texels"]]
         d["norm"] = np.array(norms)
         d["ref"] = np.array(refs)
         if pairs is not None:
@@ -169,6 +245,11 @@ def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: So
         # its prior's pairs (the task gets only these, never the atlas)
         parts = [d[f"k{k}_cov_t"] for k in cells_photos[c]] + ([d["pairs_x"][1]] if "pairs_x" in d else [])
         d["support"] = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+        # the texels it updates: its own among those (an owned texel no pixel of the cell sees
+        # has no data; a 16k² atlas would make the full list gigabytes)
+        d["owned_texels"] = d["support"][np.asarray(tcell[d["support"]]) == c]
+        if conf is not None:  # the confidence-aware prior's evidence (pixels) of the owned texels
+            d["evidence"] = conf[d["owned_texels"]]
         buf = io.BytesIO()
         np.savez(buf, **d)
         atomic_write_bytes(plan.workdir / f"cell_{c:03d}_data.npz", buf.getvalue())
@@ -191,7 +272,8 @@ def _cell_scenes(job: dict) -> dict:
     inp = load_scene_json(job["scene"], load_images=False)
     with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
         photos = [int(k) for k in z["photos"]]
-        crops = {k: z[f"k{k}_crop"] for k in photos}
+        # the render blocks (a plan written before them: one window, the bounding box)
+        windows = {k: z[f"k{k}_windows"] if f"k{k}_windows" in z else z[f"k{k}_crop"][None] for k in photos}
     def grey(j: int) -> np.ndarray:  # a placeholder of cell j's page size (the albedo comes per iteration)
         wp, hp = (int(v) for v in plan.pages[j])
         return np.full((hp, wp, 3), 0.5, dtype=np.float32)
@@ -203,7 +285,7 @@ def _cell_scenes(job: dict) -> dict:
     # a proxy that could not be decimated within its tolerance is the cell's own mesh: then it
     # carries the full-resolution albedo too (a coarse copy of the same triangles gains nothing)
     exact = {j for j in proxies if plan.cell_proxy_faces[j] >= plan.cell_faces[j]}
-    entry: dict[str, Any] = {"scenes": [], "where": {}, "proxies": proxies, "exact": exact}
+    entry: dict[str, Any] = {"scenes": [], "where": {}, "proxies": proxies, "exact": exact, "sensors": {}}
     filt = job["filter_type"]
     for g, ks in enumerate(groups.values()):
         light = inp.photos[ks[0]].lighting
@@ -215,18 +297,22 @@ def _cell_scenes(job: dict) -> dict:
             pw, ph = proxy_atlas(int(plan.cell_proxy_faces[j]))
             shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.proxy_mesh(j), albedo=np.full((ph, pw, 3), 0.5, np.float32),
                                                       filter_type="nearest")
-        d = msc.scene_dict(shapes=shapes, cameras=[inp.photos[k].camera for k in ks], env=light.env_path,
+        d = msc.scene_dict(shapes=shapes, cameras=[inp.photos[ks[0]].camera], env=light.env_path,
                            sun=light.sun, max_depth=job["max_depth"], spp=job["spp"], seed=0)
-        for s, k in enumerate(ks):
-            x0, y0, w, h = (int(v) for v in crops[k])
-            film = d[f"sensor_{s:03d}"]["film"]
-            film.update({"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h})
-            entry["where"][k] = (g, s)
+        for k in ks:  # one sensor per render block, all of one size (one kernel)
+            entry["where"][k] = g
+            for i, win in enumerate(windows[k]):
+                entry["sensors"][(k, i)] = mi.load_dict(msc.sensor_dict(_window_camera(inp.photos[k].camera, win),
+                                                                        spp=job["spp"], seed=0))
         sc = msc.load_scene(d)
         entry["scenes"].append((sc, mi.traverse(sc)))
     entry["mi"] = mi
+    pix = sum(int(plan.pages[j][0]) * int(plan.pages[j][1]) for j in [c, *exact])
+    tris = int(plan.cell_faces[c]) + sum(int(plan.cell_proxy_faces[j]) for j in proxies)
+    entry["bytes"] = WORKER_PER_PAGE_TEXEL * pix * len(entry["scenes"]) + 200 * tris * len(entry["scenes"])
     _SCENES[key] = entry
-    while len(_SCENES) > SCENE_CACHE:
+    while len(_SCENES) > 1 and (len(_SCENES) > SCENE_CACHE
+                                or sum(e["bytes"] for e in _SCENES.values()) > SCENE_CACHE_BYTES):
         _SCENES.popitem(last=False)
     return entry
 
@@ -305,16 +391,22 @@ def run_cell(job: dict) -> dict:
     rows: list[dict] = []
     render_s = 0.0
     for k in (int(v) for v in data["photos"]):
-        g, s = entry["where"][k]
+        g = entry["where"][k]
         p = f"k{k}_"
-        x0, y0, w, h = (int(v) for v in data[p + "crop"])
-        t1 = time.perf_counter()
-        img = msc.render(entry["scenes"][g][0], sensor=s, spp=job["spp"], seed=job["seeds"][k],
-                         passes=int(job.get("passes", 1)))
-        render_s += time.perf_counter() - t1
         W = job["widths"][k]
         pix = data[p + "pix"]
-        R = img.reshape(-1, 3)[(pix // W - y0) * w + (pix % W - x0)].astype(np.float64)
+        wins = data[p + "windows"] if p + "windows" in data else data[p + "crop"][None]
+        which = data[p + "win"] if p + "win" in data else np.zeros(len(pix), np.int64)
+        R = np.zeros((len(pix), 3))
+        t1 = time.perf_counter()
+        for i, (x0, y0, w, h) in enumerate(wins):
+            # an independent seed per block (the same seed would repeat one noise pattern)
+            img = msc.render(entry["scenes"][g][0], sensor=entry["sensors"][(k, i)], spp=job["spp"],
+                             seed=job["seeds"][k] + MAX_SEED * (i + 1), passes=int(job.get("passes", 1)))
+            sel = np.flatnonzero(which == i)
+            R[sel] = img[pix[sel] // W - y0, pix[sel] % W - x0]
+            out["render_pixels"] = out.get("render_pixels", 0) + int(w) * int(h)
+        render_s += time.perf_counter() - t1
         lum = R @ REC709_LUMINANCE
         r_ok = np.all(np.isfinite(R), axis=1) & np.all(R > 0, axis=1) & \
             (lum > job["noise_floor"] * float(data["ref"][k]))
@@ -655,6 +747,9 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     memory = {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(),
               "workers_peak_rss_bytes": {str(k): v for k, v in sorted(workers_rss.items())},
               "photo_pixels": int(sum(len(pp.values) for pp in prepared)),
+              "estimate": {k: v.total for k, v in estimate_voxel_memory(
+                  inp, plan.n_cells, _n_workers(client), rays_per_axis=s.rays_per_axis, spp=s.spp,
+                  tile=s.tile).items()},
               "cells": {"faces": plan.cell_faces.tolist(), "proxy_faces": plan.cell_proxy_faces.tolist(),
                         "page_texels": [int(w) * int(h) for w, h in plan.pages]}}
     return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps, out_renders,

@@ -380,9 +380,74 @@ def plan_voxels(mesh: MeshArrays, texture: tuple[int, int], k: int
     n_t = np.bincount(tchart, minlength=n_ch).astype(np.float64)
     cost = n_f / n_f.sum() + n_t / max(n_t.sum(), 1.0)
     chart_cell = split_cells(cent, cost, k).astype(np.int32)
+    _read_owners(mesh, face_chart, tchart, chart_cell, W, H)
     for a in range(0, len(tchart), 1 << 24):  # in place, in chunks: no second atlas-sized array
         tchart[a:a + (1 << 24)] = chart_cell[tchart[a:a + (1 << 24)]]
     return face_chart, chart_cell[face_chart].astype(np.int64), tchart
+
+
+def _read_owners(mesh: MeshArrays, face_chart: np.ndarray, tchart: np.ndarray, chart_cell: np.ndarray,
+                 W: int, H: int) -> None:
+    """Make every texel's owner a chart (and cell) whose triangles read it.
+
+    A texel-centre raster leaves two kinds of texels that another cell's triangles read with a
+    ``nearest`` lookup: gutter texels given to the nearest covered texel's chart, and the
+    texels under charts too small to cover any texel centre. A cell's update takes such a
+    texel's irradiance from its own render, where the reading triangles are only a coarse
+    proxy, so the texel drifts (on the temple at 16² texels, +3–4 % per cell). Here (the
+    lookups at four points of every triangle):
+
+    1. a texel its owner chart never reads goes to the chart that reads it most;
+    2. a chart most of whose reads land on texels of another cell moves to that cell.
+
+    ``tchart`` (texel → chart) and ``chart_cell`` (chart → cell) are changed in place.
+    """
+    bw = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+    n_ch = len(chart_cell)
+    reads_t = []
+    for a in range(0, len(mesh.faces), 1 << 21):  # in chunks of faces
+        f = mesh.faces[a:a + (1 << 21)]
+        uv = np.einsum("sk,fkd->fsd", bw, mesh.uvs[f])
+        col = np.clip(np.floor(uv[..., 0] * W).astype(np.int64), 0, W - 1)
+        row = np.clip(np.floor((1.0 - uv[..., 1]) * H).astype(np.int64), 0, H - 1)
+        reads_t.append((row * W + col).ravel())
+    rt = np.concatenate(reads_t)
+    rc = np.repeat(face_chart, 4)
+    key, cnt = np.unique(rt * n_ch + rc, return_counts=True)
+    kt, kc = key // n_ch, key % n_ch
+    own = tchart[kt]
+    owner_reads = np.zeros(len(key), dtype=bool)
+    owner_reads[kc == own] = True
+    # 1. texels whose owner never reads them: to the chart that reads them most
+    t_first = np.ones(len(kt), dtype=bool)
+    t_first[1:] = kt[1:] != kt[:-1]
+    grp = np.cumsum(t_first) - 1
+    read_by_owner = np.bincount(grp, weights=owner_reads, minlength=int(grp[-1]) + 1) > 0 if len(grp) else []
+    order = np.lexsort((-cnt, grp))
+    best = np.zeros(int(grp[-1]) + 1 if len(grp) else 0, dtype=np.int64)
+    g_sorted = grp[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = g_sorted[1:] != g_sorted[:-1]
+    best[g_sorted[first]] = kc[order][first]
+    tex_of_grp = kt[t_first]
+    move = ~np.asarray(read_by_owner, dtype=bool)
+    tchart[tex_of_grp[move]] = best[move]
+    # 2. charts whose reads land mostly on another cell's texels move there
+    own_cell = chart_cell[tchart[kt]]
+    mine = own_cell == chart_cell[kc]
+    total = np.bincount(kc, weights=cnt, minlength=n_ch)
+    inside = np.bincount(kc, weights=cnt * mine, minlength=n_ch)
+    orphan = np.flatnonzero(inside < 0.5 * total)
+    if len(orphan):
+        sel = np.isin(kc, orphan) & ~mine
+        k2 = kc[sel] * (int(chart_cell.max()) + 1) + own_cell[sel]
+        u2, w2 = np.unique(k2, return_inverse=True)
+        votes = np.bincount(w2, weights=cnt[sel])
+        oc, cc = u2 // (int(chart_cell.max()) + 1), u2 % (int(chart_cell.max()) + 1)
+        o = np.lexsort((-votes, oc))
+        f2 = np.ones(len(o), dtype=bool)
+        f2[1:] = oc[o][1:] != oc[o][:-1]
+        chart_cell[oc[o][f2]] = cc[o][f2]
 
 
 def chart_rects(uvs: np.ndarray, faces: np.ndarray, face_chart: np.ndarray, width: int, height: int,
