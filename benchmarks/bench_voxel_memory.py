@@ -60,6 +60,8 @@ def main() -> int:
     ap.add_argument("--voxels", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=2)
     ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--plan", default=None, help="a folder with a voxel plan of this scene to reuse (built there "
+                    "when absent): the plan of a 10 M-triangle mesh and a 16k² atlas takes minutes")
     a = ap.parse_args()
 
     from calibrate.cluster import dask_client
@@ -96,8 +98,18 @@ def main() -> int:
                 print(f"iteration {info['iteration']}: {info['seconds']:.0f} s, residual {info['residual']:.4f}",
                       flush=True)
 
+        plan = None
+        t_plan = time.perf_counter()
+        if a.plan:
+            from solve.voxels import build_voxels, load_plan
+
+            try:
+                plan = load_plan(a.plan)
+            except Exception:  # noqa: BLE001 - no (or an old) plan there: build it
+                plan = build_voxels(inp.mesh_path, inp.texture_size, k, a.plan)
+            print(f"plan: {plan.n_cells} cells, {time.perf_counter() - t_plan:.0f} s", flush=True)
         r = solve_voxels(inp, s, voxels=k, workdir=out / "voxels", client=client, prepared=prepared,
-                         progress=note, show=False)
+                         progress=note, show=False, plan=plan)
     wall = time.perf_counter() - t0
     write_exr(out / "albedo.exr", r.albedo)
     stop.set()

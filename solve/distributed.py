@@ -1,41 +1,47 @@
-"""The voxel solve: every cell's update is an independent task per iteration, run on Dask.
+"""The voxel solve: every cell's render is an independent task per iteration, run on Dask.
 
-:mod:`solve.voxels` splits the mesh into K cells that own whole UV charts. An iteration of
-the voxel solve is K tasks, one per cell (:func:`run_cell`); each
+:mod:`solve.voxels` splits the mesh into K cells that own whole UV charts, each with its own
+texture page. An iteration of the voxel solve is K tasks, one per cell (:func:`run_cell`); each
 
-1. builds (once per worker process, then cached) one Mitsuba scene per lighting: the cell's
-   own triangles at full resolution with the full-resolution albedo, plus the decimated
-   proxies of the other K − 1 cells carrying the current albedo baked to their coarse
-   textures; one sensor per photo that sees the cell, its film cropped (Mitsuba's
-   ``crop_offset``/``crop_width``) to the bounding box of the pixels whose footprint touches
-   the cell's texels;
-2. renders those crops with the current albedo (the same spp schedule and sampler seed per
-   iteration and photo as the monolithic solve);
-3. solves the footprint least-squares update of :mod:`solve.iterate` (estimator "ls") for
-   the cell's texels only: on a pixel that straddles a cell border the other cells' texels
-   enter with their current albedo (moved to the right-hand side), and the membrane prior
-   couples to a neighbour in another cell the same way — one block-Jacobi step of the
-   monolithic normal equations per iteration, so the fixed point is the monolithic one.
+1. builds (once per worker process, then cached within a byte budget) one Mitsuba scene per
+   lighting: the cell's own triangles at full resolution with its texture page, plus the
+   decimated proxies of the other K − 1 cells carrying the current albedo baked to their
+   coarse textures (a proxy that could not be decimated is that cell's own mesh and page);
+2. renders the cell's footprint in every photo that sees it — the pixels whose coverage
+   touches one of its texels — as square render blocks of one size (:func:`render_blocks`;
+   a footprint is more often a band across a photo than a box, and blocks of one size are
+   one compiled kernel: each block is a window camera, its place in the principal point,
+   not a film crop that Mitsuba compiles anew), with the monolithic solve's spp schedule and
+   a sampler seed per iteration, photo and block;
+3. returns the renders of the pixels it owns (those whose coverage is mostly its texels).
 
-The driver (:func:`solve_voxels`) merges the per-cell texel updates into the global albedo
-(the cells' texels are disjoint), fills the unseen texels (push-pull) and applies the
-monolithic solve's stopping rules, averaging and final render. The photo's normalisation
-n_k and the render-validity threshold come from the photo itself (the mean and 99th
-percentile luminance of the pixels that see the mesh), not from a render, so that every cell
-weighs the photos alike although none renders a whole photo.
+The driver (:func:`solve_voxels`) assembles every photo's render from its pixels' owners and
+runs the monolithic solve's update on it (:func:`solve.iterate._ls_update`: one sparse least
+squares over every seen texel — small, it is bounded by the photos' footprints, not by the
+atlas), then the push-pull fill, the stopping rule, averaging and the final render, as
+:func:`solve.iterate.solve_albedo` does. The update was per cell at first (each cell's
+texels with the other cells' held fixed, a block-Jacobi step): on the small temple that was
++4 % per cell against the monolithic solve on the very same samples; one system is exactly
+the monolithic update (tests/test_voxel_parity.py).
+
+Memory (issue 19: a 16k × 16k atlas): the driver keeps the atlas as float32 and never sends
+it; a task reads only its own page (≈ the atlas / K), the pages of undecimated proxies and the
+proxies' bakes. :func:`estimate_voxel_memory` is the model of the driver and a worker.
 
 Data paths: the geometry pass runs in the driver (:func:`solve.iterate.prepare_photo`); the
-per-cell footprints, photo values and crops are written once to ``cell_XXX_data.npz`` in the
-voxel work folder beside the cell meshes and proxies (a **shared path** on a cluster: every
-worker reads the same folder), and each iteration's albedo travels through the scheduler
-(``client.scatter``, broadcast to every worker). Tasks are submitted with ``retries=``; a task
+per-cell footprints, photo values and render blocks are written once to ``cell_XXX_data.npz``
+in the voxel work folder beside the cell meshes, pages and proxies, and each iteration's task
+inputs (pages, proxy bakes) to ``it_NNN/`` there (:func:`write_inputs`) — a **shared path** on
+a cluster: every worker reads the same folder. Tasks are submitted with ``retries=``; a task
 whose worker dies is rescheduled by Dask on another worker, and since a task is a pure
-function of (cell, iteration, albedo) — its sampler seeds included — the albedo is the same.
+function of (cell, iteration, the iteration's files) — its sampler seeds included — the
+albedo is the same.
 
 Public objects
 --------------
 - :func:`solve_voxels` → :class:`solve.iterate.SolveResult`
-- :func:`prepare_cells`, :func:`run_cell`, :func:`choose_voxels`
+- :func:`prepare_cells`, :func:`write_inputs`, :func:`run_cell`, :func:`render_blocks`
+- :func:`choose_voxels`, :func:`estimate_voxel_memory`
 """
 
 from __future__ import annotations
@@ -52,8 +58,11 @@ import numpy as np
 from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.io import SolveInput
-from solve.iterate import MAX_SEED, SolveResult, SolveSettings, peak_rss_bytes, prepare_photos, rss_bytes, stop_rule
-from solve.voxels import VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, proxy_atlas
+from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _ls_update, _residual, peak_rss_bytes, prepare_photos,
+                           rss_bytes, stop_rule)
+from solve.weights import render_valid
+from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
+                          proxy_atlas)
 
 LS_FLOOR = 1e-3
 TASK_RETRIES = 3
@@ -303,7 +312,8 @@ def _cell_scenes(job: dict) -> dict:
             entry["where"][k] = g
             for i, win in enumerate(windows[k]):
                 entry["sensors"][(k, i)] = mi.load_dict(msc.sensor_dict(_window_camera(inp.photos[k].camera, win),
-                                                                        spp=job["spp"], seed=0))
+                                                                        spp=job.get("sensor_spp", job["spp"]),
+                                                                        seed=0))
         sc = msc.load_scene(d)
         entry["scenes"].append((sc, mi.traverse(sc)))
     entry["mi"] = mi
@@ -400,9 +410,10 @@ def run_cell(job: dict) -> dict:
         R = np.zeros((len(pix), 3))
         t1 = time.perf_counter()
         for i, (x0, y0, w, h) in enumerate(wins):
-            # an independent seed per block (the same seed would repeat one noise pattern)
+            # an independent seed per block (the same seed would repeat one noise pattern); one
+            # block of the whole photo renders the monolithic solve's samples
             img = msc.render(entry["scenes"][g][0], sensor=entry["sensors"][(k, i)], spp=job["spp"],
-                             seed=job["seeds"][k] + MAX_SEED * (i + 1), passes=int(job.get("passes", 1)))
+                             seed=job["seeds"][k] + MAX_SEED * i, passes=int(job.get("passes", 1)))
             sel = np.flatnonzero(which == i)
             R[sel] = img[pix[sel] // W - y0, pix[sel] % W - x0]
             out["render_pixels"] = out.get("render_pixels", 0) + int(w) * int(h)
@@ -414,14 +425,14 @@ def run_cell(job: dict) -> dict:
         own = data[p + "owned"]
         m = own & data[p + "full"] & r_ok
         out["residual"][k] = (float(np.sum(np.abs(vals[m] - R[m]))), float(np.sum(np.abs(vals[m]))))
-        if job["final"]:
+        if job["final"] or job.get("update") == "driver":
             out["renders"][k] = (pix[own], R[own].astype(np.float32), (own & data[p + "seen"] & r_ok)[own])
         rows.append({"k": k, "R": R, "r_ok": r_ok, "vals": vals, "n": float(data["norm"][k]),
                      "cov": (data[p + "cov_p"], data[p + "cov_t"], data[p + "cov_w"]),
                      "fp": (data[p + "fp_p"], data[p + "fp_w"]), "n_pix": len(pix)})
     out["render_s"] = render_s
     t2 = time.perf_counter()
-    if not job["final"]:
+    if not job["final"] and job.get("update") != "driver":
         support = data["support"]
         sup_vals = np.load(inputs / f"support_{c:03d}.npy").astype(np.float64)
 
@@ -582,7 +593,7 @@ class _OnDask:
 
 def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxels: int,
                  workdir: str | os.PathLike, client=None, progress: Callable[[str, dict], None] | None = None,
-                 prepared: list | None = None, show: bool = True) -> SolveResult:
+                 prepared: list | None = None, show: bool = True, plan: VoxelPlan | None = None) -> SolveResult:
     """The voxel solve of ``inp`` in ``voxels`` cells (module docstring).
 
     Parameters
@@ -595,6 +606,8 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     progress : callable(event, info): "prepare" (photo), "cell" (iteration, cell, n), "iteration"
     prepared : geometry passes from an earlier call
     show : progress bars of cells done (stderr)
+    plan : a plan of this mesh and texture built earlier (:func:`solve.voxels.build_voxels`; its
+        folder is then the work folder), else one of ``voxels`` cells is built in ``workdir``
     """
     from solve.fill import push_pull_fill
     from solve.variant import use_variant, variant_info
@@ -611,7 +624,10 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     if not (conf > 0).any():
         raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
     t_b = time.perf_counter()
-    plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
+    if plan is None:
+        plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
+    elif tuple(plan.texture) != (tw, th) or len(plan.face_cell) != mesh_triangles(inp.mesh_path):
+        raise msc.SceneError(f"{plan.workdir}: the voxel plan is of another mesh or texture size")
     info = prepare_cells(inp, prepared, plan, s, conf)
     build_s = time.perf_counter() - t_b
     plan_id = os.urandom(8).hex()  # a worker's cached scenes are of this plan only
@@ -626,7 +642,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         folder = plan.workdir / f"it_{it:03d}"
         write_inputs(rho, plan, cells, folder)
         return [{"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": it,
-                 "inputs": str(folder),
+                 "inputs": str(folder), "sensor_spp": s.spp, "update": "driver",
                  "spp": spp, "seeds": seeds, "max_depth": s.max_depth, "filter_type": s.filter_type,
                  "variant": variant, "noise_floor": s.weights.noise_floor, "damping": s.ls_damping,
                  "smoothing": s.ls_smoothing, "low_evidence": s.ls_low_evidence, "median": median, "final": final,
@@ -654,37 +670,50 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     def mean_res(res: list[float]) -> float:
         return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
 
+    pairs = None
+    if s.ls_smoothing > 0:
+        from solve.iterate import _surface_pairs
+
+        pairs = _surface_pairs(prepared, tw, th)
+
+    def assemble(results: list[dict]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Every photo's render from its pixels' owner cells, and its render validity."""
+        rs = [np.zeros((len(pp.values), 3), np.float32) for pp in prepared]
+        for r in results:
+            for k, (pix, R, _) in r["renders"].items():
+                rs[k][pix] = R
+        return rs, [render_valid(R, pp.pixel_seen, s.weights.noise_floor) for R, pp in zip(rs, prepared)]
+
     for it in range(s.iterations):
         t_it = time.perf_counter()
         results = []
         for r in engine.run(jobs(it, False, median), f"iteration {it + 1}: cells", show):
             results.append(r)
             note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
-        _drop_inputs(plan, it)
-        upd = np.zeros(n_tex, dtype=bool)
-        diags = []
-        num = den = 0.0
-        for r in results:  # merged in place: the cells' texels are disjoint
-            old = rho[r["texels"]].astype(np.float64)
-            num += float(np.sum(np.abs(r["values"] - old)))
-            den += float(np.sum(old))
-            rho[r["texels"]] = r["values"]
-            upd[r["texels"]] = True
-            diags.append(r["diag"])
             workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
-        dg = np.concatenate(diags) if diags else np.zeros((0, 3))
-        median = [float(np.median(dg[:, ch])) for ch in range(3)] if len(dg) else None
-        rho = push_pull_fill(rho.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        _drop_inputs(plan, it)
+        t1 = time.perf_counter()
+        # the monolithic solve's update on the assembled renders: the cells rendered them (their
+        # own triangles at full resolution, the rest as proxies), the least squares is one
+        # system over every seen texel, as in solve.iterate (small: the texels the photos see)
+        renders, r_oks = assemble(results)
+        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, r_oks)]
+        new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf,
+                              s.ls_low_evidence)
+        del renders, r_oks
+        new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(float(np.sum(rho[upd])), 1e-30))
         n_upd = int(upd.sum())
         del upd
-        change = num / max(den, 1e-30)
+        rho = new
+        del new
         iterates.append(rho[seen_idx])
-        res = residuals(results)
         residual = mean_res(res)
         spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
         rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change, "spp": spp,
                "updated_texels": n_upd, "render_s": [r["render_s"] for r in results],
-               "cell_s": [r["seconds"] for r in results], "update_s": float(sum(r["update_s"] for r in results)),
+               "cell_s": [r["seconds"] for r in results], "update_s": time.perf_counter() - t1,
+               "render_pixels": int(sum(r.get("render_pixels", 0) for r in results)),
                "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()}
         history.append(rec)
         note("iteration", rec)
@@ -714,11 +743,8 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         _drop_inputs(plan, len(history))
         for r in last:
             workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
-        for r in last:
-            for k, (pix, R, ok) in r["renders"].items():
-                renders[k][pix] = R
-                valid[k][pix] = ok
-        res = residuals(last)
+        renders, valid = assemble(last)
+        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, valid)]
         history.append({"iteration": len(history), "final": True, "residual": mean_res(res),
                         "residual_per_photo": res, "render_s": [r["render_s"] for r in last],
                         "seconds": time.perf_counter() - t_it})

@@ -1,59 +1,137 @@
-"""Parity: the voxel solve (cells with proxies of the rest, cropped photos) gives the albedo of
-the monolithic solve within render noise.
+"""Parity: the voxel solve (cells with proxies of the rest, render blocks) gives the albedo of
+the monolithic solve.
 
-"Render noise" is measured, not assumed: two monolithic solves that differ only in their
-sampler seeds. The differences are relative, |Δρ|/ρ, over the texels with at least a pixel's
-worth of evidence (confidence ≥ 1). The default run is a small scene (2 cells, 3 photos); the
-slow test is the mid-size scene of issue 19 (the temple of tests/test_solve_temple.py: 384×256
-photos of 3 viewpoints under 3 lightings, 4 cells). Both hold the voxel solve to the render
-noise (1.5 × the seed-to-seed difference) and to issue 19's median ≤ 0.5 %, p90 ≤ 2 % where
-the noise itself is below that. Measured on a 192×128, 6-photo temple at 36 spp, 6 iterations,
-4 cells: voxel vs monolithic median 2.6 %, p90 16.5 %; seed 1 vs seed 0 median 2.1 %, p90 14.5 %.
+Render noise can hide a bias or pass for one (at 192×128 two seeds of the monolithic solve
+alone differ by 2.1 % / 14.5 %), so parity is shown in two parts where noise is far below the
+issue's target (median |Δρ|/ρ ≤ 0.5 %, p90 ≤ 2 %, over the texels with a pixel's worth of
+evidence), and held to the noise where it is not:
+
+1. **The same samples** (default): with one render block per photo (``BLOCK`` larger than the
+   photo) and the monolithic solve's sampler seeds, each cell renders the monolithic solve's
+   samples (the split scene's triangles are the mesh's: at this size no proxy is decimated),
+   so every difference left is the voxel machinery — texel owners, pages, merging, the
+   update. Held to the issue's target, per cell. Before the update moved to the driver (one
+   least-squares system over the assembled renders) each cell solved its own texels with
+   the other cells' held fixed: on this scene +4 % / 11 % per cell, a bias, not noise.
+2. **The renders** (default): at one albedo, every cell's render blocks (its own triangles,
+   the others' proxies, window cameras) against the monolithic render, averaged over each
+   cell's pixels (thousands: noise ≪ 1 %).
+3. **Independent samples** (slow, the mid-size temple): the voxel solve against the
+   monolithic one, within 1.5 × the seed-to-seed difference of the monolithic solve.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from test_voxel_support import albedo_difference, temple_scene
 
 
-def _solve_three(scene, tmp, cells, spp, iterations):
-    from solve.distributed import solve_voxels
+def _settings(spp: int, iterations: int, seed: int = 0):
+    from solve.iterate import SolveSettings
+
+    # fixed iteration count (no early stop, no averaging): the solves do the same steps
+    return SolveSettings(iterations=iterations, min_iterations=iterations, spp=spp, tol_change=0.0,
+                         residual_tol=-1.0, final_render=False, seed=seed)
+
+
+def _per_cell(a, b, confidence, texel_cell) -> dict:
+    """{cell: (median, p90)} of |a − b| / b over the texels with confidence ≥ 1."""
+    out = {}
+    tc = np.asarray(texel_cell).reshape(confidence.shape)
+    for c in np.unique(tc):
+        m = (tc == c) & (confidence >= 1.0)
+        if m.sum() >= 5:
+            d = (np.abs(a - b) / np.maximum(b, 1e-3))[m]
+            out[int(c)] = (float(np.median(d)), float(np.percentile(d, 90)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory, mitsuba_variant):
     from solve.io import load_scene_json
-    from solve.iterate import SolveSettings, prepare_photo, solve_albedo
+    from solve.iterate import prepare_photo
 
-    inp = load_scene_json(scene)
-    # fixed iteration count (no early stop, no averaging): the three solves do the same steps
-    s = SolveSettings(iterations=iterations, min_iterations=iterations, spp=spp, tol_change=0.0, residual_tol=-1.0,
-                      final_render=False)
-    prepared = [prepare_photo(inp, ph, s) for ph in inp.photos]
+    tmp = tmp_path_factory.mktemp("parity")
+    # 16² texels: many pixels per texel, so that the divergence of the split scene's paths from
+    # the whole mesh's (float-level differences in the hits) averages out
+    inp = load_scene_json(temple_scene(tmp / "scene", size=(96, 64), texture=16, spp=16, photos=[0, 1, 2]))
+    s = _settings(64, 3)
+    return tmp, inp, [prepare_photo(inp, ph, s) for ph in inp.photos]
+
+
+def test_voxel_solve_on_the_same_samples_is_the_monolithic_one(small, monkeypatch):
+    import solve.distributed as dist
+    from solve.iterate import solve_albedo
+    from solve.voxels import load_plan
+
+    tmp, inp, prepared = small
+    s = _settings(64, 3)
+    monkeypatch.setattr(dist, "BLOCK", 10**6)  # one block per photo: the monolithic samples
     mono = solve_albedo(inp, s, prepared=prepared)
-    other = solve_albedo(inp, type(s)(**{**s.to_dict(), "seed": 1, "weights": s.weights}), prepared=prepared)
-    vox = solve_voxels(inp, s, voxels=cells, workdir=tmp / "voxels", prepared=prepared, show=False)
-    assert vox.timings["voxels"]["cells"] == cells
-    noise = albedo_difference(other.albedo, mono.albedo, mono.confidence)
-    diff = albedo_difference(vox.albedo, mono.albedo, mono.confidence)
-    t_mono = [h["seconds"] for h in mono.history if not h.get("final")]
-    t_vox = [h["seconds"] for h in vox.history if not h.get("final")]
-    print(f"parity ({cells} cells): voxel vs monolithic median {diff[0]:.4f} p90 {diff[1]:.4f}; "
-          f"monolithic seed 1 vs 0 median {noise[0]:.4f} p90 {noise[1]:.4f}; "
-          f"s/iteration monolithic {sum(t_mono) / len(t_mono):.1f}, voxel {sum(t_vox) / len(t_vox):.1f}")
-    return diff, noise
+    vox = dist.solve_voxels(inp, s, voxels=4, workdir=tmp / "same", prepared=prepared, show=False)
+    assert vox.timings["voxels"]["cells"] == 4
+    assert all(p >= f for p, f in zip(vox.timings["voxels"]["proxy_faces"], vox.timings["voxels"]["faces"]))
+    med, p90 = albedo_difference(vox.albedo, mono.albedo, mono.confidence)
+    cells = _per_cell(vox.albedo, mono.albedo, mono.confidence, load_plan(tmp / "same").texel_cell)
+    print(f"same samples: median {med:.4f} p90 {p90:.4f}; per cell {cells}")
+    assert med <= 0.005 and p90 <= 0.02, (med, p90)
+    for c, (m, p) in cells.items():
+        assert m <= 0.01 and p <= 0.04, (c, m, p)
 
 
-def test_voxel_solve_matches_monolithic_small(tmp_path, mitsuba_variant):
-    scene = temple_scene(tmp_path / "scene", size=(96, 64), texture=32, spp=16, photos=[0, 1, 2])
-    diff, noise = _solve_three(scene, tmp_path, cells=2, spp=16, iterations=3)
-    # within the noise of the renders themselves (a misplaced crop, a wrong merge or a missing
-    # proxy is tens of percent)
-    assert diff[0] <= max(0.005, 1.5 * noise[0]), (diff, noise)
-    assert diff[1] <= max(0.02, 1.5 * noise[1]), (diff, noise)
+def test_cell_renders_are_the_monolithic_renders(small):
+    import solve.distributed as dist
+    from calibrate.color import REC709_LUMINANCE
+    from solve.iterate import _Renderer
+    from solve.variant import use_variant
+    from solve.voxels import build_voxels
+
+    tmp, inp, prepared = small
+    s = _settings(64, 1)
+    tw, th = inp.texture_size
+    rng = np.random.default_rng(1)
+    rho = rng.uniform(0.3, 0.8, (tw * th, 3)).astype(np.float32)
+    plan = build_voxels(inp.mesh_path, (tw, th), 4, tmp / "renders")
+    dist.prepare_cells(inp, prepared, plan, s)
+    dist.write_inputs(rho, plan, list(range(plan.n_cells)), tmp / "renders" / "it")
+    ren = _Renderer(inp, s, rho.reshape(th, tw, 3))
+    mono = [ren.render(k, 64, 11 + k, 1).reshape(-1, 3) @ REC709_LUMINANCE for k in range(len(prepared))]
+    ratios = []
+    for c in range(plan.n_cells):
+        job = {"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": 0,
+               "inputs": str(tmp / "renders" / "it"), "spp": 64, "seeds": [101, 102, 103], "max_depth": s.max_depth,
+               "filter_type": s.filter_type, "variant": use_variant(), "noise_floor": s.weights.noise_floor,
+               "final": True, "widths": [pp.photo.camera.width for pp in prepared], "texture": [tw, th],
+               "plan_id": "renders", "passes": 1}
+        r = dist.run_cell(job)
+        num = den = 0.0
+        for k, (pix, R, ok) in r["renders"].items():
+            num += float(np.sum((R @ REC709_LUMINANCE)[ok]))
+            den += float(np.sum(mono[k][pix][ok]))
+        ratios.append(num / den)
+    print("cell / monolithic render, per cell:", [f"{q:.4f}" for q in ratios])
+    assert all(abs(q - 1) < 0.01 for q in ratios), ratios
 
 
 @pytest.mark.slow
 def test_voxel_solve_matches_monolithic_mid_size(tmp_path, mitsuba_variant):
+    from solve.distributed import solve_voxels
+    from solve.io import load_scene_json
+    from solve.iterate import prepare_photo, solve_albedo
+    from solve.voxels import load_plan
+
     scene = temple_scene(tmp_path / "scene", size=(384, 256), texture=64, spp=144)
-    diff, noise = _solve_three(scene, tmp_path, cells=4, spp=64, iterations=8)
+    inp = load_scene_json(scene)
+    s = _settings(64, 8)
+    prepared = [prepare_photo(inp, ph, s) for ph in inp.photos]
+    mono = solve_albedo(inp, s, prepared=prepared)
+    other = solve_albedo(inp, _settings(64, 8, seed=1), prepared=prepared)
+    vox = solve_voxels(inp, s, voxels=4, workdir=tmp_path / "voxels", prepared=prepared, show=False)
+    noise = albedo_difference(other.albedo, mono.albedo, mono.confidence)
+    diff = albedo_difference(vox.albedo, mono.albedo, mono.confidence)
+    cells = _per_cell(vox.albedo, mono.albedo, mono.confidence, load_plan(tmp_path / "voxels").texel_cell)
+    print(f"mid-size: voxel vs monolithic {diff}; seed 1 vs 0 {noise}; per cell {cells}")
     assert diff[0] <= max(0.005, 1.5 * noise[0]), (diff, noise)
     assert diff[1] <= max(0.02, 1.5 * noise[1]), (diff, noise)
