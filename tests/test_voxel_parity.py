@@ -101,13 +101,13 @@ def test_cell_renders_are_the_monolithic_renders(small):
     ratios = []
     for c in range(plan.n_cells):
         job = {"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": 0,
-               "inputs": str(tmp / "renders" / "it"), "spp": 64, "seeds": [101, 102, 103], "max_depth": s.max_depth,
-               "filter_type": s.filter_type, "variant": use_variant(), "noise_floor": s.weights.noise_floor,
-               "final": True, "widths": [pp.photo.camera.width for pp in prepared], "texture": [tw, th],
-               "plan_id": "renders", "passes": 1}
+               "inputs": str(tmp / "renders" / "it"), "spp": 64, "sensor_spp": 64, "seeds": [101, 102, 103],
+               "max_depth": s.max_depth, "filter_type": s.filter_type, "variant": use_variant(), "final": True,
+               "widths": [pp.photo.camera.width for pp in prepared], "plan_id": "renders", "passes": 1}
         r = dist.run_cell(job)
         num = den = 0.0
-        for k, (pix, R, ok) in r["renders"].items():
+        for k, (pix, R) in r["renders"].items():
+            ok = np.all(R > 0, axis=1) & np.all(np.isfinite(R), axis=1)
             num += float(np.sum((R @ REC709_LUMINANCE)[ok]))
             den += float(np.sum(mono[k][pix][ok]))
         ratios.append(num / den)
