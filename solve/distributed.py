@@ -55,7 +55,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.io import SolveInput
 from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _ls_update, _residual, peak_rss_bytes, prepare_photos,
@@ -64,7 +63,6 @@ from solve.weights import render_valid
 from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
                           proxy_atlas)
 
-LS_FLOOR = 1e-3
 TASK_RETRIES = 3
 #: Mitsuba scenes a worker keeps between iterations (building one costs a JIT compile; each
 #: holds its cell's mesh, the proxies and a full-size albedo bitmap); the driver sends a cell to
@@ -81,22 +79,36 @@ DRIVER_PER_TEXEL = 44
 WORKER_PER_PAGE_TEXEL = 48
 #: pages hold their charts' bounding rectangles: about this many texels per owned texel
 PAGE_OVERHEAD = 2.0
-#: side in pixels of the render blocks of a cell's footprint in a photo (:func:`render_blocks`)
-BLOCK = int(os.environ.get("UNLIGHT_VOXEL_BLOCK", "96"))
+#: a cell's render windows in a photo (:func:`render_blocks`): 0 = the bounding box of its
+#: pixels grown to a multiple of BUCKET pixels (few sizes: few kernels); N > 0 = N × N blocks
+BLOCK = int(os.environ.get("UNLIGHT_VOXEL_BLOCK", "0"))
+BUCKET = 64
 _SCENES: OrderedDict = OrderedDict()
 
 
 def render_blocks(pix: np.ndarray, width: int, height: int, block: int | None = None
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """The render windows of a cell in one photo: the ``block`` × ``block`` squares of a grid
-    over the photo that hold one of its pixels ``pix`` (flat indices), each moved inside the
-    photo at its edges so that all have one size. Returns (windows (n, 4) x0 y0 w h, the window
-    of each pixel). A cell's footprint is a band across the photo more often than a box: the
-    blocks render a fraction of its bounding box, and windows of one size share one compiled
-    kernel (the window's place is in the camera's principal point, not a film crop)."""
+    """The render windows of a cell in one photo: (windows (n, 4) x0 y0 w h, the window of each
+    of its pixels ``pix`` (flat indices)).
+
+    ``block`` 0 (the default, :data:`BLOCK`): one window, the bounding box of the pixels grown
+    to the next multiple of :data:`BUCKET` pixels a side (and moved inside the photo), so that
+    the windows of all cells and photos fall into few sizes — a window is a camera with its
+    principal point moved, and windows of one size share one compiled kernel, where a film
+    crop is a literal that Mitsuba compiles anew. ``block`` > 0: the ``block`` × ``block``
+    squares of a grid over the photo that hold one of the pixels, all of one size (for
+    footprints that are compact on screen; on the temple the cells' pixels interleave across
+    the whole photo and the squares render more than the box, see docs/performance.md).
+    """
     b = BLOCK if block is None else int(block)
-    bw, bh = min(b, width), min(b, height)
     rows, cols = pix // width, pix % width
+    if b <= 0:
+        x0, x1, y0, y1 = int(cols.min()), int(cols.max()) + 1, int(rows.min()), int(rows.max()) + 1
+        w = min(width, -(-(x1 - x0) // BUCKET) * BUCKET)
+        h = min(height, -(-(y1 - y0) // BUCKET) * BUCKET)
+        x0, y0 = max(0, min(x0, width - w)), max(0, min(y0, height - h))
+        return np.array([[x0, y0, w, h]], dtype=np.int64), np.zeros(len(pix), np.int64)
+    bw, bh = min(b, width), min(b, height)
     nbx = -(-width // b)
     key = (rows // b) * nbx + cols // b
     blocks, which = np.unique(key, return_inverse=True)
@@ -165,104 +177,50 @@ def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_work
 
 # --------------------------------------------------------------------------- driver side
 
-def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: SolveSettings,
-                  conf: np.ndarray | None = None) -> dict:
-    """Write each cell's photo data (``cell_XXX_data.npz``) and return the pixel owners.
+def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: SolveSettings) -> dict:
+    """Write each cell's render data (``cell_XXX_data.npz``) and return the pixel owners.
 
-    A pixel belongs to cell c's data when its coverage touches a texel c owns; it is *owned*
-    (its residual and final render come from c) by the cell with the largest coverage share.
-    Returns ``{"owner": [per photo (P,) int (−1: no coverage)], "cells": [photo indices per cell],
-    "norm": [...], "ref": [...]}``.
+    A pixel is *owned* — rendered — by the cell with the largest share of its coverage (the
+    cell whose triangles it mostly sees); a cell's data per photo are its owned pixels and
+    their render blocks (:func:`render_blocks`). Returns ``{"owner": [per photo (P,) int
+    (−1: no coverage)], "cells": [photo indices per cell]}``.
     """
+    import io
+
+    from rigs.atomic import atomic_write_bytes
+
     K = plan.n_cells
     tcell = plan.texel_cell
     per_cell: list[dict[str, np.ndarray]] = [{} for _ in range(K)]
-    owners, norms, refs = [], [], []
+    owners = []
     cells_photos: list[list[int]] = [[] for _ in range(K)]
     for k, pp in enumerate(prepared):
         cam = pp.photo.camera
         H, W = cam.height, cam.width
-        n_pix = H * W
-        cov, fp = pp.coverage, pp.footprint
-        lum = pp.values @ REC709_LUMINANCE
-        m = pp.pixel_seen & pp.pixel_ok
-        norms.append(float(np.mean(lum[m])) if m.any() else 1.0)
-        refs.append(float(np.percentile(lum[m], 99)) if m.any() else 0.0)
-        ec = tcell[cov.texel]
-        key = cov.pixel * K + ec
+        cov = pp.coverage
+        key = cov.pixel * K + np.asarray(tcell[cov.texel])
         uk, inv = np.unique(key, return_inverse=True)
         share = np.bincount(inv, weights=cov.weight)
         upix, ucell = uk // K, uk % K
         order = np.lexsort((-share, upix))
         first = np.ones(len(order), dtype=bool)
         first[1:] = upix[order][1:] != upix[order][:-1]
-        owner = np.full(n_pix, -1, dtype=np.int64)
+        owner = np.full(H * W, -1, dtype=np.int64)
         owner[upix[order][first]] = ucell[order][first]
         owners.append(owner)
-        # per-pixel entry ranges (cov and fp are sorted by pixel: np.unique of pixel·n + texel)
-        for c in np.unique(ucell):
-            pix = np.unique(upix[ucell == c])
-            rows, cols = pix // W, pix % W
-            y0, y1, x0, x1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
-            in_cov = np.isin(cov.pixel, pix)
-            in_fp = np.isin(fp.pixel, pix)
+        for c in np.unique(owner[owner >= 0]):
+            pix = np.flatnonzero(owner == c)
             d = per_cell[c]
-            p = f"k{k}_"
-            d[p + "crop"] = np.array([x0, y0, x1 - x0 + 1, y1 - y0 + 1], dtype=np.int64)
-            d[p + "windows"], d[p + "win"] = render_blocks(pix, W, H)
-            d[p + "pix"] = pix
-            d[p + "cov_p"] = np.searchsorted(pix, cov.pixel[in_cov])
-            d[p + "cov_t"] = cov.texel[in_cov]
-            d[p + "cov_w"] = cov.weight[in_cov]
-            d[p + "fp_p"] = np.searchsorted(pix, fp.pixel[in_fp])
-            d[p + "fp_w"] = fp.weight[in_fp]
-            d[p + "values"] = pp.values[pix]
-            d[p + "full"] = pp.pixel_full[pix]
-            d[p + "seen"] = pp.pixel_seen[pix]
-            d[p + "owned"] = owner[pix] == c
+            d[f"k{k}_pix"] = pix
+            d[f"k{k}_windows"], d[f"k{k}_win"] = render_blocks(pix, W, H)
             cells_photos[c].append(k)
-    seen = np.zeros(plan.texel_cell.size, dtype=bool)
-    for pp in prepared:
-        seen[pp.footprint.texel] = True
-    pairs = None
-    if settings.ls_smoothing > 0:  # the monolithic solve's pairs (solve.iterate), whole or tiled photos
-        from solve.iterate import _surface_pairs
-
-        tw, th = inp.texture_size
-        pairs = _surface_pairs(prepared, tw, th)
-    import io
-
-    from rigs.atomic import atomic_write_bytes
-
     for c in range(K):
         d = per_cell[c]
         d["photos"] = np.array(cells_photos[c], dtype=np.int64)
-        d["norm"] = np.array(norms)
-        d["ref"] = np.array(refs)
-        if pairs is not None:
-            a, b = pairs
-            ca, cb = tcell[a] == c, tcell[b] == c
-            d["pairs_in"] = np.stack([a[ca & cb], b[ca & cb]]) if len(a) else np.zeros((2, 0), np.int64)
-            # a pair with one end in another cell: that end is held at its current albedo
-            xa = ca & ~cb & seen[b]
-            xb = cb & ~ca & seen[a]
-            d["pairs_x"] = np.stack([np.concatenate([a[xa], b[xb]]), np.concatenate([b[xa], a[xb]])]) \
-                if len(a) else np.zeros((2, 0), np.int64)
-            if conf is not None:
-                d["pairs_x_evidence"] = conf[d["pairs_x"][1]]
-        # the texels whose albedo the cell's update reads: those its pixels see, the far ends of
-        # its prior's pairs (the task gets only these, never the atlas)
-        parts = [d[f"k{k}_cov_t"] for k in cells_photos[c]] + ([d["pairs_x"][1]] if "pairs_x" in d else [])
-        d["support"] = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-        # the texels it updates: its own among those (an owned texel no pixel of the cell sees
-        # has no data; a 16k² atlas would make the full list gigabytes)
-        d["owned_texels"] = d["support"][np.asarray(tcell[d["support"]]) == c]
-        if conf is not None:  # the confidence-aware prior's evidence (pixels) of the owned texels
-            d["evidence"] = conf[d["owned_texels"]]
         buf = io.BytesIO()
         np.savez(buf, **d)
         atomic_write_bytes(plan.workdir / f"cell_{c:03d}_data.npz", buf.getvalue())
-    return {"owner": owners, "cells": cells_photos, "norm": norms, "ref": refs}
+    return {"owner": owners, "cells": cells_photos}
 
 
 # --------------------------------------------------------------------------- worker side
@@ -281,8 +239,7 @@ def _cell_scenes(job: dict) -> dict:
     inp = load_scene_json(job["scene"], load_images=False)
     with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
         photos = [int(k) for k in z["photos"]]
-        # the render blocks (a plan written before them: one window, the bounding box)
-        windows = {k: z[f"k{k}_windows"] if f"k{k}_windows" in z else z[f"k{k}_crop"][None] for k in photos}
+        windows = {k: z[f"k{k}_windows"] for k in photos}
     def grey(j: int) -> np.ndarray:  # a placeholder of cell j's page size (the albedo comes per iteration)
         wp, hp = (int(v) for v in plan.pages[j])
         return np.full((hp, wp, 3), 0.5, dtype=np.float32)
@@ -346,8 +303,8 @@ def _set_albedo(entry: dict, inputs: Path, c: int) -> None:
 
 def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Path) -> None:
     """One iteration's task inputs in ``folder`` (on the shared work path): every cell's texture
-    page (``page_XXX.npy``), the albedo at each task's support texels (``support_XXX.npy``) and
-    every proxy's coarse bake (``proxies.npz``). ``rho`` (texels, 3) is the atlas albedo."""
+    page (``page_XXX.npy``) and every proxy's coarse bake (``proxies.npz``). ``rho`` (texels, 3)
+    is the atlas albedo."""
     import io
 
     from rigs.atomic import atomic_write_bytes
@@ -364,9 +321,6 @@ def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Pat
     exact = [j for j in range(plan.n_cells) if plan.cell_proxy_faces[j] >= plan.cell_faces[j]]
     for c in sorted(set(cells) | set(exact)):
         save(f"page_{c:03d}.npy", cell_page(atlas, plan.page_rects(c), tuple(int(v) for v in plan.pages[c])))
-    for c in cells:
-        with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
-            save(f"support_{c:03d}.npy", rho[z["support"]])
     bakes = {}
     for j in range(plan.n_cells):
         if j not in exact:
@@ -378,14 +332,13 @@ def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Pat
 
 
 def run_cell(job: dict) -> dict:
-    """One cell's task of one iteration (module docstring): render its crops, update its texels.
+    """One cell's task of one iteration (module docstring): render the pixels it owns.
 
     ``job``: workdir, scene, cell, iteration, inputs (the iteration's folder of
-    :func:`write_inputs`), spp, seeds (per photo), max_depth, filter_type, variant,
-    noise_floor, damping, smoothing, low_evidence, median (global diagonal medians or None),
-    final. The task reads only its cell's page and support texels, never the atlas.
-    Returns the cell's new texel values (float32), residual sums per photo, (final) its owned
-    renders, and the worker process's id and peak RSS.
+    :func:`write_inputs`), spp, sensor_spp, seeds (per photo), max_depth, filter_type,
+    variant, widths (per photo), plan_id, passes. The task reads only its cell's page (and
+    the undecimated proxies' pages), never the atlas. Returns ``renders`` {photo: (pixels,
+    (n, 3) float32 render)}, the render time and pixels, the worker process's id and peak RSS.
     """
     from solve.iterate import peak_rss_bytes
     from solve.variant import use_variant
@@ -394,170 +347,28 @@ def run_cell(job: dict) -> dict:
     t0 = time.perf_counter()
     entry = _cell_scenes(job)
     c = job["cell"]
-    inputs = Path(job["inputs"])
-    _set_albedo(entry, inputs, c)
-    out: dict[str, Any] = {"cell": c, "residual": {}, "renders": {}}
-    data = np.load(Path(job["workdir"]) / f"cell_{c:03d}_data.npz")
-    rows: list[dict] = []
-    render_s = 0.0
-    for k in (int(v) for v in data["photos"]):
-        g = entry["where"][k]
-        p = f"k{k}_"
-        W = job["widths"][k]
-        pix = data[p + "pix"]
-        wins = data[p + "windows"] if p + "windows" in data else data[p + "crop"][None]
-        which = data[p + "win"] if p + "win" in data else np.zeros(len(pix), np.int64)
-        R = np.zeros((len(pix), 3))
-        t1 = time.perf_counter()
-        for i, (x0, y0, w, h) in enumerate(wins):
-            # an independent seed per block (the same seed would repeat one noise pattern); one
-            # block of the whole photo renders the monolithic solve's samples
-            img = msc.render(entry["scenes"][g][0], sensor=entry["sensors"][(k, i)], spp=job["spp"],
-                             seed=job["seeds"][k] + MAX_SEED * i, passes=int(job.get("passes", 1)))
-            sel = np.flatnonzero(which == i)
-            R[sel] = img[pix[sel] // W - y0, pix[sel] % W - x0]
-            out["render_pixels"] = out.get("render_pixels", 0) + int(w) * int(h)
-        render_s += time.perf_counter() - t1
-        lum = R @ REC709_LUMINANCE
-        r_ok = np.all(np.isfinite(R), axis=1) & np.all(R > 0, axis=1) & \
-            (lum > job["noise_floor"] * float(data["ref"][k]))
-        vals = data[p + "values"]
-        own = data[p + "owned"]
-        m = own & data[p + "full"] & r_ok
-        out["residual"][k] = (float(np.sum(np.abs(vals[m] - R[m]))), float(np.sum(np.abs(vals[m]))))
-        if job["final"] or job.get("update") == "driver":
-            out["renders"][k] = (pix[own], R[own].astype(np.float32), (own & data[p + "seen"] & r_ok)[own])
-        rows.append({"k": k, "R": R, "r_ok": r_ok, "vals": vals, "n": float(data["norm"][k]),
-                     "cov": (data[p + "cov_p"], data[p + "cov_t"], data[p + "cov_w"]),
-                     "fp": (data[p + "fp_p"], data[p + "fp_w"]), "n_pix": len(pix)})
-    out["render_s"] = render_s
-    t2 = time.perf_counter()
-    if not job["final"] and job.get("update") != "driver":
-        support = data["support"]
-        sup_vals = np.load(inputs / f"support_{c:03d}.npy").astype(np.float64)
-
-        def rho_at(t: np.ndarray) -> np.ndarray:  # the albedo at atlas texels t (all in the support)
-            return sup_vals[np.searchsorted(support, t)]
-
-        owned = data["owned_texels"]
-        pairs_in = data["pairs_in"] if "pairs_in" in data else None
-        pairs_x = data["pairs_x"] if "pairs_x" in data else None
-        ev = data["evidence"] if "evidence" in data else None
-        tex, new, diag = _cell_ls(rho_at, rows, owned, job["damping"], job["smoothing"],
-                                  pairs_in, pairs_x, job.get("median"), ev, float(job.get("low_evidence", 0.0)),
-                                  data["pairs_x_evidence"] if "pairs_x_evidence" in data else None)
-        out.update(texels=tex, values=new.astype(np.float32), diag=diag)
-    out["update_s"] = time.perf_counter() - t2
+    _set_albedo(entry, Path(job["inputs"]), c)
+    out: dict[str, Any] = {"cell": c, "renders": {}, "render_pixels": 0}
+    with np.load(Path(job["workdir"]) / f"cell_{c:03d}_data.npz") as data:
+        for k in (int(v) for v in data["photos"]):
+            p = f"k{k}_"
+            W = job["widths"][k]
+            pix, wins, which = data[p + "pix"], data[p + "windows"], data[p + "win"]
+            R = np.zeros((len(pix), 3), np.float32)
+            for i, (x0, y0, w, h) in enumerate(wins):
+                # an independent seed per block (the same seed would repeat one noise pattern);
+                # one block of the whole photo renders the monolithic solve's samples
+                img = msc.render(entry["scenes"][entry["where"][k]][0], sensor=entry["sensors"][(k, i)],
+                                 spp=job["spp"], seed=job["seeds"][k] + MAX_SEED * i, passes=int(job.get("passes", 1)))
+                sel = np.flatnonzero(which == i)
+                R[sel] = img[pix[sel] // W - y0, pix[sel] % W - x0]
+                out["render_pixels"] += int(w) * int(h)
+            out["renders"][k] = (pix, R)
+    out["render_s"] = time.perf_counter() - t0
     out["pid"] = os.getpid()
     out["peak_rss_bytes"] = peak_rss_bytes()
     out["seconds"] = time.perf_counter() - t0
     return out
-
-
-def _cell_ls(rho_at: Callable[[np.ndarray], np.ndarray], rows: list[dict], owned: np.ndarray, damping: float,
-             smoothing: float,
-             pairs_in: np.ndarray | None, pairs_x: np.ndarray | None, median: list | None,
-             evidence: np.ndarray | None = None, low_evidence: float = 0.0,
-             pairs_x_evidence: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The "ls" update (:func:`solve.iterate._ls_update`) restricted to the cell's texels, the
-    other texels of its pixels held at their current albedo (``rho_at(texels)``); the membrane
-    prior is :func:`solve.smooth.membrane` (``evidence``: the owned texels' confidence, for the
-    confidence-aware prior), a pair with one end in another cell holding that end at its current
-    albedo.
-    Returns (texels, new values, diagonal)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import cg
-
-    all_t = np.unique(np.concatenate([r["cov"][1] for r in rows])) if rows else np.zeros(0, np.int64)
-    is_own = np.zeros(len(all_t), dtype=bool)
-    is_own[np.searchsorted(all_t, owned[np.isin(owned, all_t)])] = True
-    n_loc = len(all_t)
-    Ms: list = [None, None, None]
-    bs = [np.zeros(n_loc) for _ in range(3)]
-    rl = rho_at(all_t)
-    for r in rows:
-        cp, ct, cw = r["cov"]
-        fpp, fpw = r["fp"]
-        n_pix, R, r_ok = r["n_pix"], r["R"], r["r_ok"]
-        wsum = np.bincount(fpp, weights=fpw * r_ok[fpp], minlength=n_pix)
-        csum = np.bincount(cp, weights=cw, minlength=n_pix)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w_p = np.where(csum > 0, wsum / csum, 0.0)
-        C = sp.csr_matrix((cw, (cp, np.searchsorted(all_t, ct))), shape=(n_pix, n_loc))
-        for ch in range(3):
-            mix = C @ rl[:, ch]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                e = np.where((mix > 0) & (w_p > 0), R[:, ch] / mix, 0.0)
-            Mc = (C.T.multiply(w_p * e / r["n"])) @ C
-            Ms[ch] = Mc if Ms[ch] is None else Ms[ch] + Mc
-            bs[ch] += C.T @ (w_p * r["vals"][:, ch] / r["n"])
-    if n_loc == 0 or Ms[0] is None:
-        e = np.zeros(0, np.int64)
-        return e, np.zeros((0, 3)), np.zeros((0, 3))
-    diag = np.stack([M.diagonal() for M in Ms], axis=1)
-    upd = is_own & np.all(diag > 0, axis=1)
-    idx = np.flatnonzero(upd)
-    rest = np.flatnonzero(~upd)
-    new = np.empty((len(idx), 3))
-    if not len(idx):
-        return all_t[idx], new, diag[idx]
-    L = None
-    xd = xr = None
-    g_idx = all_t[idx]
-    rg = rl[idx]
-    if smoothing > 0 and pairs_in is not None and pairs_in.shape[1]:
-        from solve.smooth import LOW_EVIDENCE_PX
-
-        def local(v):
-            v = np.asarray(v)
-            q = np.minimum(np.searchsorted(g_idx, v), len(g_idx) - 1)
-            return np.where(g_idx[q] == v, q, -1)
-
-        def strength(ev):  # solve.smooth.membrane's per-texel λ, in units of the median data weight
-            if ev is None or low_evidence <= 0:
-                return np.full(len(ev) if ev is not None else 0, smoothing)
-            ev = np.maximum(np.asarray(ev, np.float64), 0.0)
-            return smoothing + low_evidence * (LOW_EVIDENCE_PX / (LOW_EVIDENCE_PX + ev)) ** 2
-
-        n = len(idx)
-        own_ev = evidence[np.searchsorted(owned, g_idx)] if evidence is not None else np.zeros(n)
-        lam_t = strength(own_ev) if evidence is not None else np.full(n, smoothing)
-        pa, pb = local(pairs_in[0]), local(pairs_in[1])
-        k = (pa >= 0) & (pb >= 0)
-        adj = sp.csr_matrix((np.maximum(lam_t[pa[k]], lam_t[pb[k]]), (pa[k], pb[k])), shape=(n, n))
-        adj = adj + adj.T
-        L = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
-        if pairs_x is not None and pairs_x.shape[1]:
-            xa = local(pairs_x[0])
-            kx = xa >= 0
-            far_ev = pairs_x_evidence[kx] if pairs_x_evidence is not None and evidence is not None else None
-            lam_far = strength(far_ev) if far_ev is not None else np.full(int(kx.sum()), smoothing)
-            wx = np.maximum(lam_t[xa[kx]], lam_far)
-            xd = np.bincount(xa[kx], weights=wx, minlength=n)
-            xr = (xa[kx], rho_at(pairs_x[1][kx]), wx)
-    for ch in range(3):
-        M = Ms[ch].tocsr()
-        A = M[idx][:, idx]
-        d = diag[idx, ch]
-        med = float(median[ch]) if median is not None else float(np.median(d))
-        lam = damping * med
-        rhs = bs[ch][idx] + lam * rg[:, ch]
-        if len(rest):
-            rhs = rhs - M[idx][:, rest] @ rl[rest, ch]
-        A = A + sp.diags(np.full(len(idx), lam))
-        if L is not None:
-            A = A + med * L
-            dd = d + med * L.diagonal()
-            if xd is not None:
-                A = A + sp.diags(med * xd)
-                dd = dd + med * xd
-                rhs = rhs + med * np.bincount(xr[0], weights=xr[2] * xr[1][:, ch], minlength=len(idx))
-            d = dd
-        pre = sp.diags(1.0 / (d + lam))
-        x, _ = cg(A, rhs, x0=rg[:, ch], M=pre, rtol=1e-7, maxiter=1000)
-        new[:, ch] = np.clip(x, LS_FLOOR, 1.0)
-    return g_idx, new, diag[idx]
 
 
 # --------------------------------------------------------------------------- the iteration
@@ -628,7 +439,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
     elif tuple(plan.texture) != (tw, th) or len(plan.face_cell) != mesh_triangles(inp.mesh_path):
         raise msc.SceneError(f"{plan.workdir}: the voxel plan is of another mesh or texture size")
-    info = prepare_cells(inp, prepared, plan, s, conf)
+    info = prepare_cells(inp, prepared, plan, s)
     build_s = time.perf_counter() - t_b
     plan_id = os.urandom(8).hex()  # a worker's cached scenes are of this plan only
     engine = _InProcess() if client is None else _OnDask(client)
@@ -636,18 +447,15 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     widths = [pp.photo.camera.width for pp in prepared]
     cells = [c for c in range(plan.n_cells) if info["cells"][c]]
 
-    def jobs(it: int, final: bool, median) -> list[dict]:
+    def jobs(it: int, final: bool) -> list[dict]:
         spp = s.spp if final or it >= s.warmup_iterations else max(4, s.spp // 4)
         seeds = [(s.seed * 977 + it * n + k) % MAX_SEED for k in range(n)]
         folder = plan.workdir / f"it_{it:03d}"
         write_inputs(rho, plan, cells, folder)
         return [{"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": it,
-                 "inputs": str(folder), "sensor_spp": s.spp, "update": "driver",
-                 "spp": spp, "seeds": seeds, "max_depth": s.max_depth, "filter_type": s.filter_type,
-                 "variant": variant, "noise_floor": s.weights.noise_floor, "damping": s.ls_damping,
-                 "smoothing": s.ls_smoothing, "low_evidence": s.ls_low_evidence, "median": median, "final": final,
-                 "widths": widths,
-                 "texture": [tw, th], "plan_id": plan_id, "passes": s.passes} for c in cells]
+                 "inputs": str(folder), "spp": spp, "sensor_spp": s.spp, "seeds": seeds, "max_depth": s.max_depth,
+                 "filter_type": s.filter_type, "variant": variant, "final": final, "widths": widths,
+                 "plan_id": plan_id, "passes": s.passes} for c in cells]
 
     # the atlas albedo as float32 (a 16k² atlas: 3.2 GB); only the last iterates' seen texels are kept
     rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float32)
@@ -656,16 +464,6 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
     workers_rss: dict[int, int] = {}
     stop_reason, converged = "max_iterations", False
-    median = None
-    last: list[dict] = []
-
-    def residuals(results: list[dict]) -> list[float]:
-        res = []
-        for k in range(n):
-            num = sum(r["residual"][k][0] for r in results if k in r["residual"])
-            den = sum(r["residual"][k][1] for r in results if k in r["residual"])
-            res.append(num / den if den > 0 else float("nan"))
-        return res
 
     def mean_res(res: list[float]) -> float:
         return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
@@ -680,14 +478,14 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         """Every photo's render from its pixels' owner cells, and its render validity."""
         rs = [np.zeros((len(pp.values), 3), np.float32) for pp in prepared]
         for r in results:
-            for k, (pix, R, _) in r["renders"].items():
+            for k, (pix, R) in r["renders"].items():
                 rs[k][pix] = R
         return rs, [render_valid(R, pp.pixel_seen, s.weights.noise_floor) for R, pp in zip(rs, prepared)]
 
     for it in range(s.iterations):
         t_it = time.perf_counter()
         results = []
-        for r in engine.run(jobs(it, False, median), f"iteration {it + 1}: cells", show):
+        for r in engine.run(jobs(it, False), f"iteration {it + 1}: cells", show):
             results.append(r)
             note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
             workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
@@ -739,7 +537,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     final_res = None
     if s.final_render:
         t_it = time.perf_counter()
-        last = list(engine.run(jobs(len(history), True, median), "final render: cells", show))
+        last = list(engine.run(jobs(len(history), True), "final render: cells", show))
         _drop_inputs(plan, len(history))
         for r in last:
             workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
