@@ -71,8 +71,8 @@ SCENE_CACHE = int(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE", "32"))
 #: … and at most about this many bytes of them (pages and triangles; the newest is always kept)
 SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(3 * 2**30))))
 #: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit:
-#: the driver per atlas texel — the float32 albedo (12), the confidence (8), the texel owners
-#: (4), the push-pull fill's pyramid (14), masks, the outputs' copies …
+#: the driver per atlas texel — the float32 albedo and its update (2 × 12), the confidence (8),
+#: the texel owners (4), the push-pull fill's pyramid (14, while the old albedo is gone), masks
 DRIVER_PER_TEXEL = 44
 #: a worker per texel of its cell's page: the page as loaded, its Dr.Jit tensor, Mitsuba's
 #: bitmap and the transient of the next iteration's page
@@ -499,12 +499,14 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf,
                               s.ls_low_evidence)
         del renders, r_oks
-        new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        # the change before the fill (which writes only the texels not updated), and the old
+        # albedo dropped before it: two atlases at most at any time (a 16k² atlas: 3.2 GB each)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(float(np.sum(rho[upd])), 1e-30))
-        n_upd = int(upd.sum())
-        del upd
         rho = new
         del new
+        rho = push_pull_fill(rho.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        n_upd = int(upd.sum())
+        del upd
         iterates.append(rho[seen_idx])
         residual = mean_res(res)
         spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
