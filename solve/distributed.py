@@ -159,7 +159,7 @@ def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per
               "pixels": PER_PIXEL * sum(pixels) // k * 2, "render": PER_LANE * max(pixels, default=0) * int(spp)}
     d = MemoryEstimate(sum(driver.values()), driver)
     w = MemoryEstimate(sum(worker.values()), worker)
-    terms = {"driver": d.total, "workers": int(workers) * w.total}
+    terms = dict(driver, workers=int(workers) * w.total)  # the driver's terms and the local workers'
     return {"driver": d, "worker": w, "total": MemoryEstimate(sum(terms.values()), terms)}
 
 

@@ -240,3 +240,23 @@ def test_a_cell_page_reads_the_texels_the_atlas_read(plan, temple):
     assert np.mean(np.all(got == want, axis=1)) > 0.999
     # the pages together are about the atlas, not K atlases
     assert n_pages < 2.5 * TEX * TEX
+
+
+def test_voxel_memory_estimate_fits_the_paper_scale_where_the_monolithic_does_not(tmp_path):
+    from types import SimpleNamespace
+
+    from solve.distributed import estimate_voxel_memory
+    from solve.memory import estimate_solve_memory
+
+    ply = tmp_path / "m.ply"  # only the header is read: 9.92 M triangles
+    ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 5000000\nproperty float x\n"
+                    b"element face 9923014\nproperty list uchar int vertex_indices\nend_header\n")
+    cam = SimpleNamespace(width=600, height=400)
+    inp = SimpleNamespace(texture_size=(16384, 16384), mesh_path=ply, photos=[SimpleNamespace(camera=cam)] * 3)
+    mono = estimate_solve_memory(inp, rays_per_axis=2, spp=4)
+    vox = estimate_voxel_memory(inp, 16, 2, rays_per_axis=2, spp=4, tile=1024)
+    assert mono.total > 40 * 2**30 and mono.largest() == "texture"
+    # the driver keeps the float32 atlas, a worker one cell's page: 2 workers fit 23 GB
+    assert vox["total"].total < 20 * 2**30, vox["total"].describe()
+    assert vox["worker"].total < vox["driver"].total / 3
+    assert vox["total"].total == vox["driver"].total + 2 * vox["worker"].total
