@@ -69,11 +69,13 @@ TASK_RETRIES = 3
 #: the same worker every iteration, so a worker needs about K / workers of them
 SCENE_CACHE = int(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE", "32"))
 #: … and at most about this many bytes of them (pages and triangles; the newest is always kept)
-SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(3 * 2**30))))
+SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(1.5 * 2**30))))
 #: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit:
-#: the driver per atlas texel — the float32 albedo and its update (2 × 12), the confidence (8),
-#: the texel owners (4), the push-pull fill's pyramid (14, while the old albedo is gone), masks
-DRIVER_PER_TEXEL = 44
+#: the driver per atlas texel — the float32 albedo and its update (2 × 12), the confidence (4),
+#: the texel owners (4), the push-pull fill's pyramid (14, while the old albedo is gone), masks;
+#: the 10 M-triangle temple with a 16k² atlas measured 15.5 GB in the driver (≈ 48 B a texel
+#: beside the mesh and rays) with a float64 confidence
+DRIVER_PER_TEXEL = 48
 #: a worker per texel of its cell's page: the page as loaded, its Dr.Jit tensor, Mitsuba's
 #: bitmap and the transient of the next iteration's page
 WORKER_PER_PAGE_TEXEL = 48
@@ -154,7 +156,7 @@ def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per
               "rays": PER_RAY * max(tiles, default=0) * int(rays_per_axis) ** 2, "pixels": PER_PIXEL * sum(pixels)}
     # proxies: PROXY_RATIO of the triangles, up to 4× that where the tolerance asks for more
     cell_tris = tris / k + 4 * PROXY_RATIO * tris * (k - 1) / k
-    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris),
+    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris), "scene_cache": SCENE_CACHE_BYTES,
               "texture": int(WORKER_PER_PAGE_TEXEL * PAGE_OVERHEAD * n_tex / k),
               "pixels": PER_PIXEL * sum(pixels) // k * 2, "render": PER_LANE * max(pixels, default=0) * int(spp)}
     d = MemoryEstimate(sum(driver.values()), driver)
@@ -432,6 +434,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     tw, th = inp.texture_size
     n_tex = tw * th
     prepared, conf = prepare_photos(inp, s, prepared, note)
+    conf = conf.astype(np.float32)  # (a 16k² atlas: 1 GB, not 2)
     if not (conf > 0).any():
         raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
     t_b = time.perf_counter()
