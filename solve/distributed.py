@@ -1,67 +1,168 @@
-"""The voxel solve: every cell's update is an independent task per iteration, run on Dask.
+"""The voxel solve: every cell's render is an independent task per iteration, run on Dask.
 
-:mod:`solve.voxels` splits the mesh into K cells that own whole UV charts. An iteration of
-the voxel solve is K tasks, one per cell (:func:`run_cell`); each
+:mod:`solve.voxels` splits the mesh into K cells that own whole UV charts, each with its own
+texture page. An iteration of the voxel solve is K tasks, one per cell (:func:`run_cell`); each
 
-1. builds (once per worker process, then cached) one Mitsuba scene per lighting: the cell's
-   own triangles at full resolution with the full-resolution albedo, plus the decimated
-   proxies of the other K − 1 cells carrying the current albedo baked to their coarse
-   textures; one sensor per photo that sees the cell, its film cropped (Mitsuba's
-   ``crop_offset``/``crop_width``) to the bounding box of the pixels whose footprint touches
-   the cell's texels;
-2. renders those crops with the current albedo (the same spp schedule and sampler seed per
-   iteration and photo as the monolithic solve);
-3. solves the footprint least-squares update of :mod:`solve.iterate` (estimator "ls") for
-   the cell's texels only: on a pixel that straddles a cell border the other cells' texels
-   enter with their current albedo (moved to the right-hand side), and the membrane prior
-   couples to a neighbour in another cell the same way — one block-Jacobi step of the
-   monolithic normal equations per iteration, so the fixed point is the monolithic one.
+1. builds (once per worker process, then cached within a byte budget) one Mitsuba scene per
+   lighting: the cell's own triangles at full resolution with its texture page, plus the
+   decimated proxies of the other K − 1 cells carrying the current albedo baked to their
+   coarse textures (a proxy that could not be decimated is that cell's own mesh and page);
+2. renders the cell's footprint in every photo that sees it — the pixels whose coverage
+   touches one of its texels — as square render blocks of one size (:func:`render_blocks`;
+   a footprint is more often a band across a photo than a box, and blocks of one size are
+   one compiled kernel: each block is a window camera, its place in the principal point,
+   not a film crop that Mitsuba compiles anew), with the monolithic solve's spp schedule and
+   a sampler seed per iteration, photo and block;
+3. returns the renders of the pixels it owns (those whose coverage is mostly its texels).
 
-The driver (:func:`solve_voxels`) merges the per-cell texel updates into the global albedo
-(the cells' texels are disjoint), fills the unseen texels (push-pull) and applies the
-monolithic solve's stopping rules, averaging and final render. The photo's normalisation
-n_k and the render-validity threshold come from the photo itself (the mean and 99th
-percentile luminance of the pixels that see the mesh), not from a render, so that every cell
-weighs the photos alike although none renders a whole photo.
+The driver (:func:`solve_voxels`) assembles every photo's render from its pixels' owners and
+runs the monolithic solve's update on it (:func:`solve.iterate._ls_update`: one sparse least
+squares over every seen texel — small, it is bounded by the photos' footprints, not by the
+atlas), then the push-pull fill, the stopping rule, averaging and the final render, as
+:func:`solve.iterate.solve_albedo` does. The update was per cell at first (each cell's
+texels with the other cells' held fixed, a block-Jacobi step): on the small temple that was
++4 % per cell against the monolithic solve on the very same samples; one system is exactly
+the monolithic update (tests/test_voxel_parity.py).
+
+Memory (issue 19: a 16k × 16k atlas): the driver keeps the atlas as float32 and never sends
+it; a task reads only its own page (≈ the atlas / K), the pages of undecimated proxies and the
+proxies' bakes. :func:`estimate_voxel_memory` is the model of the driver and a worker.
 
 Data paths: the geometry pass runs in the driver (:func:`solve.iterate.prepare_photo`); the
-per-cell footprints, photo values and crops are written once to ``cell_XXX_data.npz`` in the
-voxel work folder beside the cell meshes and proxies (a **shared path** on a cluster: every
-worker reads the same folder), and each iteration's albedo travels through the scheduler
-(``client.scatter``, broadcast to every worker). Tasks are submitted with ``retries=``; a task
+per-cell footprints, photo values and render blocks are written once to ``cell_XXX_data.npz``
+in the voxel work folder beside the cell meshes, pages and proxies, and each iteration's task
+inputs (pages, proxy bakes) to ``it_NNN/`` there (:func:`write_inputs`) — a **shared path** on
+a cluster: every worker reads the same folder. Tasks are submitted with ``retries=``; a task
 whose worker dies is rescheduled by Dask on another worker, and since a task is a pure
-function of (cell, iteration, albedo) — its sampler seeds included — the albedo is the same.
+function of (cell, iteration, the iteration's files) — its sampler seeds included — the
+albedo is the same.
 
 Public objects
 --------------
 - :func:`solve_voxels` → :class:`solve.iterate.SolveResult`
-- :func:`prepare_cells`, :func:`run_cell`, :func:`choose_voxels`
+- :func:`prepare_cells`, :func:`write_inputs`, :func:`run_cell`, :func:`render_blocks`
+- :func:`choose_voxels`, :func:`estimate_voxel_memory`
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
 from solve.io import SolveInput
-from solve.iterate import MAX_SEED, SolveResult, SolveSettings, prepare_photos, stop_rule
-from solve.voxels import VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, load_plan, proxy_atlas
+from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _ls_update, _residual, peak_rss_bytes, prepare_photos,
+                           rss_bytes, stop_rule)
+from solve.weights import render_valid
+from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
+                          proxy_atlas)
 
-LS_FLOOR = 1e-3
 TASK_RETRIES = 3
 #: Mitsuba scenes a worker keeps between iterations (building one costs a JIT compile; each
 #: holds its cell's mesh, the proxies and a full-size albedo bitmap); the driver sends a cell to
 #: the same worker every iteration, so a worker needs about K / workers of them
 SCENE_CACHE = int(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE", "32"))
+#: … and at most about this many bytes of them (pages and triangles; the newest is always kept)
+SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(1.5 * 2**30))))
+#: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit:
+#: the driver per atlas texel — the float32 albedo and its update (2 × 12), the confidence (4),
+#: the texel owners (4), the push-pull fill's pyramid (14, while the old albedo is gone), masks;
+#: the 10 M-triangle temple with a 16k² atlas measured 15.5 GB in the driver (≈ 48 B a texel
+#: beside the mesh and rays) with a float64 confidence
+DRIVER_PER_TEXEL = 48
+#: a worker per texel of its cell's page: the page as loaded, its Dr.Jit tensor, Mitsuba's
+#: bitmap and the transient of the next iteration's page
+WORKER_PER_PAGE_TEXEL = 48
+#: pages hold their charts' bounding rectangles: about this many texels per owned texel
+PAGE_OVERHEAD = 2.0
+#: a cell's render windows in a photo (:func:`render_blocks`): 0 = the bounding box of its
+#: pixels grown to a multiple of BUCKET pixels (few sizes: few kernels); N > 0 = N × N blocks
+BLOCK = int(os.environ.get("UNLIGHT_VOXEL_BLOCK", "0"))
+BUCKET = 64
 _SCENES: OrderedDict = OrderedDict()
+
+
+def render_blocks(pix: np.ndarray, width: int, height: int, block: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The render windows of a cell in one photo: (windows (n, 4) x0 y0 w h, the window of each
+    of its pixels ``pix`` (flat indices)).
+
+    ``block`` 0 (the default, :data:`BLOCK`): one window, the bounding box of the pixels grown
+    to the next multiple of :data:`BUCKET` pixels a side (and moved inside the photo), so that
+    the windows of all cells and photos fall into few sizes — a window is a camera with its
+    principal point moved, and windows of one size share one compiled kernel, where a film
+    crop is a literal that Mitsuba compiles anew. ``block`` > 0: the ``block`` × ``block``
+    squares of a grid over the photo that hold one of the pixels, all of one size (for
+    footprints that are compact on screen; on the temple the cells' pixels interleave across
+    the whole photo and the squares render more than the box, see docs/performance.md).
+    """
+    b = BLOCK if block is None else int(block)
+    rows, cols = pix // width, pix % width
+    if b <= 0:
+        x0, x1, y0, y1 = int(cols.min()), int(cols.max()) + 1, int(rows.min()), int(rows.max()) + 1
+        w = min(width, -(-(x1 - x0) // BUCKET) * BUCKET)
+        h = min(height, -(-(y1 - y0) // BUCKET) * BUCKET)
+        x0, y0 = max(0, min(x0, width - w)), max(0, min(y0, height - h))
+        return np.array([[x0, y0, w, h]], dtype=np.int64), np.zeros(len(pix), np.int64)
+    bw, bh = min(b, width), min(b, height)
+    nbx = -(-width // b)
+    key = (rows // b) * nbx + cols // b
+    blocks, which = np.unique(key, return_inverse=True)
+    x0 = np.minimum((blocks % nbx) * b, width - bw)
+    y0 = np.minimum((blocks // nbx) * b, height - bh)
+    win = np.stack([x0, y0, np.full_like(x0, bw), np.full_like(x0, bh)], axis=1).astype(np.int64)
+    return win, which.astype(np.int64)
+
+
+def _window_camera(camera, window):
+    """The pinhole camera whose image is ``window`` (x0, y0, w, h) of ``camera``'s: the principal
+    point moved by (−x0, −y0) (the scale slice's ``solve.raycast.tile_camera``, once merged)."""
+    from rigs.camera import Camera
+
+    x0, y0, w, h = (int(v) for v in window)
+    K = np.array(camera.K, dtype=np.float64)
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return Camera(w, h, K, np.array(camera.world_from_camera, dtype=np.float64), np.array(camera.dist))
+
+
+def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per_axis: int, spp: int,
+                          tile: int | None) -> dict:
+    """The voxel solve's memory before it starts: ``{"driver", "worker", "total"}``
+    (:class:`solve.memory.MemoryEstimate` each; total = driver + ``workers`` × worker, the
+    workers on this machine: 0 with ``--scheduler`` elsewhere).
+
+    The driver holds the atlas (:data:`DRIVER_PER_TEXEL`), the geometry pass (one tile's rays,
+    the whole mesh in Mitsuba) and every photo's footprints; a worker holds one cell's scene —
+    its triangles, the other cells' proxies, its texture page (≈ :data:`PAGE_OVERHEAD` × the
+    atlas / cells texels) — and its share of the photos' pixels.
+    """
+    from solve.memory import BASE, PER_LANE, PER_PIXEL, PER_RAY, PER_TRIANGLE, MemoryEstimate, tile_pixels
+    from solve.voxels import PROXY_RATIO, mesh_triangles
+
+    tw, th = inp.texture_size
+    n_tex = int(tw) * int(th)
+    tris = mesh_triangles(inp.mesh_path)
+    k = max(1, int(cells))
+    pixels = [int(p.camera.width) * int(p.camera.height) for p in inp.photos]
+    tiles = [tile_pixels(p.camera.width, p.camera.height, tile) for p in inp.photos]
+    driver = {"base": BASE, "mesh": PER_TRIANGLE * tris, "texture": DRIVER_PER_TEXEL * n_tex,
+              "rays": PER_RAY * max(tiles, default=0) * int(rays_per_axis) ** 2, "pixels": PER_PIXEL * sum(pixels)}
+    # proxies: PROXY_RATIO of the triangles, up to 4× that where the tolerance asks for more
+    cell_tris = tris / k + 4 * PROXY_RATIO * tris * (k - 1) / k
+    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris), "scene_cache": SCENE_CACHE_BYTES,
+              "texture": int(WORKER_PER_PAGE_TEXEL * PAGE_OVERHEAD * n_tex / k),
+              "pixels": PER_PIXEL * sum(pixels) // k * 2, "render": PER_LANE * max(pixels, default=0) * int(spp)}
+    d = MemoryEstimate(sum(driver.values()), driver)
+    w = MemoryEstimate(sum(worker.values()), worker)
+    terms = dict(driver, workers=int(workers) * w.total)  # the driver's terms and the local workers'
+    return {"driver": d, "worker": w, "total": MemoryEstimate(sum(terms.values()), terms)}
 
 
 def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_workers: int | None = None) -> int:
@@ -79,91 +180,49 @@ def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_work
 # --------------------------------------------------------------------------- driver side
 
 def prepare_cells(inp: SolveInput, prepared: list, plan: VoxelPlan, settings: SolveSettings) -> dict:
-    """Write each cell's photo data (``cell_XXX_data.npz``) and return the pixel owners.
+    """Write each cell's render data (``cell_XXX_data.npz``) and return the pixel owners.
 
-    A pixel belongs to cell c's data when its coverage touches a texel c owns; it is *owned*
-    (its residual and final render come from c) by the cell with the largest coverage share.
-    Returns ``{"owner": [per photo (P,) int (−1: no coverage)], "cells": [photo indices per cell],
-    "norm": [...], "ref": [...]}``.
+    A pixel is *owned* — rendered — by the cell with the largest share of its coverage (the
+    cell whose triangles it mostly sees); a cell's data per photo are its owned pixels and
+    their render blocks (:func:`render_blocks`). Returns ``{"owner": [per photo (P,) int
+    (−1: no coverage)], "cells": [photo indices per cell]}``.
     """
+    import io
+
+    from rigs.atomic import atomic_write_bytes
+
     K = plan.n_cells
     tcell = plan.texel_cell
     per_cell: list[dict[str, np.ndarray]] = [{} for _ in range(K)]
-    owners, norms, refs = [], [], []
+    owners = []
     cells_photos: list[list[int]] = [[] for _ in range(K)]
     for k, pp in enumerate(prepared):
         cam = pp.photo.camera
         H, W = cam.height, cam.width
-        n_pix = H * W
-        cov, fp = pp.coverage, pp.footprint
-        lum = pp.values @ REC709_LUMINANCE
-        m = pp.pixel_seen & pp.pixel_ok
-        norms.append(float(np.mean(lum[m])) if m.any() else 1.0)
-        refs.append(float(np.percentile(lum[m], 99)) if m.any() else 0.0)
-        ec = tcell[cov.texel]
-        key = cov.pixel * K + ec
+        cov = pp.coverage
+        key = cov.pixel * K + np.asarray(tcell[cov.texel])
         uk, inv = np.unique(key, return_inverse=True)
         share = np.bincount(inv, weights=cov.weight)
         upix, ucell = uk // K, uk % K
         order = np.lexsort((-share, upix))
         first = np.ones(len(order), dtype=bool)
         first[1:] = upix[order][1:] != upix[order][:-1]
-        owner = np.full(n_pix, -1, dtype=np.int64)
+        owner = np.full(H * W, -1, dtype=np.int64)
         owner[upix[order][first]] = ucell[order][first]
         owners.append(owner)
-        # per-pixel entry ranges (cov and fp are sorted by pixel: np.unique of pixel·n + texel)
-        for c in np.unique(ucell):
-            pix = np.unique(upix[ucell == c])
-            rows, cols = pix // W, pix % W
-            y0, y1, x0, x1 = int(rows.min()), int(rows.max()), int(cols.min()), int(cols.max())
-            in_cov = np.isin(cov.pixel, pix)
-            in_fp = np.isin(fp.pixel, pix)
+        for c in np.unique(owner[owner >= 0]):
+            pix = np.flatnonzero(owner == c)
             d = per_cell[c]
-            p = f"k{k}_"
-            d[p + "crop"] = np.array([x0, y0, x1 - x0 + 1, y1 - y0 + 1], dtype=np.int64)
-            d[p + "pix"] = pix
-            d[p + "cov_p"] = np.searchsorted(pix, cov.pixel[in_cov])
-            d[p + "cov_t"] = cov.texel[in_cov]
-            d[p + "cov_w"] = cov.weight[in_cov]
-            d[p + "fp_p"] = np.searchsorted(pix, fp.pixel[in_fp])
-            d[p + "fp_w"] = fp.weight[in_fp]
-            d[p + "values"] = pp.values[pix]
-            d[p + "full"] = pp.pixel_full[pix]
-            d[p + "seen"] = pp.pixel_seen[pix]
-            d[p + "owned"] = owner[pix] == c
+            d[f"k{k}_pix"] = pix
+            d[f"k{k}_windows"], d[f"k{k}_win"] = render_blocks(pix, W, H)
             cells_photos[c].append(k)
-    seen = np.zeros(plan.texel_cell.size, dtype=bool)
-    for pp in prepared:
-        seen[pp.footprint.texel] = True
-    pairs = None
-    if settings.ls_smoothing > 0:
-        from solve.smooth import surface_neighbours
-
-        tw, th = inp.texture_size
-        pairs = surface_neighbours([pp.hits for pp in prepared], tw, th)
-    import io
-
-    from rigs.atomic import atomic_write_bytes
-
     for c in range(K):
         d = per_cell[c]
         d["photos"] = np.array(cells_photos[c], dtype=np.int64)
-        d["owned_texels"] = np.flatnonzero(tcell == c)
-        d["norm"] = np.array(norms)
-        d["ref"] = np.array(refs)
-        if pairs is not None:
-            a, b = pairs
-            ca, cb = tcell[a] == c, tcell[b] == c
-            d["pairs_in"] = np.stack([a[ca & cb], b[ca & cb]]) if len(a) else np.zeros((2, 0), np.int64)
-            # a pair with one end in another cell: that end is held at its current albedo
-            xa = ca & ~cb & seen[b]
-            xb = cb & ~ca & seen[a]
-            d["pairs_x"] = np.stack([np.concatenate([a[xa], b[xb]]), np.concatenate([b[xa], a[xb]])]) \
-                if len(a) else np.zeros((2, 0), np.int64)
         buf = io.BytesIO()
         np.savez(buf, **d)
         atomic_write_bytes(plan.workdir / f"cell_{c:03d}_data.npz", buf.getvalue())
-    return {"owner": owners, "cells": cells_photos, "norm": norms, "ref": refs}
+    return {"owner": owners, "cells": cells_photos}
 
 
 # --------------------------------------------------------------------------- worker side
@@ -182,56 +241,61 @@ def _cell_scenes(job: dict) -> dict:
     inp = load_scene_json(job["scene"], load_images=False)
     with np.load(plan.workdir / f"cell_{c:03d}_data.npz") as z:
         photos = [int(k) for k in z["photos"]]
-        crops = {k: z[f"k{k}_crop"] for k in photos}
-    tw, th = plan.texture
-    grey = np.full((th, tw, 3), 0.5, dtype=np.float32)
+        windows = {k: z[f"k{k}_windows"] for k in photos}
+    def grey(j: int) -> np.ndarray:  # a placeholder of cell j's page size (the albedo comes per iteration)
+        wp, hp = (int(v) for v in plan.pages[j])
+        return np.full((hp, wp, 3), 0.5, dtype=np.float32)
+
     groups: dict[tuple, list[int]] = {}
     for k in photos:
         groups.setdefault(inp.photos[k].lighting.key, []).append(k)
     proxies = [j for j in range(plan.n_cells) if j != c]
-    bakes = {j: np.load(plan.proxy_bake(j)) for j in proxies}
     # a proxy that could not be decimated within its tolerance is the cell's own mesh: then it
     # carries the full-resolution albedo too (a coarse copy of the same triangles gains nothing)
     exact = {j for j in proxies if plan.cell_proxy_faces[j] >= plan.cell_faces[j]}
-    entry: dict[str, Any] = {"scenes": [], "where": {}, "bakes": bakes, "proxies": proxies, "exact": exact}
+    entry: dict[str, Any] = {"scenes": [], "where": {}, "proxies": proxies, "exact": exact, "sensors": {}}
     filt = job["filter_type"]
     for g, ks in enumerate(groups.values()):
         light = inp.photos[ks[0]].lighting
-        shapes = {"building": msc.mesh_dict(plan.cell_mesh(c), albedo=grey, filter_type=filt)}
+        shapes = {"building": msc.mesh_dict(plan.cell_mesh(c), albedo=grey(c), filter_type=filt)}
         for j in proxies:
             if j in entry["exact"]:  # not decimated: the cell itself, with the albedo at full resolution
-                shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.cell_mesh(j), albedo=grey, filter_type=filt)
+                shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.cell_mesh(j), albedo=grey(j), filter_type=filt)
                 continue
-            pw, ph = proxy_atlas(len(bakes[j]))
+            pw, ph = proxy_atlas(int(plan.cell_proxy_faces[j]))
             shapes[f"proxy_{j:03d}"] = msc.mesh_dict(plan.proxy_mesh(j), albedo=np.full((ph, pw, 3), 0.5, np.float32),
                                                       filter_type="nearest")
-        d = msc.scene_dict(shapes=shapes, cameras=[inp.photos[k].camera for k in ks], env=light.env_path,
+        d = msc.scene_dict(shapes=shapes, cameras=[inp.photos[ks[0]].camera], env=light.env_path,
                            sun=light.sun, max_depth=job["max_depth"], spp=job["spp"], seed=0)
-        for s, k in enumerate(ks):
-            x0, y0, w, h = (int(v) for v in crops[k])
-            film = d[f"sensor_{s:03d}"]["film"]
-            film.update({"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h})
-            entry["where"][k] = (g, s)
+        for k in ks:  # one sensor per render block, all of one size (one kernel)
+            entry["where"][k] = g
+            for i, win in enumerate(windows[k]):
+                entry["sensors"][(k, i)] = mi.load_dict(msc.sensor_dict(_window_camera(inp.photos[k].camera, win),
+                                                                        spp=job.get("sensor_spp", job["spp"]),
+                                                                        seed=0))
         sc = msc.load_scene(d)
         entry["scenes"].append((sc, mi.traverse(sc)))
     entry["mi"] = mi
+    pix = sum(int(plan.pages[j][0]) * int(plan.pages[j][1]) for j in [c, *exact])
+    tris = int(plan.cell_faces[c]) + sum(int(plan.cell_proxy_faces[j]) for j in proxies)
+    entry["bytes"] = WORKER_PER_PAGE_TEXEL * pix * len(entry["scenes"]) + 200 * tris * len(entry["scenes"])
     _SCENES[key] = entry
-    while len(_SCENES) > SCENE_CACHE:
+    while len(_SCENES) > 1 and (len(_SCENES) > SCENE_CACHE
+                                or sum(e["bytes"] for e in _SCENES.values()) > SCENE_CACHE_BYTES):
         _SCENES.popitem(last=False)
     return entry
 
 
-def _set_albedo(entry: dict, rho32: np.ndarray, tex: tuple[int, int]) -> None:
+def _set_albedo(entry: dict, inputs: Path, c: int) -> None:
+    """The iteration's albedo into the cell's scenes: its own page, the pages of the proxies that
+    are the other cells' own meshes, the others' coarse bakes (all from the iteration's folder)."""
     mi = entry["mi"]
-    tw, th = tex
-    t = mi.TensorXf(np.ascontiguousarray(rho32.reshape(th, tw, 3)))
-    proxy_tex = {}
-    for j in entry["proxies"]:
-        if j in entry["exact"]:
-            proxy_tex[j] = t
-            continue
-        g = entry["bakes"][j]
-        proxy_tex[j] = mi.TensorXf(bake_proxy(rho32, g, proxy_atlas(len(g))))
+    t = mi.TensorXf(np.load(inputs / f"page_{c:03d}.npy"))
+    proxy_tex = {j: mi.TensorXf(np.load(inputs / f"page_{j:03d}.npy")) for j in entry["exact"]}
+    with np.load(inputs / "proxies.npz") as z:
+        for j in entry["proxies"]:
+            if j not in entry["exact"]:
+                proxy_tex[j] = mi.TensorXf(z[f"p{j:03d}"])
     for _, p in entry["scenes"]:
         p["building.bsdf.reflectance.data"] = t
         for j, pt in proxy_tex.items():
@@ -239,147 +303,74 @@ def _set_albedo(entry: dict, rho32: np.ndarray, tex: tuple[int, int]) -> None:
         p.update()
 
 
-def run_cell(job: dict, rho: np.ndarray) -> dict:
-    """One cell's task of one iteration (module docstring): render its crops, update its texels.
+def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Path) -> None:
+    """One iteration's task inputs in ``folder`` (on the shared work path): every cell's texture
+    page (``page_XXX.npy``) and every proxy's coarse bake (``proxies.npz``). ``rho`` (texels, 3)
+    is the atlas albedo."""
+    import io
 
-    ``job``: workdir, scene, cell, iteration, spp, seeds (per photo), max_depth, filter_type,
-    variant, noise_floor, damping, smoothing, median (global diagonal medians or None), final.
-    ``rho``: (texels, 3) float32, the current albedo.
-    Returns the cell's new texel values, residual sums per photo, and (final) its owned renders.
+    from rigs.atomic import atomic_write_bytes
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tw, th = plan.texture
+    atlas = rho.reshape(th, tw, 3)
+
+    def save(name: str, a: np.ndarray) -> None:
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(a, dtype=np.float32))
+        atomic_write_bytes(folder / name, buf.getvalue())
+
+    exact = [j for j in range(plan.n_cells) if plan.cell_proxy_faces[j] >= plan.cell_faces[j]]
+    for c in sorted(set(cells) | set(exact)):
+        save(f"page_{c:03d}.npy", cell_page(atlas, plan.page_rects(c), tuple(int(v) for v in plan.pages[c])))
+    bakes = {}
+    for j in range(plan.n_cells):
+        if j not in exact:
+            g = np.load(plan.proxy_bake(j))
+            bakes[f"p{j:03d}"] = bake_proxy(rho, g, proxy_atlas(len(g)))
+    buf = io.BytesIO()
+    np.savez(buf, **bakes)
+    atomic_write_bytes(folder / "proxies.npz", buf.getvalue())
+
+
+def run_cell(job: dict) -> dict:
+    """One cell's task of one iteration (module docstring): render the pixels it owns.
+
+    ``job``: workdir, scene, cell, iteration, inputs (the iteration's folder of
+    :func:`write_inputs`), spp, sensor_spp, seeds (per photo), max_depth, filter_type,
+    variant, widths (per photo), plan_id, passes. The task reads only its cell's page (and
+    the undecimated proxies' pages), never the atlas. Returns ``renders`` {photo: (pixels,
+    (n, 3) float32 render)}, the render time and pixels, the worker process's id and peak RSS.
     """
+    from solve.iterate import peak_rss_bytes
     from solve.variant import use_variant
 
     use_variant(job["variant"])
     t0 = time.perf_counter()
     entry = _cell_scenes(job)
-    rho32 = np.asarray(rho, dtype=np.float32)
-    _set_albedo(entry, rho32, tuple(job["texture"]))
     c = job["cell"]
-    out: dict[str, Any] = {"cell": c, "residual": {}, "renders": {}}
-    data = np.load(Path(job["workdir"]) / f"cell_{c:03d}_data.npz")
-    rows: list[dict] = []
-    render_s = 0.0
-    for k in (int(v) for v in data["photos"]):
-        g, s = entry["where"][k]
-        p = f"k{k}_"
-        x0, y0, w, h = (int(v) for v in data[p + "crop"])
-        t1 = time.perf_counter()
-        img = msc.render(entry["scenes"][g][0], sensor=s, spp=job["spp"], seed=job["seeds"][k],
-                         passes=int(job.get("passes", 1)))
-        render_s += time.perf_counter() - t1
-        W = job["widths"][k]
-        pix = data[p + "pix"]
-        R = img.reshape(-1, 3)[(pix // W - y0) * w + (pix % W - x0)].astype(np.float64)
-        lum = R @ REC709_LUMINANCE
-        r_ok = np.all(np.isfinite(R), axis=1) & np.all(R > 0, axis=1) & \
-            (lum > job["noise_floor"] * float(data["ref"][k]))
-        vals = data[p + "values"]
-        own = data[p + "owned"]
-        m = own & data[p + "full"] & r_ok
-        out["residual"][k] = (float(np.sum(np.abs(vals[m] - R[m]))), float(np.sum(np.abs(vals[m]))))
-        if job["final"]:
-            out["renders"][k] = (pix[own], R[own].astype(np.float32), (own & data[p + "seen"] & r_ok)[own])
-        rows.append({"k": k, "R": R, "r_ok": r_ok, "vals": vals, "n": float(data["norm"][k]),
-                     "cov": (data[p + "cov_p"], data[p + "cov_t"], data[p + "cov_w"]),
-                     "fp": (data[p + "fp_p"], data[p + "fp_w"]), "n_pix": len(pix)})
-    out["render_s"] = render_s
-    t2 = time.perf_counter()
-    if not job["final"]:
-        owned = data["owned_texels"]
-        pairs_in = data["pairs_in"] if "pairs_in" in data else None
-        pairs_x = data["pairs_x"] if "pairs_x" in data else None
-        tex, new, diag = _cell_ls(rho.astype(np.float64), rows, owned, job["damping"], job["smoothing"],
-                                  pairs_in, pairs_x, job.get("median"))
-        out.update(texels=tex, values=new, diag=diag)
-    out["update_s"] = time.perf_counter() - t2
+    _set_albedo(entry, Path(job["inputs"]), c)
+    out: dict[str, Any] = {"cell": c, "renders": {}, "render_pixels": 0}
+    with np.load(Path(job["workdir"]) / f"cell_{c:03d}_data.npz") as data:
+        for k in (int(v) for v in data["photos"]):
+            p = f"k{k}_"
+            W = job["widths"][k]
+            pix, wins, which = data[p + "pix"], data[p + "windows"], data[p + "win"]
+            R = np.zeros((len(pix), 3), np.float32)
+            for i, (x0, y0, w, h) in enumerate(wins):
+                # an independent seed per block (the same seed would repeat one noise pattern);
+                # one block of the whole photo renders the monolithic solve's samples
+                img = msc.render(entry["scenes"][entry["where"][k]][0], sensor=entry["sensors"][(k, i)],
+                                 spp=job["spp"], seed=job["seeds"][k] + MAX_SEED * i, passes=int(job.get("passes", 1)))
+                sel = np.flatnonzero(which == i)
+                R[sel] = img[pix[sel] // W - y0, pix[sel] % W - x0]
+                out["render_pixels"] += int(w) * int(h)
+            out["renders"][k] = (pix, R)
+    out["render_s"] = time.perf_counter() - t0
+    out["pid"] = os.getpid()
+    out["peak_rss_bytes"] = peak_rss_bytes()
     out["seconds"] = time.perf_counter() - t0
     return out
-
-
-def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: float, smoothing: float,
-             pairs_in: np.ndarray | None, pairs_x: np.ndarray | None, median: list | None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The "ls" update (:func:`solve.iterate._ls_update`) restricted to the cell's texels, the
-    other texels of its pixels held at ``rho``. Returns (texels, new values, diagonal)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import cg
-
-    all_t = np.unique(np.concatenate([r["cov"][1] for r in rows])) if rows else np.zeros(0, np.int64)
-    is_own = np.zeros(len(all_t), dtype=bool)
-    is_own[np.searchsorted(all_t, owned[np.isin(owned, all_t)])] = True
-    n_loc = len(all_t)
-    Ms: list = [None, None, None]
-    bs = [np.zeros(n_loc) for _ in range(3)]
-    rl = rho[all_t]
-    for r in rows:
-        cp, ct, cw = r["cov"]
-        fpp, fpw = r["fp"]
-        n_pix, R, r_ok = r["n_pix"], r["R"], r["r_ok"]
-        wsum = np.bincount(fpp, weights=fpw * r_ok[fpp], minlength=n_pix)
-        csum = np.bincount(cp, weights=cw, minlength=n_pix)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w_p = np.where(csum > 0, wsum / csum, 0.0)
-        C = sp.csr_matrix((cw, (cp, np.searchsorted(all_t, ct))), shape=(n_pix, n_loc))
-        for ch in range(3):
-            mix = C @ rl[:, ch]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                e = np.where((mix > 0) & (w_p > 0), R[:, ch] / mix, 0.0)
-            Mc = (C.T.multiply(w_p * e / r["n"])) @ C
-            Ms[ch] = Mc if Ms[ch] is None else Ms[ch] + Mc
-            bs[ch] += C.T @ (w_p * r["vals"][:, ch] / r["n"])
-    if n_loc == 0 or Ms[0] is None:
-        e = np.zeros(0, np.int64)
-        return e, np.zeros((0, 3)), np.zeros((0, 3))
-    diag = np.stack([M.diagonal() for M in Ms], axis=1)
-    upd = is_own & np.all(diag > 0, axis=1)
-    idx = np.flatnonzero(upd)
-    rest = np.flatnonzero(~upd)
-    new = np.empty((len(idx), 3))
-    if not len(idx):
-        return all_t[idx], new, diag[idx]
-    L = None
-    xd = xr = None
-    g_idx = all_t[idx]
-    if smoothing > 0 and pairs_in is not None and pairs_in.shape[1]:
-        def local(v):
-            v = np.asarray(v)
-            q = np.minimum(np.searchsorted(g_idx, v), len(g_idx) - 1)
-            return np.where(g_idx[q] == v, q, -1)
-
-        pa, pb = local(pairs_in[0]), local(pairs_in[1])
-        k = (pa >= 0) & (pb >= 0)
-        n = len(idx)
-        adj = sp.csr_matrix((np.ones(int(k.sum())), (pa[k], pb[k])), shape=(n, n))
-        adj = adj + adj.T
-        L = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
-        if pairs_x is not None and pairs_x.shape[1]:
-            xa = local(pairs_x[0])
-            kx = xa >= 0
-            xd = np.bincount(xa[kx], minlength=n).astype(np.float64)
-            xr = (xa[kx], pairs_x[1][kx])
-    for ch in range(3):
-        M = Ms[ch].tocsr()
-        A = M[idx][:, idx]
-        d = diag[idx, ch]
-        med = float(median[ch]) if median is not None else float(np.median(d))
-        lam = damping * med
-        rhs = bs[ch][idx] + lam * rho[g_idx, ch]
-        if len(rest):
-            rhs = rhs - M[idx][:, rest] @ rl[rest, ch]
-        A = A + sp.diags(np.full(len(idx), lam))
-        if L is not None:
-            sm = smoothing * med
-            A = A + sm * L
-            dd = d + sm * L.diagonal()
-            if xd is not None:
-                A = A + sp.diags(sm * xd)
-                dd = dd + sm * xd
-                rhs = rhs + sm * np.bincount(xr[0], weights=rho[xr[1], ch], minlength=len(idx))
-            d = dd
-        pre = sp.diags(1.0 / (d + lam))
-        x, _ = cg(A, rhs, x0=rho[g_idx, ch], M=pre, rtol=1e-7, maxiter=1000)
-        new[:, ch] = np.clip(x, LS_FLOOR, 1.0)
-    return g_idx, new, diag[idx]
 
 
 # --------------------------------------------------------------------------- the iteration
@@ -387,36 +378,35 @@ def _cell_ls(rho: np.ndarray, rows: list[dict], owned: np.ndarray, damping: floa
 class _InProcess:
     """Runs the cell tasks here, one after the other (``client=None``: tests, one core)."""
 
-    def run(self, jobs: list[dict], rho: np.ndarray, description: str, show: bool):
+    def run(self, jobs: list[dict], description: str, show: bool):
         for j in jobs:
-            yield run_cell(j, rho)
+            yield run_cell(j)
 
 
 class _OnDask:
     def __init__(self, client):
         self.client = client
 
-    def run(self, jobs: list[dict], rho: np.ndarray, description: str, show: bool):
+    def run(self, jobs: list[dict], description: str, show: bool):
         from calibrate.cluster import as_completed
 
-        fut_rho = self.client.scatter(np.asarray(rho, dtype=np.float32), broadcast=True, hash=False)
         # a cell prefers the same worker every iteration (its Mitsuba scene stays cached there);
-        # any other worker may take it (a dead or busy one)
+        # any other worker may take it (a dead or busy one). A task's inputs are files on the
+        # shared work path, so a retried task reads the same ones.
         names = sorted(self.client.scheduler_info().get("workers", {}))
         futs = []
         for j in jobs:
             pref = [names[j["cell"] % len(names)]] if names else None
-            futs.append(self.client.submit(run_cell, j, fut_rho, retries=TASK_RETRIES, pure=False,
+            futs.append(self.client.submit(run_cell, j, retries=TASK_RETRIES, pure=False,
                                            workers=pref, allow_other_workers=True,
                                            key=f"unlight-cell-{j['iteration']}-{j['cell']}-{os.urandom(4).hex()}"))
         for _, res in as_completed(futs, description, show=show):
             yield res
-        del fut_rho
 
 
 def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxels: int,
                  workdir: str | os.PathLike, client=None, progress: Callable[[str, dict], None] | None = None,
-                 prepared: list | None = None, show: bool = True) -> SolveResult:
+                 prepared: list | None = None, show: bool = True, plan: VoxelPlan | None = None) -> SolveResult:
     """The voxel solve of ``inp`` in ``voxels`` cells (module docstring).
 
     Parameters
@@ -429,6 +419,8 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     progress : callable(event, info): "prepare" (photo), "cell" (iteration, cell, n), "iteration"
     prepared : geometry passes from an earlier call
     show : progress bars of cells done (stderr)
+    plan : a plan of this mesh and texture built earlier (:func:`solve.voxels.build_voxels`; its
+        folder is then the work folder), else one of ``voxels`` cells is built in ``workdir``
     """
     from solve.fill import push_pull_fill
     from solve.variant import use_variant, variant_info
@@ -442,10 +434,14 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     tw, th = inp.texture_size
     n_tex = tw * th
     prepared, conf = prepare_photos(inp, s, prepared, note)
+    conf = conf.astype(np.float32)  # (a 16k² atlas: 1 GB, not 2)
     if not (conf > 0).any():
         raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
     t_b = time.perf_counter()
-    plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
+    if plan is None:
+        plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
+    elif tuple(plan.texture) != (tw, th) or len(plan.face_cell) != mesh_triangles(inp.mesh_path):
+        raise msc.SceneError(f"{plan.workdir}: the voxel plan is of another mesh or texture size")
     info = prepare_cells(inp, prepared, plan, s)
     build_s = time.perf_counter() - t_b
     plan_id = os.urandom(8).hex()  # a worker's cached scenes are of this plan only
@@ -454,59 +450,74 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     widths = [pp.photo.camera.width for pp in prepared]
     cells = [c for c in range(plan.n_cells) if info["cells"][c]]
 
-    def jobs(it: int, final: bool, median) -> list[dict]:
+    def jobs(it: int, final: bool) -> list[dict]:
         spp = s.spp if final or it >= s.warmup_iterations else max(4, s.spp // 4)
         seeds = [(s.seed * 977 + it * n + k) % MAX_SEED for k in range(n)]
+        folder = plan.workdir / f"it_{it:03d}"
+        write_inputs(rho, plan, cells, folder)
         return [{"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": it,
-                 "spp": spp, "seeds": seeds, "max_depth": s.max_depth, "filter_type": s.filter_type,
-                 "variant": variant, "noise_floor": s.weights.noise_floor, "damping": s.ls_damping,
-                 "smoothing": s.ls_smoothing, "median": median, "final": final, "widths": widths,
-                 "texture": [tw, th], "plan_id": plan_id, "passes": s.passes} for c in cells]
+                 "inputs": str(folder), "spp": spp, "sensor_spp": s.spp, "seeds": seeds, "max_depth": s.max_depth,
+                 "filter_type": s.filter_type, "variant": variant, "final": final, "widths": widths,
+                 "plan_id": plan_id, "passes": s.passes} for c in cells]
 
-    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float64)
+    # the atlas albedo as float32 (a 16k² atlas: 3.2 GB); only the last iterates' seen texels are kept
+    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float32)
+    seen_idx = np.flatnonzero(conf > 0)
     history: list[dict] = []
-    iterates: list[np.ndarray] = []
+    iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
+    workers_rss: dict[int, int] = {}
     stop_reason, converged = "max_iterations", False
-    median = None
-    last: list[dict] = []
-
-    def residuals(results: list[dict]) -> list[float]:
-        res = []
-        for k in range(n):
-            num = sum(r["residual"][k][0] for r in results if k in r["residual"])
-            den = sum(r["residual"][k][1] for r in results if k in r["residual"])
-            res.append(num / den if den > 0 else float("nan"))
-        return res
 
     def mean_res(res: list[float]) -> float:
         return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
 
+    pairs = None
+    if s.ls_smoothing > 0:
+        from solve.iterate import _surface_pairs
+
+        pairs = _surface_pairs(prepared, tw, th)
+
+    def assemble(results: list[dict]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Every photo's render from its pixels' owner cells, and its render validity."""
+        rs = [np.zeros((len(pp.values), 3), np.float32) for pp in prepared]
+        for r in results:
+            for k, (pix, R) in r["renders"].items():
+                rs[k][pix] = R
+        return rs, [render_valid(R, pp.pixel_seen, s.weights.noise_floor) for R, pp in zip(rs, prepared)]
+
     for it in range(s.iterations):
         t_it = time.perf_counter()
         results = []
-        for r in engine.run(jobs(it, False, median), rho, f"iteration {it + 1}: cells", show):
+        for r in engine.run(jobs(it, False), f"iteration {it + 1}: cells", show):
             results.append(r)
             note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
-        new = rho.copy()
-        upd = np.zeros(n_tex, dtype=bool)
-        diags = []
-        for r in results:
-            new[r["texels"]] = r["values"]
-            upd[r["texels"]] = True
-            diags.append(r["diag"])
-        dg = np.concatenate(diags) if diags else np.zeros((0, 3))
-        median = [float(np.median(dg[:, ch])) for ch in range(3)] if len(dg) else None
-        new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw)).reshape(-1, 3)
-        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
+            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
+        _drop_inputs(plan, it)
+        t1 = time.perf_counter()
+        # the monolithic solve's update on the assembled renders: the cells rendered them (their
+        # own triangles at full resolution, the rest as proxies), the least squares is one
+        # system over every seen texel, as in solve.iterate (small: the texels the photos see)
+        renders, r_oks = assemble(results)
+        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, r_oks)]
+        new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf,
+                              s.ls_low_evidence)
+        del renders, r_oks
+        # the change before the fill (which writes only the texels not updated), and the old
+        # albedo dropped before it: two atlases at most at any time (a 16k² atlas: 3.2 GB each)
+        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(float(np.sum(rho[upd])), 1e-30))
         rho = new
-        iterates.append(rho)
-        res = residuals(results)
+        del new
+        rho = push_pull_fill(rho.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        n_upd = int(upd.sum())
+        del upd
+        iterates.append(rho[seen_idx])
         residual = mean_res(res)
         spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
         rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change, "spp": spp,
-               "updated_texels": int(upd.sum()), "render_s": [r["render_s"] for r in results],
-               "cell_s": [r["seconds"] for r in results], "update_s": float(sum(r["update_s"] for r in results)),
-               "seconds": time.perf_counter() - t_it}
+               "updated_texels": n_upd, "render_s": [r["render_s"] for r in results],
+               "cell_s": [r["seconds"] for r in results], "update_s": time.perf_counter() - t1,
+               "render_pixels": int(sum(r.get("render_pixels", 0) for r in results)),
+               "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()}
         history.append(rec)
         note("iteration", rec)
         last = results
@@ -517,7 +528,13 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     averaged = 1
     if stop_reason == "residual stopped improving" and s.average_last > 1:
         averaged = min(s.average_last, len(iterates))
-        rho = np.mean(iterates[-averaged:], axis=0)
+        rho[seen_idx] = np.mean(list(iterates)[-averaged:], axis=0)
+        if averaged > 1:  # the unseen texels: a fill of the averaged seen ones
+            known = np.zeros(n_tex, dtype=bool)
+            known[seen_idx] = True
+            rho = push_pull_fill(rho.reshape(th, tw, 3), known.reshape(th, tw), inplace=True).reshape(-1, 3)
+            del known
+    iterates.clear()
     if history:
         history[-1]["averaged_iterates"] = averaged
     renders = [np.zeros((pp.photo.camera.height * pp.photo.camera.width, 3), np.float32) for pp in prepared]
@@ -525,12 +542,12 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     final_res = None
     if s.final_render:
         t_it = time.perf_counter()
-        last = list(engine.run(jobs(len(history), True, median), rho, "final render: cells", show))
+        last = list(engine.run(jobs(len(history), True), "final render: cells", show))
+        _drop_inputs(plan, len(history))
         for r in last:
-            for k, (pix, R, ok) in r["renders"].items():
-                renders[k][pix] = R
-                valid[k][pix] = ok
-        res = residuals(last)
+            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
+        renders, valid = assemble(last)
+        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, valid)]
         history.append({"iteration": len(history), "final": True, "residual": mean_res(res),
                         "residual_per_photo": res, "render_s": [r["render_s"] for r in last],
                         "seconds": time.perf_counter() - t_it})
@@ -555,9 +572,24 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         "voxels": dict(plan.summary(), workers=_n_workers(client), engine="dask" if client else "in-process",
                        workdir=str(plan.workdir)),
     }
-    albedo = rho.reshape(th, tw, 3).astype(np.float32)
+    albedo = rho.reshape(th, tw, 3)
+    memory = {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(),
+              "workers_peak_rss_bytes": {str(k): v for k, v in sorted(workers_rss.items())},
+              "photo_pixels": int(sum(len(pp.values) for pp in prepared)),
+              "estimate": {k: v.total for k, v in estimate_voxel_memory(
+                  inp, plan.n_cells, _n_workers(client), rays_per_axis=s.rays_per_axis, spp=s.spp,
+                  tile=s.tile).items()},
+              "cells": {"faces": plan.cell_faces.tolist(), "proxy_faces": plan.cell_proxy_faces.tolist(),
+                        "page_texels": [int(w) * int(h) for w, h in plan.pages]}}
     return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps, out_renders,
-                       timings, variant_info(), converged, stop_reason, final_res, [])
+                       timings, variant_info(), converged, stop_reason, final_res, [], memory)
+
+
+def _drop_inputs(plan: VoxelPlan, it: int) -> None:
+    """Remove an iteration's task inputs once all its tasks are back."""
+    import shutil
+
+    shutil.rmtree(plan.workdir / f"it_{it:03d}", ignore_errors=True)
 
 
 def _n_workers(client) -> int:
