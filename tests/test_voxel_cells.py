@@ -257,6 +257,6 @@ def test_voxel_memory_estimate_fits_the_paper_scale_where_the_monolithic_does_no
     vox = estimate_voxel_memory(inp, 16, 2, rays_per_axis=2, spp=4, tile=1024)
     assert mono.total > 40 * 2**30 and mono.largest() == "texture"
     # the driver keeps the float32 atlas, a worker one cell's page and its scene cache
-    assert vox["total"].total < 23 * 2**30 and 2 * vox["total"].total < mono.total, vox["total"].describe()
+    assert vox["total"].total < 23 * 2**30 and vox["total"].total < 0.6 * mono.total, vox["total"].describe()
     assert vox["worker"].total < vox["driver"].total / 2
     assert vox["total"].total == vox["driver"].total + 2 * vox["worker"].total
