@@ -57,6 +57,7 @@ import numpy as np
 
 from solve import scene as msc
 from solve.io import SolveInput
+from solve.raycast import tile_camera
 from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _ls_update, _residual, peak_rss_bytes, prepare_photos,
                            rss_bytes, stop_rule)
 from solve.weights import render_valid
@@ -118,18 +119,6 @@ def render_blocks(pix: np.ndarray, width: int, height: int, block: int | None = 
     y0 = np.minimum((blocks // nbx) * b, height - bh)
     win = np.stack([x0, y0, np.full_like(x0, bw), np.full_like(x0, bh)], axis=1).astype(np.int64)
     return win, which.astype(np.int64)
-
-
-def _window_camera(camera, window):
-    """The pinhole camera whose image is ``window`` (x0, y0, w, h) of ``camera``'s: the principal
-    point moved by (−x0, −y0) (the scale slice's ``solve.raycast.tile_camera``, once merged)."""
-    from rigs.camera import Camera
-
-    x0, y0, w, h = (int(v) for v in window)
-    K = np.array(camera.K, dtype=np.float64)
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    return Camera(w, h, K, np.array(camera.world_from_camera, dtype=np.float64), np.array(camera.dist))
 
 
 def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per_axis: int, spp: int,
@@ -270,7 +259,7 @@ def _cell_scenes(job: dict) -> dict:
         for k in ks:  # one sensor per render block, all of one size (one kernel)
             entry["where"][k] = g
             for i, win in enumerate(windows[k]):
-                entry["sensors"][(k, i)] = mi.load_dict(msc.sensor_dict(_window_camera(inp.photos[k].camera, win),
+                entry["sensors"][(k, i)] = mi.load_dict(msc.sensor_dict(tile_camera(inp.photos[k].camera, win),
                                                                         spp=job.get("sensor_spp", job["spp"]),
                                                                         seed=0))
         sc = msc.load_scene(d)
