@@ -174,6 +174,8 @@ class SolveSettings:
     tile: int | None = DEFAULT_TILE
     ls_low_evidence: float = 0.0
     olpf_px: float = 0.0  # pixel response (calibrate.optics): the camera's OLPF split, pixels
+    sun_split: bool = True  # "ls", diffuse: the sun's direct term per sub-ray (_ls_update)
+    irradiance_window: int = 3  # "ls": the update's irradiance is the spp-weighted mean of the last N renders'
     lens_sigma_px: float = 0.0  # pixel response: the lens blur's Gaussian σ, pixels
 
     def __post_init__(self) -> None:
@@ -238,6 +240,7 @@ class PreparedPhoto:
         fp, cov = self.footprint, self.coverage
         n = fp.nbytes + (cov.weight.nbytes if cov.pixel is fp.pixel else cov.nbytes)
         n += self.values.nbytes + self.pixel_ok.nbytes + self.pixel_seen.nbytes + self.pixel_full.nbytes
+        n += self.sun_share.nbytes if self.sun_share is not None else 0
         return int(n + (self.geometry.nbytes if self.geometry is not None else 0))
     # pixel response (calibrate.optics, SolveSettings.olpf_px / lens_sigma_px): the unweighted
     # coverage of each pixel's whole response (its OLPF/lens footprint) and the response; None:
@@ -245,6 +248,9 @@ class PreparedPhoto:
     coverage_model: Footprint | None = None
     response: object | None = None
     channel_ok: np.ndarray | None = None  # (P, 3) bool: the channel was measured (None: all were)
+    # the sun split (SolveSettings.sun_split): per coverage entry, Σ of its sub-rays' cosθ·V/π / S²
+    # (the direct sun per unit irradiance and albedo; None: no sun or no split)
+    sun_share: np.ndarray | None = None
 
 
 @dataclass
@@ -327,6 +333,10 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings, *
     splat_s = 0.0
     halo = _halo(settings)
     parts = []
+    # the sun split of the ls model (_ls_update): a diffuse scene, a sun, the bare pixel box
+    split = (settings.sun_split and settings.estimator == "ls" and resp is None and _diffuse(inp)
+             and photo.lighting.sun is not None and max(photo.lighting.sun.irradiance) > 0)
+    sun_parts: list[np.ndarray] = []
     geo = TexelGeometry(tw, th)
     full = np.zeros((H, W), dtype=bool)
     n_back = n_hit = 0
@@ -350,6 +360,8 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings, *
         parts.append(build_footprints(hits.pixel_index.ravel(), hits.uv.reshape(-1, 2), wr.ravel(),
                                       hits.front.ravel(), tw, th, settings.filter_type, S * S,
                                       n_pixels=H * W))
+        if split:  # the sun's direct term on the same (pixel, texel) entries as the coverage
+            sun_parts.append(_sun_share(hits, parts[-1][1], tw, th, settings.filter_type, H * W))
         full[y0:y0 + h, x0:x0 + w] = hits.front.reshape(h, S, w, S).all(axis=(1, 3))
         geo.add(hits)
         hit = np.isfinite(hits.distance)
@@ -370,6 +382,7 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings, *
         uv = hits.uv.reshape(-1, 2)[cell]
         fp = build_footprint(pix, uv, wr.ravel()[cell] * tap, tw, th, settings.filter_type, 1)
         cov_model = build_footprint(pix, uv, hits.front.ravel()[cell] * tap, tw, th, settings.filter_type, 1)
+    sun_share = (np.concatenate(sun_parts) if len(sun_parts) > 1 else sun_parts[0]) if split and sun_parts else None
     okf = ok.ravel()
     P = photo.image.reshape(-1, 3)
     chan_ok = (chan.reshape(-1, 3) & okf[:, None]) if part else None
@@ -381,7 +394,24 @@ def prepare_photo(inp: SolveInput, photo: PhotoInput, settings: SolveSettings, *
     return PreparedPhoto(photo, hits if keep else None, fp, cov, P, okf, seen, full.ravel() & okf,
                          maps if keep and maps is not None else {}, raycast_s, splat_s, geo,
                          (n_back, n_hit), len(tiles), coverage_model=cov_model, response=resp,
-                         channel_ok=chan_ok)
+                         channel_ok=chan_ok, sun_share=sun_share)
+
+
+def _diffuse(inp: SolveInput) -> bool:
+    """The scene's BSDF is the plain diffuse one (the sun split's direct term is ρ·cosθ·V·E/π)."""
+    return not inp.materials and (inp.bsdf or {}).get("type", "diffuse") == "diffuse"
+
+
+def _sun_share(hits: RayHits, cov: Footprint, tw: int, th: int, filter_type: str, n_pixels: int) -> np.ndarray:
+    """(M,) float32 aligned with the coverage ``cov`` of the same rays: Σ over a pixel's sub-rays
+    on each texel of the sun's cosθ·V/π (per unit irradiance) / S² — the sun split's d_pt."""
+    S = hits.rays_per_axis
+    front = hits.front.ravel()
+    direct = np.where(front, hits.sun_direct.ravel() if hits.sun_direct is not None else 0.0, 0.0)
+    d, c = build_footprints(hits.pixel_index.ravel(), hits.uv.reshape(-1, 2), direct, front, tw, th,
+                            filter_type, S * S, n_pixels=n_pixels)
+    assert len(c.pixel) == len(cov.pixel) and np.array_equal(c.texel, cov.texel)  # same rays, same entries
+    return d.weight
 
 
 def _response(settings: SolveSettings):
@@ -536,6 +566,23 @@ def _response_irradiance(pp: PreparedPhoto, R: np.ndarray, mix: np.ndarray) -> n
         return np.where(den > 0, num / den, 0.0).ravel()
 
 
+def _first_bounce(pp: PreparedPhoto, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(direct, mix), each (P, 3) float64, of photo ``pp`` under albedo ``rho`` ((H·W, 3)): the
+    sun's direct term Σ_t ρ_t E_sun d_pt of the sun split (0 without it) and the albedo mix
+    Σ_t c_pt ρ_t of the coverage. A render R then splits as R = direct + I · mix, I the pixel's
+    remaining irradiance (sky and inter-reflection), nearly independent of ρ near the fixed point."""
+    cov = pp.coverage
+    n_pix = len(pp.values)
+    mix = np.stack([np.bincount(cov.pixel, weights=cov.weight * rho[cov.texel, c], minlength=n_pix)
+                    for c in range(3)], axis=1)
+    direct = np.zeros_like(mix)
+    if pp.sun_share is not None:
+        e = pp.photo.lighting.sun.irradiance  # type: ignore[union-attr]
+        for c in range(3):
+            direct[:, c] = np.bincount(cov.pixel, weights=pp.sun_share * e[c] * rho[cov.texel, c], minlength=n_pix)
+    return direct, mix
+
+
 def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],
                r_oks: list[np.ndarray], damping: float, smoothing: float = 0.0,
                pairs: tuple[np.ndarray, np.ndarray] | None = None, evidence: np.ndarray | None = None,
@@ -590,9 +637,25 @@ def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.
         Cb = C if cm is cov else sp.csr_matrix((cov.weight.astype(np.float64),
                                                 (cov.pixel, np.searchsorted(tex, cov.texel))), shape=(n_pix, n))
         w_all = w_p
+        split = pp.sun_share is not None and cm is cov
+        if split:
+            col = np.searchsorted(tex, cov.texel)
+            sun_e = pp.photo.lighting.sun.irradiance  # type: ignore[union-attr]
         for c in range(3):
             w_p = w_all if pp.channel_ok is None else w_all * pp.channel_ok[:, c]  # measured channels only
             mix = Cb @ rho_c[:, c]
+            if split:  # R_p = Σ_t ρ_t (E_sun d_pt + c_pt I_p): the sun exact per sub-ray, the rest per pixel
+                dsun = pp.sun_share.astype(np.float64) * sun_e[c]  # type: ignore[union-attr]
+                direct = np.bincount(cov.pixel, weights=dsun * rho_c[col, c], minlength=n_pix)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ind = np.where(mix > 0, np.maximum(R[:, c] - direct, 0.0) / mix, 0.0)
+                    model = direct + ind * mix
+                    q = np.where((mix > 0) & (w_p > 0) & (model > 0), w_p / (norm * model / mix), 0.0)
+                A = sp.csr_matrix((dsun + cov.weight * ind[cov.pixel], (cov.pixel, col)), shape=(n_pix, n))
+                Mc = (A.T.multiply(q)) @ A
+                Ms[c] = Mc if Ms[c] is None else Ms[c] + Mc
+                bs[c] += A.T @ (q * pp.values[:, c])
+                continue
             with np.errstate(divide="ignore", invalid="ignore"):
                 e = np.where((mix > 0) & (w_p > 0), R[:, c] / mix, 0.0)
             if cm is not cov:  # pixel response: the irradiance over the response (R is box-filtered)
@@ -773,12 +836,25 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     # seen texels (the unseen ones are a fill of the seen ones, recomputed at the end)
     iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
     seen_idx = np.flatnonzero(seen)
+    irr_hist: list[deque] = [deque(maxlen=max(1, s.irradiance_window)) for _ in prepared]
     for it in range(s.iterations):
         t_it = time.perf_counter()
         res, render_s = render_all(it, False)
         t1 = time.perf_counter()
         if s.estimator == "ls":
-            new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing,
+            spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
+            upd_renders = renders
+            if s.irradiance_window > 1:  # the last iterations' irradiance, re-lit by the current ρ
+                upd_renders = []
+                for k, pp in enumerate(prepared):
+                    direct, mix = _first_bounce(pp, rho)
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        irr = np.where(mix > 0, (renders[k] - direct) / mix, 0.0)
+                    irr_hist[k].append((irr, spp_it))
+                    wsum = sum(w for _, w in irr_hist[k])
+                    mean_irr = sum(w * e for e, w in irr_hist[k]) / wsum
+                    upd_renders.append(np.where(mix > 0, direct + mean_irr * mix, renders[k]))
+            new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs, conf, s.ls_low_evidence)
         else:
             new, upd = _ratio_update(rho, prepared, renders, r_oks, s.estimator)

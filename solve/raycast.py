@@ -60,6 +60,8 @@ class RayHits:
     seconds : float — time of the pass
     origin : (x0, y0) photo pixel of the grid's first row and column (a tile's window; (0, 0)
         for the whole photo); the grid then covers ``front.shape / S`` photo pixels from there
+    sun_direct : (H·S, W·S) float32 or None — cosθ·V/π of the sun at the hit (shading normal,
+        per unit sun irradiance: the direct sun term of an albedo-1 diffuse surface; None: no sun)
     """
 
     camera: Camera
@@ -73,6 +75,7 @@ class RayHits:
     sun_lit: np.ndarray | None
     seconds: float
     origin: tuple[int, int] = (0, 0)
+    sun_direct: np.ndarray | None = None
 
     @property
     def pixel_index(self) -> np.ndarray:
@@ -91,7 +94,8 @@ class RayHits:
         c = slice((x0 - ox) * S, (x0 - ox + w) * S)
         return RayHits(self.camera, S, self.front[r, c], self.uv[r, c], self.normal[r, c],
                        self.position[r, c], self.distance[r, c], self.cos_view[r, c],
-                       None if self.sun_lit is None else self.sun_lit[r, c], self.seconds, (x0, y0))
+                       None if self.sun_lit is None else self.sun_lit[r, c], self.seconds, (x0, y0),
+                       None if self.sun_direct is None else self.sun_direct[r, c])
 
 
 Window = tuple[int, int, int, int]  # (x0, y0, width, height) in photo pixels
@@ -225,11 +229,12 @@ def cast_photo_rays(mesh_path: str | Path, camera: Camera, sun: Sun | None, *,
     front = hit & (cosv > 1e-6) & np.isfinite(cosv)
     dist = np.where(hit, dist, np.inf).astype(np.float32)
     cosv = np.where(front, cosv, 0).astype(np.float32)
-    lit = None
+    lit = direct = None
     if has_sun:
         lit = front & (img[..., 0] + img[..., 1] + img[..., 2] > 1e-7)
+        direct = np.where(lit, img[..., :3].mean(axis=-1), 0.0).astype(np.float32)
     # views, not copies of the AOV film: one buffer per tile
-    return RayHits(camera, S, front, uv, n, p, dist, cosv, lit, time.perf_counter() - t0, origin)
+    return RayHits(camera, S, front, uv, n, p, dist, cosv, lit, time.perf_counter() - t0, origin, direct)
 
 
 def back_face_share(hits: "list[RayHits]") -> tuple[float, int]:
