@@ -43,6 +43,9 @@ Estimators (``SolveSettings.estimator``)
   step instead of creeping (the ratio update moves a texel that owns 10% of its pixels by
   ≈10% of its error per iteration). On the temple (tests/test_solve_temple.py) it takes the
   p90 error from 7.5–9.7% (pooled, seeds 0 and 1) to 6.4–6.6%, the median from 1.2–1.5% to 0.8%.
+  With a sun (``sun_split``) the pixel model is Σ_t ρ_t (E_sun d_pt + c_pt I_p): the sun's
+  direct term per sub-ray, one sky/inter-reflection irradiance I_p per pixel, averaged over the
+  last ``irradiance_window`` renders (:func:`_first_bounce`).
 - ``"pooled"``: ratio_t = Σ_k Σ_s w·P / Σ_k Σ_s w·R, with each photo's sums scaled
   by 1/mean(R_k) so that every photo counts alike. This is Σw'·(P/R)/Σw' with
   w' = w·R/mean(R_k): the path-tracing noise of R is averaged over every pixel and photo of
@@ -147,6 +150,13 @@ class SolveSettings:
     warmup_iterations : the first iterations render with spp / 4 (≥ 4): far from the fixed
         point the update is dominated by the albedo error, not by render noise, and the
         (unbiased) noise of those iterations is corrected by the later ones
+    sun_split : "ls", diffuse scenes with a sun: model each pixel as Σ_t ρ_t (E_sun d_pt + c_pt I_p),
+        the sun's direct term exact per sub-ray (its cosθ·V/π from the geometry pass), only the
+        sky and inter-reflection I_p one per pixel — a pixel across a shadow edge or a crease
+        no longer mixes a sunlit texel's residual into a shadowed one (docs/solve.md)
+    irradiance_window : "ls": the update's I_p is the spp-weighted mean over the last N
+        iterations' renders, each re-lit by the current albedo (exact for the first bounce);
+        1: this iteration's render only
     tile : side in photo pixels of the image tiles of the geometry pass and the renders
         (memory is bounded by a tile; None: whole photos). A photo that fits one tile is
         processed whole, exactly as without tiling
@@ -182,7 +192,7 @@ class SolveSettings:
         def bad(k, v, why):
             return msc.SceneError(f"solve settings: {k}: {why}, got {v!r}")
 
-        for k in ("iterations", "spp", "passes", "rays_per_axis"):
+        for k in ("iterations", "spp", "passes", "rays_per_axis", "irradiance_window"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise bad(k, v, "expected a positive integer")

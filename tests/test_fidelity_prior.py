@@ -70,3 +70,79 @@ def test_low_evidence_texel_is_pulled_to_its_neighbours_and_seen_ones_stay():
     well[[19, 20, 21]] = False  # the weak texel and its two neighbours
     seen = {low: np.median([err[well] for err in v]) for low, v in errs.items()}
     assert seen[1.0] <= seen[0.0] + 0.002, seen  # the texels seen by ≈ 5 px are no worse for it
+
+
+def _crease_photo(shares, d_sun, sky, rho_true, n_tex, sun):
+    """A strip of pixels across a crease: pixel p covers texel p (share s_p, sunlit: the sun's
+    cosθ·V/π per unit irradiance d_sun[p]) and texel p + 1 (in shadow); a render is exactly
+    Σ_t ρ_t (E_sun d_pt + c_pt I_p) with I_p the sky."""
+    from solve.io import Lighting
+
+    pp = strip(shares, np.ones(len(shares)), rho_true, n_tex)
+    lit = (pp.coverage.texel == pp.coverage.pixel).astype(np.float64)  # the first texel of each pixel
+    pp.sun_share = (lit * pp.coverage.weight * d_sun[pp.coverage.pixel]).astype(np.float32)
+    pp.photo = type("Photo", (), {"lighting": Lighting(None, None, sun)})()
+    return pp
+
+
+def _render(pp, rho, sky, sun):
+    from solve.iterate import _first_bounce
+
+    direct, mix = _first_bounce(pp, np.repeat(rho[:, None], 3, axis=1))
+    return direct + sky[:, None] * mix
+
+
+def test_sun_split_solves_a_sunlit_and_a_shadowed_texel_in_one_pixel():
+    """The sun split (SolveSettings.sun_split): across a crease or a shadow edge one pixel sees a
+    sunlit texel and a shadowed one, whose irradiance differs 10×. One irradiance per pixel (the
+    plain ls model) mis-assigns the residual between them; the sun's term per sub-ray does not."""
+    from rigs.lighting import Sun
+
+    rng = np.random.default_rng(3)
+    n_pix, n_tex = 30, 31
+    truth = rng.uniform(0.3, 0.8, n_tex)
+    sun = Sun((0.3, 0.8, 0.5), (9.0, 8.5, 8.0))
+    photos, renders = [], []
+    for _ in range(4):
+        shares = rng.uniform(0.2, 0.8, n_pix)
+        d_sun = rng.uniform(0.1, 0.3, n_pix)
+        sky = rng.uniform(0.2, 0.4, n_pix)
+        pp = _crease_photo(shares, d_sun, sky, truth, n_tex, sun)
+        pp.values = _render(pp, truth, sky, sun).astype(np.float32)
+        photos.append((pp, sky))
+    rho0 = np.full((n_tex, 3), 0.5)
+    ok = [np.ones(n_pix, dtype=bool)] * len(photos)
+    renders = [_render(pp, rho0[:, 0], sky, sun) for pp, sky in photos]
+    prepared = [pp for pp, _ in photos]
+    split, _ = _ls_update(rho0, prepared, renders, ok, 1e-6)
+    for pp in prepared:
+        pp.sun_share = None
+    plain, _ = _ls_update(rho0, prepared, renders, ok, 1e-6)
+    err_split = np.abs(split[:, 1] - truth) / truth
+    err_plain = np.abs(plain[:, 1] - truth) / truth
+    # the split is exact in one step (the sky term does not depend on ρ here); one irradiance
+    # per pixel leaves the texels wrong by tens of per cent after the same step
+    assert np.median(err_split) < 1e-3, np.median(err_split)
+    assert np.median(err_plain) > 0.05, np.median(err_plain)
+
+
+def test_first_bounce_relights_a_render_with_a_new_albedo():
+    """The irradiance window re-lights earlier renders with the current albedo: R = direct + I·mix,
+    so a render under ρ_a, split and re-lit with ρ_b, is the render under ρ_b when I (sky and
+    inter-reflection) is the same."""
+    from rigs.lighting import Sun
+    from solve.iterate import _first_bounce
+
+    rng = np.random.default_rng(5)
+    n_pix, n_tex = 20, 21
+    sun = Sun((0.0, 1.0, 0.0), (5.0, 5.0, 5.0))
+    pp = _crease_photo(rng.uniform(0.2, 0.8, n_pix), rng.uniform(0.1, 0.3, n_pix), None,
+                       np.full(n_tex, 0.5), n_tex, sun)
+    sky = rng.uniform(0.2, 0.4, n_pix)
+    rho_a, rho_b = rng.uniform(0.3, 0.8, n_tex), rng.uniform(0.3, 0.8, n_tex)
+    Ra = _render(pp, rho_a, sky, sun)
+    direct_a, mix_a = _first_bounce(pp, np.repeat(rho_a[:, None], 3, axis=1))
+    irr = (Ra - direct_a) / mix_a
+    np.testing.assert_allclose(irr, np.repeat(sky[:, None], 3, axis=1), rtol=1e-6)
+    direct_b, mix_b = _first_bounce(pp, np.repeat(rho_b[:, None], 3, axis=1))
+    np.testing.assert_allclose(direct_b + irr * mix_b, _render(pp, rho_b, sky, sun), rtol=1e-6)
