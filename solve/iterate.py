@@ -576,7 +576,7 @@ def _response_irradiance(pp: PreparedPhoto, R: np.ndarray, mix: np.ndarray) -> n
         return np.where(den > 0, num / den, 0.0).ravel()
 
 
-def _first_bounce(pp: PreparedPhoto, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _first_bounce(pp: PreparedPhoto, rho: np.ndarray, sun_split: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(direct, mix), each (P, 3) float64, of photo ``pp`` under albedo ``rho`` ((H·W, 3)): the
     sun's direct term Σ_t ρ_t E_sun d_pt of the sun split (0 without it) and the albedo mix
     Σ_t c_pt ρ_t of the coverage. A render R then splits as R = direct + I · mix, I the pixel's
@@ -586,7 +586,7 @@ def _first_bounce(pp: PreparedPhoto, rho: np.ndarray) -> tuple[np.ndarray, np.nd
     mix = np.stack([np.bincount(cov.pixel, weights=cov.weight * rho[cov.texel, c], minlength=n_pix)
                     for c in range(3)], axis=1)
     direct = np.zeros_like(mix)
-    if pp.sun_share is not None:
+    if sun_split and pp.sun_share is not None:
         e = pp.photo.lighting.sun.irradiance  # type: ignore[union-attr]
         for c in range(3):
             direct[:, c] = np.bincount(cov.pixel, weights=pp.sun_share * e[c] * rho[cov.texel, c], minlength=n_pix)
@@ -596,7 +596,7 @@ def _first_bounce(pp: PreparedPhoto, rho: np.ndarray) -> tuple[np.ndarray, np.nd
 def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.ndarray],
                r_oks: list[np.ndarray], damping: float, smoothing: float = 0.0,
                pairs: tuple[np.ndarray, np.ndarray] | None = None, evidence: np.ndarray | None = None,
-               low_evidence: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+               low_evidence: float = 0.0, sun_split: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The footprint least-squares update (estimator "ls"; see the module docstring).
 
     Each rendered pixel is modelled as R_p = e_p · Σ_t c_pt ρ_t: c_pt the share of the pixel's
@@ -647,7 +647,7 @@ def _ls_update(rho: np.ndarray, prepared: list[PreparedPhoto], renders: list[np.
         Cb = C if cm is cov else sp.csr_matrix((cov.weight.astype(np.float64),
                                                 (cov.pixel, np.searchsorted(tex, cov.texel))), shape=(n_pix, n))
         w_all = w_p
-        split = pp.sun_share is not None and cm is cov
+        split = sun_split and pp.sun_share is not None and cm is cov
         if split:
             col = np.searchsorted(tex, cov.texel)
             sun_e = pp.photo.lighting.sun.irradiance  # type: ignore[union-attr]
@@ -796,6 +796,9 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         raise msc.SceneError(f"{inp.path}: photos with unmeasured (NaN) channels need the ls estimator, "
                              f"not {s.estimator!r}")
     seen = conf > 0
+    # the sun split's direct term is ρ·cosθ·V·E/π: a diffuse scene only (photos prepared for
+    # another scene may carry it: it is ignored then)
+    split = s.sun_split and _diffuse(inp)
     pairs = None
     if s.estimator == "ls" and s.ls_smoothing > 0:
         pairs = _surface_pairs(prepared, tw, th)
@@ -857,7 +860,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
             if s.irradiance_window > 1:  # the last iterations' irradiance, re-lit by the current ρ
                 upd_renders = []
                 for k, pp in enumerate(prepared):
-                    direct, mix = _first_bounce(pp, rho)
+                    direct, mix = _first_bounce(pp, rho, split)
                     with np.errstate(divide="ignore", invalid="ignore"):
                         irr = np.where(mix > 0, (renders[k] - direct) / mix, 0.0)
                     irr_hist[k].append((irr, spp_it))
@@ -865,7 +868,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                     mean_irr = sum(w * e for e, w in irr_hist[k]) / wsum
                     upd_renders.append(np.where(mix > 0, direct + mean_irr * mix, renders[k]))
             new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
-                                  pairs, conf, s.ls_low_evidence)
+                                  pairs, conf, s.ls_low_evidence, split)
         else:
             new, upd = _ratio_update(rho, prepared, renders, r_oks, s.estimator)
         # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
