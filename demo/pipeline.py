@@ -45,12 +45,15 @@ from rigs.errors import DemoError
 RIG = Path(__file__).resolve().parents[1] / "rigs" / "virtual.toml"
 
 # quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores);
-# ``relight``: the lighting preset the recovered albedo is relit under
+# ``relight``: the lighting preset the recovered albedo is relit under; ``demosaic``: calibrate's
+# demosaicing method — menon-log, because the virtual sensor has no optical low-pass filter and its
+# texture aliases near Nyquist, where menon-log removes ≈ 40 % of the albedo's demosaicing error
+# (docs/hdr.md "Demosaicing"); calibrate's own default stays hue (real cameras with an OLPF)
 PROFILES: dict[str, dict[str, Any]] = {
     "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25,
-              "relight": "sunset", "low_evidence_prior": 1.0},
+              "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "menon-log"},
     "default": {"quality": "default", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.5,
-                "relight": "sunset", "low_evidence_prior": 1.0},
+                "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "menon-log"},
 }
 
 
@@ -235,7 +238,8 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     calibrated = out / "calibrated"
     if calibrated.exists():
         shutil.rmtree(calibrated)
-    st.run("calibrate", ["calibrate", "session", str(session), "-o", str(calibrated)])
+    st.run("calibrate", ["calibrate", "session", str(session), "-o", str(calibrated),
+                         *(["--demosaic", profile["demosaic"]] if profile.get("demosaic") else [])])
     # 3. scene.json from the calibrated session and the known poses, then solve --------------
     with st.timed("ground truth"):
         truth = world.write_ground_truth(out / "truth")
