@@ -58,8 +58,8 @@ import numpy as np
 from solve import scene as msc
 from solve.io import SolveInput
 from solve.raycast import tile_camera
-from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _ls_update, _residual, peak_rss_bytes, prepare_photos,
-                           rss_bytes, stop_rule)
+from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _diffuse, _ls_update, _residual, peak_rss_bytes,
+                           prepare_photos, rss_bytes, stop_rule, windowed_renders)
 from solve.weights import render_valid
 from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
                           proxy_atlas)
@@ -474,6 +474,9 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
                 rs[k][pix] = R
         return rs, [render_valid(R, pp.pixel_seen, s.weights.noise_floor) for R, pp in zip(rs, prepared)]
 
+    # the monolithic update's model: the sun split (diffuse scenes) and the irradiance window
+    split = s.sun_split and _diffuse(inp)
+    irr_hist: list[deque] = [deque(maxlen=max(1, s.irradiance_window)) for _ in prepared]
     for it in range(s.iterations):
         t_it = time.perf_counter()
         results = []
@@ -488,8 +491,10 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
         # system over every seen texel, as in solve.iterate (small: the texels the photos see)
         renders, r_oks = assemble(results)
         res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, r_oks)]
+        spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
+        renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
         new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf,
-                              s.ls_low_evidence)
+                              s.ls_low_evidence, split)
         del renders, r_oks
         # the change before the fill (which writes only the texels not updated), and the old
         # albedo dropped before it: two atlases at most at any time (a 16k² atlas: 3.2 GB each)

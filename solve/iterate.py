@@ -586,6 +586,28 @@ def _response_irradiance(pp: PreparedPhoto, R: np.ndarray, mix: np.ndarray) -> n
         return np.where(den > 0, num / den, 0.0).ravel()
 
 
+def windowed_renders(prepared: list[PreparedPhoto], rho: np.ndarray, renders: list[np.ndarray],
+                     history: list[deque], spp: int, split: bool) -> list[np.ndarray]:
+    """The renders the "ls" update sees (:attr:`SolveSettings.irradiance_window`): each photo's
+    remaining irradiance I = (R − direct) / mix of this iteration's render is appended to
+    ``history[k]`` (a deque of the window's length, with its ``spp`` as weight), and the update
+    gets direct + mean(I) · mix, re-lit by the current ``rho``. A window of 1 gives the renders
+    back as they are. Used by the monolithic and the voxel solve alike."""
+    out = []
+    for k, pp in enumerate(prepared):
+        if history[k].maxlen is not None and history[k].maxlen <= 1:
+            out.append(renders[k])
+            continue
+        direct, mix = _first_bounce(pp, rho, split)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            irr = np.where(mix > 0, (renders[k] - direct) / mix, 0.0)
+        history[k].append((irr, spp))
+        wsum = sum(w for _, w in history[k])
+        mean_irr = sum(w * e for e, w in history[k]) / wsum
+        out.append(np.where(mix > 0, direct + mean_irr * mix, renders[k]))
+    return out
+
+
 def _first_bounce(pp: PreparedPhoto, rho: np.ndarray, sun_split: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(direct, mix), each (P, 3) float64, of photo ``pp`` under albedo ``rho`` ((H·W, 3)): the
     sun's direct term Σ_t ρ_t E_sun d_pt of the sun split (0 without it) and the albedo mix
@@ -866,17 +888,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         t1 = time.perf_counter()
         if s.estimator == "ls":
             spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
-            upd_renders = renders
-            if s.irradiance_window > 1:  # the last iterations' irradiance, re-lit by the current ρ
-                upd_renders = []
-                for k, pp in enumerate(prepared):
-                    direct, mix = _first_bounce(pp, rho, split)
-                    with np.errstate(divide="ignore", invalid="ignore"):
-                        irr = np.where(mix > 0, (renders[k] - direct) / mix, 0.0)
-                    irr_hist[k].append((irr, spp_it))
-                    wsum = sum(w for _, w in irr_hist[k])
-                    mean_irr = sum(w * e for e, w in irr_hist[k]) / wsum
-                    upd_renders.append(np.where(mix > 0, direct + mean_irr * mix, renders[k]))
+            upd_renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
             new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs, conf, s.ls_low_evidence, split)
         else:
