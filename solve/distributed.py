@@ -59,7 +59,7 @@ from solve import scene as msc
 from solve.io import SolveInput
 from solve.raycast import tile_camera
 from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _diffuse, _ls_update, _residual, peak_rss_bytes,
-                           prepare_photos, rss_bytes, stop_rule, windowed_renders)
+                           photo_maps, prepare_photos, rss_bytes, solve_timings, stop_rule, windowed_renders)
 from solve.weights import render_valid
 from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
                           proxy_atlas)
@@ -547,25 +547,10 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
                         "seconds": time.perf_counter() - t_it})
         note("iteration", history[-1])
         final_res = history[-1]["residual"]
-    residual_maps, out_renders = [], []
-    for pp, R, ok in zip(prepared, renders, valid):
-        H, W = pp.photo.camera.height, pp.photo.camera.width
-        m = ok & pp.pixel_ok
-        diff = np.where(m[:, None], pp.values - R, np.nan)
-        residual_maps.append(diff.reshape(H, W, 3).astype(np.float32))
-        out_renders.append(R.reshape(H, W, 3))
-    all_render = [t for h in history for t in h["render_s"]]
-    its = [h["seconds"] for h in history if not h.get("final")]
-    timings = {
-        "total_s": time.perf_counter() - t_all,
-        "raycast_s": [pp.raycast_s for pp in prepared],
-        "splat_s": [pp.splat_s for pp in prepared],
-        "scene_build_s": build_s,
-        "render_mean_s": float(np.mean(all_render)) if all_render else None,
-        "iteration_mean_s": float(np.mean(its)) if its else None,
-        "voxels": dict(plan.summary(), workers=_n_workers(client), engine="dask" if client else "in-process",
-                       workdir=str(plan.workdir)),
-    }
+    residual_maps, out_renders = photo_maps(prepared, renders, valid)
+    timings = solve_timings(prepared, history, t_all, build_s)
+    timings["voxels"] = dict(plan.summary(), workers=_n_workers(client), engine="dask" if client else "in-process",
+                             workdir=str(plan.workdir))
     albedo = rho.reshape(th, tw, 3)
     memory = {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(),
               "workers_peak_rss_bytes": {str(k): v for k, v in sorted(workers_rss.items())},

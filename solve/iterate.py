@@ -586,6 +586,36 @@ def _response_irradiance(pp: PreparedPhoto, R: np.ndarray, mix: np.ndarray) -> n
         return np.where(den > 0, num / den, 0.0).ravel()
 
 
+def photo_maps(prepared: list[PreparedPhoto], renders: list[np.ndarray],
+               valid: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each photo's (H, W, 3) float32 residual map (photo − render on pixels that see the mesh,
+    are usable and rendered validly; NaN elsewhere) and its final render, for the solve's
+    outputs. Used by the monolithic and the voxel solve alike."""
+    residual_maps, out_renders = [], []
+    for pp, R, ok in zip(prepared, renders, valid):
+        H, W = pp.photo.camera.height, pp.photo.camera.width
+        m = pp.pixel_seen & pp.pixel_ok & ok
+        diff = np.where(m[:, None], pp.values - R, np.nan)
+        residual_maps.append(diff.reshape(H, W, 3).astype(np.float32))
+        out_renders.append(R.reshape(H, W, 3).astype(np.float32))
+    return residual_maps, out_renders
+
+
+def solve_timings(prepared: list[PreparedPhoto], history: list[dict], t_all: float, build_s: float) -> dict:
+    """The solve.json ``timings`` both solves share: total, per-photo ray casting and splat,
+    the scene build, the mean render and the mean iteration (the final render excluded)."""
+    all_render = [t for h in history for t in h["render_s"]]
+    its = [h["seconds"] for h in history if not h.get("final")]
+    return {
+        "total_s": time.perf_counter() - t_all,
+        "raycast_s": [pp.raycast_s for pp in prepared],
+        "splat_s": [pp.splat_s for pp in prepared],
+        "scene_build_s": build_s,
+        "render_mean_s": float(np.mean(all_render)) if all_render else None,
+        "iteration_mean_s": float(np.mean(its)) if its else None,
+    }
+
+
 def windowed_renders(prepared: list[PreparedPhoto], rho: np.ndarray, renders: list[np.ndarray],
                      history: list[deque], spp: int, split: bool) -> list[np.ndarray]:
     """The renders the "ls" update sees (:attr:`SolveSettings.irradiance_window`): each photo's
@@ -929,24 +959,9 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                         "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()})
         note("iteration", history[-1])
 
-    residual_maps, out_renders = [], []
-    for pp, R, r_ok in zip(prepared, renders, r_oks):
-        H, W = pp.photo.camera.height, pp.photo.camera.width
-        m = pp.pixel_seen & pp.pixel_ok & r_ok
-        diff = np.where(m[:, None], pp.values - R, np.nan)
-        residual_maps.append(diff.reshape(H, W, 3).astype(np.float32))
-        out_renders.append(R.reshape(H, W, 3).astype(np.float32))
+    residual_maps, out_renders = photo_maps(prepared, renders, r_oks)
     albedo = rho.reshape(th, tw, 3).astype(np.float32, copy=False)
-    all_render = [t for h in history for t in h["render_s"]]
-    timings = {
-        "total_s": time.perf_counter() - t_all,
-        "raycast_s": [pp.raycast_s for pp in prepared],
-        "splat_s": [pp.splat_s for pp in prepared],
-        "scene_build_s": build_s,
-        "render_mean_s": float(np.mean(all_render)) if all_render else None,
-        "iteration_mean_s": float(np.mean([h["seconds"] for h in history if not h.get("final")]))
-        if any(not h.get("final") for h in history) else None,
-    }
+    timings = solve_timings(prepared, history, t_all, build_s)
     final_res = history[-1]["residual"] if history and history[-1].get("final") else None
     stages["iterations"] = max([h.get("peak_rss_bytes", 0) for h in history if not h.get("final")],
                                default=stages["scene_build"])
