@@ -11,21 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from solve.iterate import PreparedPhoto, _ls_update
+from solve.iterate import _ls_update
 from solve.smooth import membrane
-from solve.splat import Footprint
-
-
-def strip(shares: np.ndarray, e: np.ndarray, rho_true: np.ndarray, n_tex: int) -> PreparedPhoto:
-    n_pix = len(shares)
-    pix = np.repeat(np.arange(n_pix), 2)
-    tex = np.stack([np.arange(n_pix), np.arange(n_pix) + 1], axis=1).ravel()
-    c = np.stack([shares, 1 - shares], axis=1).ravel()
-    keep = c > 0
-    cov = Footprint(pix[keep], tex[keep], c[keep], n_tex)
-    mix = np.bincount(cov.pixel, weights=cov.weight * rho_true[cov.texel], minlength=n_pix)
-    ok = np.ones(n_pix, dtype=bool)
-    return PreparedPhoto(None, None, cov, cov, (e * mix)[:, None] * np.ones(3), ok, ok, ok, {}, 0.0, 0.0)
+from test_solve_ls import strip_photo as strip
 
 
 def test_membrane_is_the_uniform_laplacian_without_evidence():
