@@ -1,6 +1,6 @@
 """Demosaicing of a float HDR Bayer mosaic (done once, after the merge).
 
-Two methods, by name (``calibrate hdr --demosaic NAME``, :data:`METHODS`):
+Three methods, by name (``calibrate hdr --demosaic NAME``, :data:`METHODS`):
 
 - ``hue`` (the default, the fastest): Malvar, He & Cutler 2004 green ("high-quality linear
   interpolation": bilinear corrected by the photosite colour's Laplacian, their 5×5
@@ -10,14 +10,19 @@ Two methods, by name (``calibrate hdr --demosaic NAME``, :data:`METHODS`):
 - ``menon-log`` (:func:`demosaic_Menon2007_log`, about half the error on texture near the
   Nyquist rate, about twice the CPU): Menon, Andriani & Calvagno 2007 (DDFAPD) in the log
   domain, with a soft green decision and two refining passes (docs/hdr.md "Demosaicing").
+- ``mlri-log`` (:func:`demosaic_MLRI_log`, the most accurate on the virtual sensor, about 1.6×
+  menon-log's CPU): menon-log's green, then R and B by minimized-Laplacian residual
+  interpolation (Kiku et al. 2014) and one adaptive-residual pass that re-estimates the green
+  from them (Monno et al. 2015), in the same log domain with the same HDR clamps (looser:
+  :data:`RI_HDR_CONTRAST`, :data:`RI_RANGE_SLACK`).
 
 HDR safeguard: a filter with negative lobes rings at edges of 10⁴–10⁵ contrast (the sun disk,
 its reflection in a mirror ball) and can go negative. In ``hue`` each interpolated value is
-clamped to the range of its same-colour 3×3 neighbours; in ``menon-log`` to the range of the
-5×5 photosites around it, and to its same-colour 3×3 neighbours' where their contrast exceeds
+clamped to the range of its same-colour 3×3 neighbours; in ``menon-log`` (and ``mlri-log``) to
+the range of the 5×5 photosites around it, and to its same-colour 3×3 neighbours' where their contrast exceeds
 :data:`HDR_CONTRAST`. Measured samples are kept unchanged.
 
-Both work in row chunks with a few rows of context (:func:`hue_planes`, :func:`menon_planes`,
+All three work in row chunks with a few rows of context (:func:`hue_planes`, :func:`menon_planes`,
 :func:`demosaic_planes`: what ``calibrate.hdr`` runs in parallel threads), so memory stays at
 the output plus a few chunk-sized temporaries. Borders are reflected about the edge photosite
 (``BORDER_REFLECT_101``), which preserves the CFA phase.
@@ -29,6 +34,8 @@ Public objects
 - :func:`demosaic_planes` — rows r0:r1 as (3, n, W) planes with a chunked method (the HDR
   pipeline's entry); :func:`log_offset` — the one offset every ``menon-log`` chunk needs
 - :func:`demosaic_Menon2007_log`, :func:`menon_planes` — ``menon-log``
+- :func:`demosaic_MLRI_log` (``menon_planes(..., residual=True)``) — ``mlri-log``;
+  :data:`LOG_METHODS` — the methods that take :func:`log_offset`
 - :func:`demosaic_hue_Cok1987`, :func:`hue_planes` — ``hue``
 - :func:`demosaic_Malvar2004` — the linear 5×5 method (green stage of ``hue``)
 - :func:`demosaic_bilinear` — the plain bilinear reference
@@ -39,6 +46,10 @@ References
   Bayer-patterned color images", ICASSP 2004, doi:10.1109/ICASSP.2004.1326587.
 - D. Menon, S. Andriani, G. Calvagno, "Demosaicing with directional filtering and a posteriori
   decision", IEEE Trans. Image Processing 16(1), 2007, doi:10.1109/TIP.2006.884928.
+- D. Kiku, Y. Monno, M. Tanaka, M. Okutomi, "Minimized-Laplacian residual interpolation for
+  color image demosaicking", Proc. SPIE 9023, 2014, doi:10.1117/12.2038425.
+- Y. Monno, D. Kiku, M. Tanaka, M. Okutomi, "Adaptive residual interpolation for color image
+  demosaicking", ICIP 2015, doi:10.1109/ICIP.2015.7351401.
 """
 
 from __future__ import annotations
@@ -435,8 +446,93 @@ def _menon_rggb(R, Gr, Gb, B):
     return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
 
+
+# --------------------------------------------------------------------------------------------
+# Residual interpolation in the log domain ("mlri-log", issue 15): Menon's green, then R and B
+# by minimized-Laplacian residual interpolation, the green re-estimated from them once (ARI)
+
+#: the regression window's radius on the site planes (2: 5×5 same-colour photosites, a 9×9
+#: photosite window, Kiku et al.'s default size)
+RI_RADIUS = 2
+#: the regression's ε (log units², so dimensionless): ``a = Σ ΔI Δp / (Σ ΔI² + ε)``
+RI_EPS = 1e-4
+#: alternating passes (ARI: green from the interpolated R and B, then R and B from that green)
+RI_PASSES = 1
+#: "mlri-log"'s HDR clamp threshold: the same-colour 3×3 clamp acts above this local contrast
+#: (4, menon-log's, clips real texture across the demo's shadow edges: p95 12.4 vs 11.9 %)
+RI_HDR_CONTRAST = 16.0
+#: "mlri-log"'s range clamp: within [min / s, max × s] of the 5×5 photosites (s = 1 is menon-log's)
+RI_RANGE_SLACK = 1.5
+#: rows of context each side of a chunk that "mlri-log" reads: Menon's, plus per residual step
+#: the Laplacian, the two window sums and the neighbour average (6 site rows = 12 photosite rows)
+RI_PAD = MENON_PAD + 12 * (1 + 2 * RI_PASSES)
+
+
+def _slope(g: np.ndarray, p: np.ndarray, r: int, eps: np.float32) -> np.ndarray:
+    """The window-averaged MLRI slope ``ā`` of ``p ≈ a g + b`` on one site plane (Kiku et al. 2014:
+    the slope that minimises the Laplacian energy of the residual, ``a = Σ Δg Δp / (Σ Δg² + ε)``
+    over each (2r+1)² window, then averaged over the windows covering each site, as the guided
+    filter does). The intercept is not needed: the output at a site between samples is
+    ``ā g + mean(p − ā g)`` of its sample neighbours (see :func:`_mlri_rggb`)."""
+    import cv2
+
+    k = (2 * r + 1, 2 * r + 1)
+    lap = np.array([[0, -1, 0], [-1, 4, -1], [0, -1, 0]], np.float32)
+    dg = cv2.filter2D(g, cv2.CV_32F, lap, borderType=cv2.BORDER_REPLICATE)
+    dp = cv2.filter2D(p, cv2.CV_32F, lap, borderType=cv2.BORDER_REPLICATE)
+    num = cv2.boxFilter(dg * dp, cv2.CV_32F, k, borderType=cv2.BORDER_REPLICATE)
+    den = cv2.boxFilter(dg * dg, cv2.CV_32F, k, borderType=cv2.BORDER_REPLICATE)
+    den += eps
+    a = num / den
+    return cv2.boxFilter(a, cv2.CV_32F, k, borderType=cv2.BORDER_REPLICATE)
+
+
+def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RADIUS, eps: float = RI_EPS):
+    """R and B by minimized-Laplacian residual interpolation (MLRI, Kiku et al. 2014) guided by
+    the green planes (G at R: ``GR``, at B: ``GB``, measured at Gr, Gb), then ``passes`` times
+    (adaptive residual interpolation, Monno et al. 2015) the green at R and B re-interpolated
+    guided by R (B) and R, B again — on the four site planes of an RGGB chunk, log domain.
+
+    At a sample site ``X = ā I + (X − ā I)``; between samples the slope ``ā`` and the residual
+    ``X − ā I`` are averaged from the 2 or 4 nearest samples (bilinear residual interpolation)
+    and the guide is the site's own value. With ``ā = 1`` this is Menon's colour-difference step
+    (constant hue in the log domain); the regressed slope follows a channel whose contrast is
+    not the guide's (a coloured texture, a saturated patch). Returns the 8 planes of
+    :func:`_menon_rggb`: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R."""
+    h, q = np.float32(0.5), np.float32(0.25)
+    e = np.float32(eps)
+
+    def rb(GR, GB):
+        aR, aB = _slope(GR, R, r, e), _slope(GB, B, r, e)
+        sa, sq = _shifter(aR), _shifter(R - aR * GR)
+        R_gr = h * (sa(0, 0) + sa(0, 1)) * Gr + h * (sq(0, 0) + sq(0, 1))
+        R_gb = h * (sa(0, 0) + sa(1, 0)) * Gb + h * (sq(0, 0) + sq(1, 0))
+        R_b = q * (sa(0, 0) + sa(0, 1) + sa(1, 0) + sa(1, 1)) * GB + q * (sq(0, 0) + sq(0, 1) + sq(1, 0) + sq(1, 1))
+        sa, sq = _shifter(aB), _shifter(B - aB * GB)
+        B_gr = h * (sa(-1, 0) + sa(0, 0)) * Gr + h * (sq(-1, 0) + sq(0, 0))
+        B_gb = h * (sa(0, -1) + sa(0, 0)) * Gb + h * (sq(0, -1) + sq(0, 0))
+        B_r = (q * (sa(-1, -1) + sa(-1, 0) + sa(0, -1) + sa(0, 0)) * GR
+               + q * (sq(-1, -1) + sq(-1, 0) + sq(0, -1) + sq(0, 0)))
+        return R_gr, R_gb, R_b, B_gr, B_gb, B_r
+
+    R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
+    for _ in range(passes):
+        # green at R (B) sites from its 4 green neighbours (2 Gr, 2 Gb), guided by R (B)
+        a1, a2 = _shifter(_slope(R_gr, Gr, r, e)), _shifter(_slope(R_gb, Gb, r, e))
+        q1, q2 = _shifter(Gr - a1(0, 0) * R_gr), _shifter(Gb - a2(0, 0) * R_gb)
+        GR = (q * (a1(0, -1) + a1(0, 0) + a2(-1, 0) + a2(0, 0)) * R
+              + q * (q1(0, -1) + q1(0, 0) + q2(-1, 0) + q2(0, 0)))
+        a1, a2 = _shifter(_slope(B_gr, Gr, r, e)), _shifter(_slope(B_gb, Gb, r, e))
+        q1, q2 = _shifter(Gr - a1(0, 0) * B_gr), _shifter(Gb - a2(0, 0) * B_gb)
+        GB = (q * (a1(0, 0) + a1(1, 0) + a2(0, 0) + a2(0, 1)) * B
+              + q * (q1(0, 0) + q1(1, 0) + q2(0, 0) + q2(0, 1)))
+        del a1, a2, q1, q2
+        R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
+    return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
+
+
 def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | None = None,
-                 clamp: bool = True) -> np.ndarray:
+                 clamp: bool = True, residual: bool = False) -> np.ndarray:
     """Rows ``r0:r1`` of :func:`demosaic_Menon2007_log` as (3, r1 − r0, W) float32 planes R, G, B.
 
     Reads rows ``r0 − 17 … r1 + 17`` of ``mosaic`` (:data:`MENON_PAD` + 1; clipped to the image,
@@ -454,7 +550,7 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
     c = np.asarray(cfa, np.uint8).reshape(2, 2)
     (ry, rx), = [(y, x) for y in (0, 1) for x in (0, 1) if c[y, x] == 0]
     n = r1 - r0
-    pad = MENON_PAD
+    pad = RI_PAD if residual else MENON_PAD
     # pad so that the padded chunk starts on an R photosite and has even sides
     top, left = pad + (r0 - ry) % 2, pad + rx
     bot, right = pad + (top + n + pad) % 2, pad + (left + w + pad) % 2
@@ -469,6 +565,9 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
     Lp = {k: np.ascontiguousarray(L[k[0]::2, k[1]::2]) for k in sites}
     del L
     GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
+    if residual:  # "mlri-log": Menon's green, then R, B (and the green once more) by residual interpolation
+        del R_gr, R_gb, R_b, B_gr, B_gb, B_r
+        GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _mlri_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1], GR, GB)
     interp = {(1, (0, 0)): GR, (1, (1, 1)): GB, (0, (0, 1)): R_gr, (0, (1, 0)): R_gb, (0, (1, 1)): R_b,
               (2, (0, 1)): B_gr, (2, (1, 0)): B_gb, (2, (0, 0)): B_r}
     lin = {k: P[k[0]::2, k[1]::2] for k in sites}
@@ -480,7 +579,12 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
         k3 = np.ones((3, 3), np.uint8)
         lo5 = cv2.erode(P, k3, iterations=2)
         hi5 = cv2.dilate(P, k3, iterations=2)
-        hdr = bool(np.any(cv2.dilate(hi5, k3) > np.float32(HDR_CONTRAST) * np.maximum(cv2.erode(lo5, k3), 0)))
+        contrast = np.float32(RI_HDR_CONTRAST if residual else HDR_CONTRAST)
+        hdr = bool(np.any(cv2.dilate(hi5, k3) > contrast * np.maximum(cv2.erode(lo5, k3), 0)))
+        if residual and RI_RANGE_SLACK != 1:  # the range widened × / ÷ the slack (either sign)
+            sl = np.float32(RI_RANGE_SLACK)
+            np.minimum(lo5, lo5 / sl, out=lo5)
+            np.maximum(hi5, hi5 * sl, out=hi5)
         if hdr:
             sh = {k: _shifter(np.ascontiguousarray(v)) for k, v in lin.items()}
     res = np.empty((3, n, w), np.float32)
@@ -491,7 +595,7 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
             np.minimum(v, hi5[ph[0]::2, ph[1]::2], out=v)
             np.maximum(v, lo5[ph[0]::2, ph[1]::2], out=v)
             if hdr:
-                _clamp_hdr(v, _neighbours(sh, col, ph))
+                _clamp_hdr(v, _neighbours(sh, col, ph), contrast)
         np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
         _put(res[col], v, ph, top, left)
     for ph, col in sites.items():
@@ -527,7 +631,7 @@ def _neighbours(sh: dict, col: int, ph: tuple[int, int]) -> list[np.ndarray]:
     return [sh[s](di, dj) for s, di, dj in _NEIGHBOURS[col, ph]]
 
 
-def _clamp_hdr(v: np.ndarray, nb: list[np.ndarray]) -> None:
+def _clamp_hdr(v: np.ndarray, nb: list[np.ndarray], contrast: float = HDR_CONTRAST) -> None:
     """Clamp ``v`` in place to its same-colour 3×3 neighbours' range where the local contrast
     (the range over the 3×3 block of those neighbourhoods, ≈ the 5×5 same-colour photosites)
     exceeds :data:`HDR_CONTRAST`: at HDR edges (the sun disk, its mirror reflection), where the
@@ -540,12 +644,13 @@ def _clamp_hdr(v: np.ndarray, nb: list[np.ndarray]) -> None:
     k = np.ones((3, 3), np.uint8)
     lo5 = cv2.erode(lo, k, borderType=cv2.BORDER_REPLICATE)
     hi5 = cv2.dilate(hi, k, borderType=cv2.BORDER_REPLICATE)
-    hdr = hi5 > np.float32(HDR_CONTRAST) * np.maximum(lo5, np.float32(0))
+    hdr = hi5 > np.float32(contrast) * np.maximum(lo5, np.float32(0))
     np.copyto(v, np.minimum(np.maximum(v, lo), hi), where=hdr)
 
 
 def demosaic_Menon2007_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: bool = True,
-                           offset: float | None = None, threads: int | None = 1) -> np.ndarray:
+                           offset: float | None = None, threads: int | None = 1,
+                           residual: bool = False) -> np.ndarray:
     """Menon 2007 (DDFAPD) in the log domain, with a soft green decision and the HDR clamp —
     the default (:data:`DEFAULT_METHOD`, docs/hdr.md "Demosaicing").
 
@@ -566,6 +671,8 @@ def demosaic_Menon2007_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: b
     clamp : bool — the HDR clamp
     offset : float, optional — the log offset (default :func:`log_offset` of ``mosaic``)
     threads : int, optional — chunks in parallel threads (1: serial; None: the cores)
+    residual : bool — R and B (and the green once more) by residual interpolation
+        (:func:`demosaic_MLRI_log`, "mlri-log")
 
     Returns
     -------
@@ -586,7 +693,7 @@ def demosaic_Menon2007_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: b
 
     def band(r0: int) -> None:
         r1 = min(h, r0 + rows)
-        planes = menon_planes(m, c, r0, r1, offset=off, clamp=clamp)
+        planes = menon_planes(m, c, r0, r1, offset=off, clamp=clamp, residual=residual)
         for col in range(3):
             out[r0:r1, :, col] = planes[col]
 
@@ -596,9 +703,30 @@ def demosaic_Menon2007_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: b
     return out
 
 
+def demosaic_MLRI_log(mosaic: np.ndarray, cfa, *, rows: int = 256, clamp: bool = True,
+                      offset: float | None = None, threads: int | None = 1) -> np.ndarray:
+    """Menon 2007's green in the log domain, then R and B by minimized-Laplacian residual
+    interpolation and one adaptive-residual-interpolation pass (:func:`_mlri_rggb`), with the
+    HDR clamps of :func:`demosaic_Menon2007_log` ("mlri-log", docs/hdr.md "Demosaicing").
+
+    Same parameters and guarantees as :func:`demosaic_Menon2007_log` (scale-equivariant, never
+    negative, measured photosites kept, chunks tile exactly), with :data:`RI_PAD` rows of context.
+
+    References
+    ----------
+    - D. Kiku, Y. Monno, M. Tanaka, M. Okutomi, "Minimized-Laplacian residual interpolation for
+      color image demosaicking", Proc. SPIE 9023, 2014, doi:10.1117/12.2038425.
+    - Y. Monno, D. Kiku, M. Tanaka, M. Okutomi, "Adaptive residual interpolation for color image
+      demosaicking", ICIP 2015, doi:10.1109/ICIP.2015.7351401.
+    - D. Menon, S. Andriani, G. Calvagno, IEEE TIP 16(1), 2007, doi:10.1109/TIP.2006.884928.
+    """
+    return demosaic_Menon2007_log(mosaic, cfa, rows=rows, clamp=clamp, offset=offset, threads=threads, residual=True)
+
+
 #: demosaicing methods by name (``calibrate hdr --demosaic NAME``): whole-image functions
 #: ``f(mosaic, cfa) → (H, W, 3)``
 METHODS = {
+    "mlri-log": demosaic_MLRI_log,
     "menon-log": demosaic_Menon2007_log,
     "hue": demosaic_hue_Cok1987,
     "malvar": demosaic_Malvar2004,
@@ -608,11 +736,16 @@ METHODS = {
 #: "menon-log" is more accurate (docs/hdr.md "Demosaicing") but costs ≈ 2× the CPU
 DEFAULT_METHOD = "hue"
 #: the methods with a chunked form (:func:`demosaic_planes`): the choices of ``--demosaic``
-CHUNKED = ("hue", "menon-log")
+CHUNKED = ("hue", "menon-log", "mlri-log")
+#: the chunked methods that work in the log domain (pass each chunk the same :func:`log_offset`)
+LOG_METHODS = ("menon-log", "mlri-log")
 #: what each chunked method is, for the EXR header's ``demosaic`` attribute
 DESCRIPTIONS = {
     "menon-log": ("Menon 2007 DDFAPD in the log domain (colour ratios), soft green decision, HDR clamp "
                   f"above {HDR_CONTRAST:g}x local contrast"),
+    "mlri-log": ("Menon 2007 green in the log domain, R and B by minimized-Laplacian residual interpolation "
+                 f"(Kiku 2014) with {RI_PASSES} adaptive-residual pass (Monno 2015), HDR clamp above "
+                 f"{HDR_CONTRAST:g}x local contrast"),
     "hue": ("green: Malvar-He-Cutler 2004 (clamped); R, B: smooth hue transition, Cok 1987 "
             "(bilinear colour-ratio interpolation)"),
 }
@@ -632,8 +765,8 @@ def demosaic_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, method: str = 
     :func:`menon_planes`, "hue": :func:`hue_planes`): the HDR pipeline's entry. Chunks are
     independent (run them in parallel threads) and tile the image exactly; for "menon-log"
     pass the same ``offset`` (:func:`log_offset` of the whole mosaic, computed once) to each."""
-    if method == "menon-log":
-        return menon_planes(mosaic, cfa, r0, r1, offset=offset)
+    if method in LOG_METHODS:
+        return menon_planes(mosaic, cfa, r0, r1, offset=offset, residual=method == "mlri-log")
     if method == "hue":
         return hue_planes(mosaic, cfa, r0, r1)
-    raise DemosaicError(f"demosaicing method {method!r} has no chunked form (expected menon-log or hue)")
+    raise DemosaicError(f"demosaicing method {method!r} has no chunked form (expected one of {', '.join(CHUNKED)})")

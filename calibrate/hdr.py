@@ -36,8 +36,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from calibrate.color import camera_neutral, camera_to_rec709
-from calibrate.demosaic import (CHUNKED, DEFAULT_METHOD, DESCRIPTIONS, DemosaicError, _check, demosaic_planes,
-                               log_offset)
+from calibrate.demosaic import (CHUNKED, DEFAULT_METHOD, DESCRIPTIONS, LOG_METHODS, DemosaicError, _check,
+                               demosaic_planes, log_offset)
 from calibrate.exr import write_exr
 from calibrate.merge import (MergeError, MergeResult, NoiseModel, _map, merge_mosaic,
                              noise_weights_Granados2010, shared_exposure_warnings)
@@ -278,7 +278,7 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
     _check(res.mosaic[:4, :4], frames[0].cfa)  # validates the CFA once
     m = np.asarray(m709, np.float32)
     cfa0 = np.asarray(frames[0].cfa)
-    off = log_offset(res.mosaic) if demosaic == "menon-log" else None  # once, for every band
+    off = log_offset(res.mosaic) if demosaic in LOG_METHODS else None  # once, for every band
 
     def band(r0: int) -> None:
         # demosaic rows r0:r0+DEMOSAIC_ROWS (reading 4 rows of context each side) and

@@ -121,7 +121,8 @@ def _demosaic_option(p) -> None:
 
     p.add_argument("--demosaic", choices=CHUNKED, help=f"RAW brackets: the demosaicing method (default "
                    f"{DEFAULT_METHOD}; menon-log: Menon 2007 in the log domain, more accurate on fine texture, "
-                   "about 2x the CPU; docs/hdr.md)")
+                   "about 2x the CPU; mlri-log: menon-log's green, R and B by residual interpolation, the "
+                   "most accurate without an optical low-pass filter, about 1.6x menon-log's CPU; docs/hdr.md)")
 
 
 def _per_frame(values, n: int, what: str):
