@@ -461,7 +461,8 @@ RI_PASSES = 1
 #: "mlri-log"'s HDR clamp threshold: the same-colour 3×3 clamp acts above this local contrast
 #: (4, menon-log's, clips real texture across the demo's shadow edges: p95 12.4 vs 11.9 %)
 RI_HDR_CONTRAST = 16.0
-#: "mlri-log"'s range clamp: within [min / s, max × s] of the 5×5 photosites (s = 1 is menon-log's)
+#: "mlri-log"'s range clamp: within [min / s, max × s] of the 5×5 photosites where their contrast
+#: is below :data:`RI_HDR_CONTRAST` (s = 1, menon-log's, costs 0.05 points of median on the demo)
 RI_RANGE_SLACK = 1.5
 #: rows of context each side of a chunk that "mlri-log" reads: Menon's, plus per residual step
 #: the Laplacian, the two window sums and the neighbour average (6 site rows = 12 photosite rows)
@@ -487,7 +488,8 @@ def _slope(g: np.ndarray, p: np.ndarray, r: int, eps: np.float32) -> np.ndarray:
     return cv2.boxFilter(a, cv2.CV_32F, k, borderType=cv2.BORDER_REPLICATE)
 
 
-def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RADIUS, eps: float = RI_EPS):
+def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RADIUS, eps: float = RI_EPS,
+               green_clamp=None):
     """R and B by minimized-Laplacian residual interpolation (MLRI, Kiku et al. 2014) guided by
     the green planes (G at R: ``GR``, at B: ``GB``, measured at Gr, Gb), then ``passes`` times
     (adaptive residual interpolation, Monno et al. 2015) the green at R and B re-interpolated
@@ -497,8 +499,9 @@ def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RAD
     ``X − ā I`` are averaged from the 2 or 4 nearest samples (bilinear residual interpolation)
     and the guide is the site's own value. With ``ā = 1`` this is Menon's colour-difference step
     (constant hue in the log domain); the regressed slope follows a channel whose contrast is
-    not the guide's (a coloured texture, a saturated patch). Returns the 8 planes of
-    :func:`_menon_rggb`: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R."""
+    not the guide's (a coloured texture, a saturated patch). ``green_clamp(GR, GB)``, when given,
+    clamps the green planes in place each time before they guide R and B (the HDR clamps).
+    Returns the 8 planes of :func:`_menon_rggb`: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R."""
     h, q = np.float32(0.5), np.float32(0.25)
     e = np.float32(eps)
 
@@ -515,6 +518,8 @@ def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RAD
                + q * (sq(-1, -1) + sq(-1, 0) + sq(0, -1) + sq(0, 0)))
         return R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
+    if green_clamp is not None:
+        green_clamp(GR, GB)
     R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
     for _ in range(passes):
         # green at R (B) sites from its 4 green neighbours (2 Gr, 2 Gb), guided by R (B)
@@ -527,6 +532,8 @@ def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RAD
         GB = (q * (a1(0, 0) + a1(1, 0) + a2(0, 0) + a2(0, 1)) * B
               + q * (q1(0, 0) + q1(1, 0) + q2(0, 0) + q2(0, 1)))
         del a1, a2, q1, q2
+        if green_clamp is not None:
+            green_clamp(GR, GB)
         R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
     return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
@@ -564,12 +571,6 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
     sites = {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}  # RGGB phase → colour
     Lp = {k: np.ascontiguousarray(L[k[0]::2, k[1]::2]) for k in sites}
     del L
-    GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
-    if residual:  # "mlri-log": Menon's green, then R, B (and the green once more) by residual interpolation
-        del R_gr, R_gb, R_b, B_gr, B_gb, B_r
-        GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _mlri_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1], GR, GB)
-    interp = {(1, (0, 0)): GR, (1, (1, 1)): GB, (0, (0, 1)): R_gr, (0, (1, 0)): R_gb, (0, (1, 1)): R_b,
-              (2, (0, 1)): B_gr, (2, (1, 0)): B_gb, (2, (0, 0)): B_r}
     lin = {k: P[k[0]::2, k[1]::2] for k in sites}
     if clamp:
         # the range of all photosites (any colour) in each 5×5 neighbourhood: no interpolated
@@ -581,14 +582,17 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
         hi5 = cv2.dilate(P, k3, iterations=2)
         contrast = np.float32(RI_HDR_CONTRAST if residual else HDR_CONTRAST)
         hdr = bool(np.any(cv2.dilate(hi5, k3) > contrast * np.maximum(cv2.erode(lo5, k3), 0)))
-        if residual and RI_RANGE_SLACK != 1:  # the range widened × / ÷ the slack (either sign)
-            sl = np.float32(RI_RANGE_SLACK)
+        if residual and RI_RANGE_SLACK != 1:
+            # the range widened × / ÷ the slack (either sign) where the 5×5 contrast is below the
+            # HDR threshold (texture); at HDR edges it stays the photosites' own range
+            sl = np.where(hi5 <= contrast * np.maximum(lo5, 0), np.float32(RI_RANGE_SLACK), np.float32(1))
             np.minimum(lo5, lo5 / sl, out=lo5)
             np.maximum(hi5, hi5 * sl, out=hi5)
         if hdr:
             sh = {k: _shifter(np.ascontiguousarray(v)) for k, v in lin.items()}
-    res = np.empty((3, n, w), np.float32)
-    for (col, ph), v in interp.items():
+
+    def finish(v: np.ndarray, col: int, ph: tuple[int, int]) -> None:
+        """log → linear in place, clamped (HDR safety), ≥ 0."""
         cv2.exp(v, v)
         v -= off
         if clamp:
@@ -597,6 +601,26 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
             if hdr:
                 _clamp_hdr(v, _neighbours(sh, col, ph), contrast)
         np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
+
+    GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
+    if residual:  # "mlri-log": Menon's green, then R, B (and the green once more) by residual interpolation
+        del R_gr, R_gb, R_b, B_gr, B_gb, B_r
+
+        def clamp_green(GR: np.ndarray, GB: np.ndarray) -> None:
+            # R and B are guided by the clamped green: its overshoot at an HDR edge would spread
+            for v, ph in ((GR, (0, 0)), (GB, (1, 1))):
+                finish(v, 1, ph)
+                v += off
+                np.maximum(v, off * np.float32(1e-3), out=v)
+                cv2.log(v, v)
+
+        GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _mlri_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1], GR, GB,
+                                                              green_clamp=clamp_green if clamp else None)
+    interp = {(1, (0, 0)): GR, (1, (1, 1)): GB, (0, (0, 1)): R_gr, (0, (1, 0)): R_gb, (0, (1, 1)): R_b,
+              (2, (0, 1)): B_gr, (2, (1, 0)): B_gb, (2, (0, 0)): B_r}
+    res = np.empty((3, n, w), np.float32)
+    for (col, ph), v in interp.items():
+        finish(v, col, ph)
         _put(res[col], v, ph, top, left)
     for ph, col in sites.items():
         _put(res[col], lin[ph], ph, top, left)

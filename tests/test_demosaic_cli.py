@@ -41,7 +41,7 @@ def test_cli_hdr_demosaic_option(tmp_path, capsys):
     rad = _texture()
     paths = _bracket(tmp_path, rad)
     err = {}
-    for name in ("hue", "menon-log"):
+    for name in ("hue", "menon-log", "mlri-log"):
         out = tmp_path / f"{name}.exr"
         args = ["calibrate", "hdr", *paths, "-o", str(out), "--json"] + (["--demosaic", name] if name != "hue" else [])
         assert main(args) == 0
@@ -49,8 +49,9 @@ def test_cli_hdr_demosaic_option(tmp_path, capsys):
         img, meta = read_exr(out)
         assert meta["demosaic"] == DESCRIPTIONS[name]
         err[name] = np.median(np.abs(img[8:-8, 8:-8] / rad[8:-8, 8:-8] - 1))
-    # measured: hue ≈ 5 %, menon-log ≈ 2.5 % (shot noise included)
+    # measured (median, shot noise included): hue 14.4 %, menon-log 6.3 %, mlri-log 4.8 %
     assert err["menon-log"] < 0.75 * err["hue"], err
+    assert err["mlri-log"] < 0.9 * err["menon-log"], err
 
 
 def test_cli_demosaic_bad_values(tmp_path, capsys):
@@ -97,7 +98,7 @@ def test_budget_follows_the_calibrated_photos(tmp_path):
     from demo.budget import calibrated_demosaic
 
     (tmp_path / "p").mkdir()
-    for name in ("menon-log", "hue"):
+    for name in ("menon-log", "mlri-log", "hue"):
         write_exr(tmp_path / "p" / "0000.exr", np.ones((4, 4, 3), np.float32),
                   attributes={"demosaic": DESCRIPTIONS[name]})
         (tmp_path / "scene.json").write_text(json.dumps({"photos": [{"image": "p/0000.exr"}]}))
