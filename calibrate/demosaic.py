@@ -375,7 +375,7 @@ def _sel(mf: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return d
 
 
-def _menon_rggb(R, Gr, Gb, B):
+def _menon_rggb(R, Gr, Gb, B, *, green_only: bool = False):
     """Menon, Andriani & Calvagno 2007 on the four quarter-resolution site planes of an RGGB
     mosaic (R at (2i, 2j), Gr at (2i, 2j+1), Gb at (2i+1, 2j), B at (2i+1, 2j+1)).
 
@@ -385,7 +385,8 @@ def _menon_rggb(R, Gr, Gb, B):
     step), written on site planes: every full-resolution neighbour is a shifted site plane,
     so each step costs one pass over the photosites that need it instead of a masked pass
     over the whole image (tests/test_demosaic.py checks it against the full-resolution
-    formulation). Returns the 8 interpolated planes: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R.
+    formulation). Returns the 8 interpolated planes: G at R, B; R at Gr, Gb, B; B at Gr, Gb, R
+    (``green_only``: G at R and B alone, the last pass's R and B update skipped — "mlri-log").
     """
     r, gr, gb, b = (_shifter(x) for x in (R, Gr, Gb, B))
     q, h = np.float32(0.25), np.float32(0.5)
@@ -427,12 +428,14 @@ def _menon_rggb(R, Gr, Gb, B):
     B_r = R - h * _sel(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0))
     del cr, cb, dgr, dgb
     third = np.float32(1 / 3)
-    for _ in range(REFINE_PASSES):
+    for i in range(REFINE_PASSES):
         # the refining step: green at R and B from the mean of R − G (B − G) along the direction
         rgr, rgb_, bgr, bgb = (_shifter(x) for x in (R_gr - Gr, R_gb - Gb, B_gr - Gr, B_gb - Gb))
         GR = R - third * ((R - GR) + _sel(MR, rgr(0, -1) + rgr(0, 0), rgb_(-1, 0) + rgb_(0, 0)))
         GB = B - third * ((B - GB) + _sel(MB, bgb(0, 0) + bgb(0, 1), bgr(0, 0) + bgr(1, 0)))
         del rgr, rgb_, bgr, bgb
+        if green_only and i == REFINE_PASSES - 1:
+            return GR, GB
         cr, cb = _shifter(R - GR), _shifter(B - GB)
         R_gb = Gb + h * (cr(0, 0) + cr(1, 0))
         R_gr = Gr + h * (cr(0, 0) + cr(0, 1))
@@ -443,6 +446,8 @@ def _menon_rggb(R, Gr, Gb, B):
         R_b = B + third * ((R_b - B) + _sel(MB, dgb(0, 0) + dgb(0, 1), dgr(0, 0) + dgr(1, 0)))
         B_r = R - third * ((R - B_r) + _sel(MR, dgr(0, -1) + dgr(0, 0), dgb(-1, 0) + dgb(0, 0)))
         del cr, cb, dgr, dgb
+    if green_only:  # REFINE_PASSES = 0
+        return GR, GB
     return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
 
@@ -451,9 +456,9 @@ def _menon_rggb(R, Gr, Gb, B):
 # Residual interpolation in the log domain ("mlri-log", issue 15): Menon's green, then R and B
 # by minimized-Laplacian residual interpolation, the green re-estimated from them once (ARI)
 
-#: the regression window's radius on the site planes (2: 5×5 same-colour photosites, a 9×9
-#: photosite window, Kiku et al.'s default size)
-RI_RADIUS = 2
+#: the regression window's radius on the site planes (1: 3×3 same-colour photosites, a 5×5
+#: photosite window; measured on the demo's photos, 2 — Kiku et al.'s 9×9 — is no better)
+RI_RADIUS = 1
 #: the regression's ε (log units², so dimensionless): ``a = Σ ΔI Δp / (Σ ΔI² + ε)``
 RI_EPS = 1e-4
 #: alternating passes (ARI: green from the interpolated R and B, then R and B from that green)
@@ -465,8 +470,8 @@ RI_HDR_CONTRAST = 16.0
 #: is below :data:`RI_HDR_CONTRAST` (s = 1, menon-log's, costs 0.05 points of median on the demo)
 RI_RANGE_SLACK = 1.5
 #: rows of context each side of a chunk that "mlri-log" reads: Menon's, plus per residual step
-#: the Laplacian, the two window sums and the neighbour average (6 site rows = 12 photosite rows)
-RI_PAD = MENON_PAD + 12 * (1 + 2 * RI_PASSES)
+#: the Laplacian, the two window sums and the neighbour average (2 + 2·RI_RADIUS site rows)
+RI_PAD = MENON_PAD + 2 * (2 + 2 * RI_RADIUS) * (1 + 2 * RI_PASSES)
 
 
 def _slope(g: np.ndarray, p: np.ndarray, r: int, eps: np.float32) -> np.ndarray:
@@ -505,36 +510,58 @@ def _mlri_rggb(R, Gr, Gb, B, GR, GB, *, passes: int = RI_PASSES, r: int = RI_RAD
     h, q = np.float32(0.5), np.float32(0.25)
     e = np.float32(eps)
 
-    def rb(GR, GB):
+    def two(s, a, b, g):  # ½ (ā_a + ā_b) g + ½ (q_a + q_b): a site between two samples
+        sa, sq = s
+        v = sa(*a) + sa(*b)
+        v *= g
+        v += sq(*a)
+        v += sq(*b)
+        v *= h
+        return v
+
+    def four(s, a, g):  # the same between four samples (offsets a, each ∈ {(di, dj)})
+        sa, sq = s
+        v = sa(*a[0]) + sa(*a[1]) + sa(*a[2]) + sa(*a[3])
+        v *= g
+        v += sq(*a[0]) + sq(*a[1]) + sq(*a[2]) + sq(*a[3])
+        v *= q
+        return v
+
+    def rb(GR, GB, corners: bool = True):
         aR, aB = _slope(GR, R, r, e), _slope(GB, B, r, e)
-        sa, sq = _shifter(aR), _shifter(R - aR * GR)
-        R_gr = h * (sa(0, 0) + sa(0, 1)) * Gr + h * (sq(0, 0) + sq(0, 1))
-        R_gb = h * (sa(0, 0) + sa(1, 0)) * Gb + h * (sq(0, 0) + sq(1, 0))
-        R_b = q * (sa(0, 0) + sa(0, 1) + sa(1, 0) + sa(1, 1)) * GB + q * (sq(0, 0) + sq(0, 1) + sq(1, 0) + sq(1, 1))
-        sa, sq = _shifter(aB), _shifter(B - aB * GB)
-        B_gr = h * (sa(-1, 0) + sa(0, 0)) * Gr + h * (sq(-1, 0) + sq(0, 0))
-        B_gb = h * (sa(0, -1) + sa(0, 0)) * Gb + h * (sq(0, -1) + sq(0, 0))
-        B_r = (q * (sa(-1, -1) + sa(-1, 0) + sa(0, -1) + sa(0, 0)) * GR
-               + q * (sq(-1, -1) + sq(-1, 0) + sq(0, -1) + sq(0, 0)))
+        sR, sB = (_shifter(aR), _shifter(R - aR * GR)), (_shifter(aB), _shifter(B - aB * GB))
+        R_gr, R_gb = two(sR, (0, 0), (0, 1), Gr), two(sR, (0, 0), (1, 0), Gb)
+        B_gr, B_gb = two(sB, (-1, 0), (0, 0), Gr), two(sB, (0, -1), (0, 0), Gb)
+        if not corners:  # R at B and B at R: not needed to guide the green
+            return R_gr, R_gb, None, B_gr, B_gb, None
+        R_b = four(sR, ((0, 0), (0, 1), (1, 0), (1, 1)), GB)
+        B_r = four(sB, ((-1, -1), (-1, 0), (0, -1), (0, 0)), GR)
         return R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
     if green_clamp is not None:
         green_clamp(GR, GB)
-    R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
-    for _ in range(passes):
+    R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB, corners=passes == 0)
+    for p in range(passes):
         # green at R (B) sites from its 4 green neighbours (2 Gr, 2 Gb), guided by R (B)
-        a1, a2 = _shifter(_slope(R_gr, Gr, r, e)), _shifter(_slope(R_gb, Gb, r, e))
-        q1, q2 = _shifter(Gr - a1(0, 0) * R_gr), _shifter(Gb - a2(0, 0) * R_gb)
-        GR = (q * (a1(0, -1) + a1(0, 0) + a2(-1, 0) + a2(0, 0)) * R
-              + q * (q1(0, -1) + q1(0, 0) + q2(-1, 0) + q2(0, 0)))
-        a1, a2 = _shifter(_slope(B_gr, Gr, r, e)), _shifter(_slope(B_gb, Gb, r, e))
-        q1, q2 = _shifter(Gr - a1(0, 0) * B_gr), _shifter(Gb - a2(0, 0) * B_gb)
-        GB = (q * (a1(0, 0) + a1(1, 0) + a2(0, 0) + a2(0, 1)) * B
-              + q * (q1(0, 0) + q1(1, 0) + q2(0, 0) + q2(0, 1)))
-        del a1, a2, q1, q2
+        for k, (X, xr, xb) in enumerate(((R, R_gr, R_gb), (B, B_gr, B_gb))):
+            a1, a2 = _slope(xr, Gr, r, e), _slope(xb, Gb, r, e)
+            s1, s2 = _shifter(a1), _shifter(a2)
+            t1, t2 = _shifter(Gr - a1 * xr), _shifter(Gb - a2 * xb)
+            # the 4 green neighbours of an R site: Gr left and here, Gb above and here; of a B site:
+            # Gr here and below, Gb here and right
+            o1, o2 = (((0, -1), (0, 0)), ((-1, 0), (0, 0))) if k == 0 else (((0, 0), (1, 0)), ((0, 0), (0, 1)))
+            v = s1(*o1[0]) + s1(*o1[1]) + s2(*o2[0]) + s2(*o2[1])
+            v *= X
+            v += t1(*o1[0]) + t1(*o1[1]) + t2(*o2[0]) + t2(*o2[1])
+            v *= q
+            if k == 0:
+                GR = v
+            else:
+                GB = v
+        del a1, a2, s1, s2, t1, t2
         if green_clamp is not None:
             green_clamp(GR, GB)
-        R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB)
+        R_gr, R_gb, R_b, B_gr, B_gb, B_r = rb(GR, GB, corners=p == passes - 1)
     return GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r
 
 
@@ -602,9 +629,10 @@ def menon_planes(mosaic: np.ndarray, cfa, r0: int, r1: int, *, offset: float | N
                 _clamp_hdr(v, _neighbours(sh, col, ph), contrast)
         np.maximum(v, 0, out=v)  # exp > 0: only the offset's −c could remain
 
-    GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
-    if residual:  # "mlri-log": Menon's green, then R, B (and the green once more) by residual interpolation
-        del R_gr, R_gb, R_b, B_gr, B_gb, B_r
+    if not residual:
+        GR, GB, R_gr, R_gb, R_b, B_gr, B_gb, B_r = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1])
+    else:  # "mlri-log": Menon's green, then R, B (and the green once more) by residual interpolation
+        GR, GB = _menon_rggb(Lp[0, 0], Lp[0, 1], Lp[1, 0], Lp[1, 1], green_only=True)
 
         def clamp_green(GR: np.ndarray, GB: np.ndarray) -> None:
             # R and B are guided by the clamped green: its overshoot at an HDR edge would spread
