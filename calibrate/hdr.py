@@ -242,7 +242,7 @@ def merge_bracket(stack: np.ndarray | list, frames: Sequence[RawFrame], *, noise
         (cv2.undistort on the float image, same K)
     threads : int, optional — threads for the merge and the demosaic (default: the cores
         this process may use; 1 = serial); the image does not depend on it
-    demosaic : one of :data:`calibrate.demosaic.CHUNKED` ("hue", the default; "menon-log")
+    demosaic : one of :data:`calibrate.demosaic.CHUNKED` ("hue", the default; "menon-log", "mlri-log")
     """
     timings = {} if timings is None else timings
     if demosaic not in CHUNKED:
