@@ -33,8 +33,14 @@ confidence > 0 and on texels with ≥ 1 px of evidence, and the coverage of the 
 The photo of shot ``s`` is recognised by its image's file stem (``0003.exr`` → shot 3), as
 the calibrated session names them.
 
+Where the HDR term sits in a photo (issue 15): :func:`hdr_error_parts` splits the demo's HDR
+structure error (:func:`demo.accuracy._hdr_error`'s pixels and measure) by the true image's
+log-gradient, its luminance and the channel — run it on a calibrated photo and on stage e's
+(noise-free demosaic) to see which part is demosaicing.
+
 Public objects: :func:`run_budget`, :func:`write_stage_scenes`, :func:`budget_notes`, :data:`STAGES`,
-:func:`demosaiced_radiance`, :func:`mosaic_radiance`, :func:`olpf_radiance`, :func:`calibrated_demosaic`.
+:func:`demosaiced_radiance`, :func:`mosaic_radiance`, :func:`olpf_radiance`, :func:`calibrated_demosaic`,
+:func:`hdr_error_parts`.
 """
 
 from __future__ import annotations
@@ -112,6 +118,60 @@ def demosaiced_radiance(world, shot: int, radiance: np.ndarray | None = None,
     rgb = demosaic(mosaic, sensor.cfa_colors, method or DEFAULT_METHOD).astype(np.float32)
     apply_matrix(rgb, camera_to_rec709(sensor.color_matrix).astype(np.float32), out=rgb)
     return rgb
+
+
+#: :func:`hdr_error_parts`' bands: log-gradient quantiles and luminance / median luminance
+GRADIENT_QUANTILES = (0.0, 0.5, 0.8, 0.9, 0.95, 0.99, 1.0)
+LUMINANCE_BANDS = (0.0, 0.3, 0.7, 1.5, 3.0, float("inf"))
+
+
+def hdr_error_parts(hdr: np.ndarray, truth: np.ndarray, clipped: np.ndarray | None = None) -> dict[str, Any]:
+    """The demo's HDR structure error of one photo, split by where it is.
+
+    The pixels and the per-pixel error are :func:`demo.accuracy._hdr_error`'s (relative error,
+    mean over R, G, B, on pixels brighter than 10⁻³ of the 99th-percentile luminance and not
+    clipped). Returns ``all`` (median, p95, pixels) and the same for each part:
+    ``channel`` (R, G, B separately), ``gradient`` (bands of :data:`GRADIENT_QUANTILES` of the
+    true image's log-luminance gradient magnitude, per pixel: texture and edges),
+    ``luminance`` (bands of :data:`LUMINANCE_BANDS` × the median luminance: shadows vs sun)
+    and ``near_clipped`` (within 2 px of a clipped pixel; None without ``clipped``).
+    """
+    import cv2
+
+    if hdr.shape != truth.shape or truth.ndim != 3 or truth.shape[2] != 3:
+        raise DemoError(f"hdr_error_parts: image {hdr.shape} and truth {truth.shape} must be the same (H, W, 3)")
+    lum = truth.mean(axis=2)
+    ok = lum > 1e-3 * float(np.percentile(lum, 99))
+    if clipped is not None:
+        ok &= clipped < 0.5
+    per = np.abs(hdr - truth) / np.maximum(np.abs(truth), 1e-6)
+    e = per.mean(axis=2)
+
+    def stats(mask) -> dict[str, float | int]:
+        v = e[mask] if mask is not None else e[ok]
+        if not v.size:
+            return {"median": float("nan"), "p95": float("nan"), "pixels": 0}
+        return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "pixels": int(v.size)}
+
+    ll = np.log(np.maximum(lum, 1e-6)).astype(np.float32)
+    grad = np.hypot(cv2.Sobel(ll, cv2.CV_32F, 1, 0), cv2.Sobel(ll, cv2.CV_32F, 0, 1)) / 8
+    edges = np.quantile(grad[ok], GRADIENT_QUANTILES) if ok.any() else np.zeros(len(GRADIENT_QUANTILES))
+    rel = lum / max(float(np.median(lum[ok])) if ok.any() else 1.0, 1e-30)
+    out: dict[str, Any] = {"all": stats(None)}
+    out["channel"] = {name: {"median": float(np.median(per[..., c][ok])) if ok.any() else float("nan"),
+                             "p95": float(np.percentile(per[..., c][ok], 95)) if ok.any() else float("nan")}
+                      for c, name in enumerate("RGB")}
+    out["gradient"] = [{"quantiles": [q0, q1], "range": [float(g0), float(g1)],
+                        **stats(ok & (grad >= g0) & ((grad < g1) if q1 < 1 else (grad <= g1)))}
+                       for q0, q1, g0, g1 in zip(GRADIENT_QUANTILES, GRADIENT_QUANTILES[1:], edges, edges[1:])]
+    out["luminance"] = [{"range": [b0, b1], **stats(ok & (rel >= b0) & (rel < b1))}
+                        for b0, b1 in zip(LUMINANCE_BANDS, LUMINANCE_BANDS[1:])]
+    if clipped is None:
+        out["near_clipped"] = None
+    else:
+        near = cv2.dilate((clipped >= 0.5).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        out["near_clipped"] = stats(ok & near)
+    return out
 
 
 def _shot_of(photo: dict, k: int) -> int:
