@@ -130,7 +130,8 @@ def measure(out: Path, world, session: Path, calibrated: Path, solve_dir: Path, 
     m["sky_median_max"] = max((r["sky_median"] for r in m["shots"] if r.get("sky_median") is not None), default=None)
     solution = read_solution(solve_dir)
     m["albedo"] = albedo_error(world, solve_dir, out, solution=solution)
-    m["chart"] = _chart_error(world, solve_dir, solution=solution)
+    atlas = scene_atlas(world, out / "scene" / "scene.json")
+    m["chart"] = _chart_error(world, solve_dir, solution=solution, atlas=atlas)
     m["relight"] = _relight_error(relight_dir)
     solve_json = solve_dir / "solve.json"
     m["solve"] = read_json(solve_json, error=DemoError, what="solve report") if solve_json.exists() else {}
@@ -219,19 +220,63 @@ def _box_down(img: np.ndarray, w: int, h: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def truth_reference(world, w: int, h: int) -> np.ndarray:
-    """The true albedo at a solve's texture size, (h, w, 3) float32: each texel the mean of the
-    true texels inside its uv square that lie on the surface (a chart covers their centre,
-    :func:`sim.building.rasterize_atlas`), the plain box mean where none does.
+def scene_atlas(world, scene_json: Path):
+    """The world's mesh with the UVs of the scene's mesh (``scene_json``'s ``mesh``): the
+    world's own :class:`sim.building.Mesh` when the scene keeps the world's atlas, else a copy
+    with the scene's vertices and UVs and the world's per-face parts, charts and board (a
+    mesh ``scene build --texel-density`` repacked: the same faces in the same order).
 
-    The solver's texel is what the photos see of its square — the surface part; a box mean
-    over the whole square also averages in the atlas's gutter fill, which no ray sees, and is a
-    wrong reference for the texels on a chart's border (issue 15). Falls back to the box mean
-    when the sizes are not whole multiples."""
+    Raises
+    ------
+    DemoError
+        The scene's mesh has other faces than the world's (not the world's mesh)."""
+    from scene.mesh import MeshError, load_mesh
+    from sim.building import Mesh
+
+    wm = world.mesh
+    doc = read_json(scene_json, error=DemoError, what="scene")
+    try:
+        sm = load_mesh(Path(scene_json).parent / doc["mesh"])
+    except MeshError as exc:
+        raise DemoError(f"demo: {exc}") from None
+    if sm.uv is None or len(sm.faces) != len(wm.faces):
+        raise DemoError(f"demo: {scene_json}: the scene's mesh has {len(sm.faces)} faces, the world's "
+                        f"{len(wm.faces)}: not the world's mesh")
+    if np.abs(sm.vertices[sm.faces] - wm.vertices[wm.faces]).max() > 1e-3:
+        raise DemoError(f"demo: {scene_json}: the scene's mesh is not the world's (its faces lie elsewhere)")
+    if np.abs(sm.uv[sm.faces] - wm.uvs[wm.faces]).max() < 1e-6:
+        return wm
+    normals = sm.normals if sm.normals is not None else np.zeros_like(sm.vertices)
+    return Mesh(np.asarray(sm.vertices, np.float64), np.asarray(normals, np.float64), np.asarray(sm.uv, np.float64),
+                np.asarray(sm.faces, np.int32), wm.face_part, wm.face_chart, list(wm.charts), wm.atlas_px,
+                wm.gutter_px, {**wm.info, "repacked_from": "world"})
+
+
+def truth_reference(world, w: int, h: int, *, atlas=None) -> np.ndarray:
+    """The true albedo at a solve's texture size, (h, w, 3) float32: each texel the mean of the
+    true albedo over the surface it covers.
+
+    With the world's own atlas (``atlas`` None or ``world.mesh``): the mean of the true texels
+    inside the texel's uv square that lie on the surface (a chart covers their centre,
+    :func:`sim.building.rasterize_atlas`), the plain box mean where none does. The solver's
+    texel is what the photos see of its square — the surface part; a box mean over the whole
+    square also averages in the atlas's gutter fill, which no ray sees, and is a wrong
+    reference for the texels on a chart's border (issue 15). Falls back to the box mean when
+    the sizes are not whole multiples.
+
+    With another atlas of the same faces (:func:`scene_atlas`: a repacked scene mesh): through
+    the surface — s×s sample points per texel, each on the triangle of the new atlas that
+    covers it, its barycentric position mapped to the world's uv and the true texel there
+    (the world renders nearest-texel); the mean over the texel's samples on the surface. s is
+    chosen so that samples are at most half a true texel apart on every face (95th percentile
+    of the faces' scale ratio), 2..16. A texel no sample lands on (a sliver of a chart) takes
+    its nearest surface sample."""
     from sim.building import rasterize_atlas
 
     A = world.albedo.astype(np.float32)
     H0, W0 = A.shape[:2]
+    if atlas is not None and atlas is not world.mesh:
+        return _reference_through_surface(world.mesh, atlas, A, w, h)
     if (W0, H0) == (w, h) or W0 % w or H0 % h:
         return _box_down(A, w, h)
     tri, _ = rasterize_atlas(world.mesh, W0, H0)
@@ -241,6 +286,41 @@ def truth_reference(world, w: int, h: int) -> np.ndarray:
     den = m.reshape(h, fy, w, fx).sum(axis=(1, 3))
     box = A.reshape(h, fy, w, fx, 3).mean(axis=(1, 3))
     return np.where(den[..., None] > 0, num / np.maximum(den, 1)[..., None], box).astype(np.float32)
+
+
+def _uv_area(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    t = uv[faces]
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def _reference_through_surface(world_mesh, atlas, A: np.ndarray, w: int, h: int) -> np.ndarray:
+    from scipy import ndimage
+
+    from sim.building import rasterize_atlas
+
+    H0, W0 = A.shape[:2]
+    a_new = _uv_area(atlas.uvs, atlas.faces) * w * h
+    a_old = _uv_area(world_mesh.uvs, world_mesh.faces) * W0 * H0
+    ok = (a_new > 0) & (a_old > 0)
+    ratio = np.sqrt(a_old[ok] / a_new[ok]) if ok.any() else np.ones(1)  # true texels per new texel (linear)
+    s = int(np.clip(math.ceil(2 * float(np.percentile(ratio, 95))), 2, 16))
+    tri, bary = rasterize_atlas(atlas, w * s, h * s)
+    on = tri >= 0
+    t = np.maximum(tri, 0)
+    wuv = np.einsum("hwk,hwkc->hwc", bary, world_mesh.uvs[world_mesh.faces[t]])
+    col = np.clip((wuv[..., 0] * W0).astype(np.int64), 0, W0 - 1)
+    row = np.clip(((1.0 - wuv[..., 1]) * H0).astype(np.int64), 0, H0 - 1)
+    val = A[row, col].astype(np.float64) * on[..., None]
+    num = val.reshape(h, s, w, s, 3).sum(axis=(1, 3))
+    den = on.reshape(h, s, w, s).sum(axis=(1, 3)).astype(np.float64)
+    ref = num / np.maximum(den, 1)[..., None]
+    if (den == 0).any() and on.any():
+        _, (ri, ci) = ndimage.distance_transform_edt(~on, return_indices=True)
+        near = A[row[ri, ci], col[ri, ci]]  # (h*s, w*s, 3): the nearest surface sample's truth
+        centre = near[s // 2::s, s // 2::s][:h, :w]
+        ref = np.where(den[..., None] > 0, ref, centre)
+    return ref.astype(np.float32)
 
 
 def read_solution(solve_dir: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -263,9 +343,11 @@ def albedo_error(world, solve_dir: Path, out: Path, *, solution=None) -> dict[st
         return {"error": "no albedo.exr"}
     albedo, conf = solution
     h, w = albedo.shape[:2]
-    truth = truth_reference(world, w, h)
-    visible = _visible_texels(out / "scene" / "scene.json", w, h)
-    return albedo_accuracy(albedo, conf, truth, visible, texel_labels(world.mesh, w, h))
+    scene_json = out / "scene" / "scene.json"
+    atlas = scene_atlas(world, scene_json)
+    truth = truth_reference(world, w, h, atlas=atlas)
+    visible = _visible_texels(scene_json, w, h)
+    return albedo_accuracy(albedo, conf, truth, visible, texel_labels(atlas, w, h))
 
 
 def albedo_accuracy(albedo: np.ndarray, confidence: np.ndarray, truth: np.ndarray,
@@ -422,7 +504,7 @@ def chart_accuracy(albedo: np.ndarray, confidence: np.ndarray, patches: np.ndarr
     return res
 
 
-def _chart_error(world, solve_dir: Path, *, solution=None) -> dict[str, Any]:
+def _chart_error(world, solve_dir: Path, *, solution=None, atlas=None) -> dict[str, Any]:
     from rigs.errors import SimError
     from sim.building import chart_patches
     from sim.texture import CHART_ALBEDO, CHART_PATCH_NAMES
@@ -433,7 +515,7 @@ def _chart_error(world, solve_dir: Path, *, solution=None) -> dict[str, Any]:
     albedo, conf = solution
     h, w = albedo.shape[:2]
     try:
-        patches = chart_patches(world.mesh, w, h, interior=True)
+        patches = chart_patches(world.mesh if atlas is None else atlas, w, h, interior=True)
     except SimError as exc:
         return {"error": str(exc)}
     res = chart_accuracy(albedo, conf, patches, CHART_ALBEDO, CHART_PATCH_NAMES)

@@ -514,6 +514,31 @@ def _match(stems: list[str], index: dict[str, SessionPhoto], ambiguous: set[str]
     return out
 
 
+#: ``scene build --texel-density``: "mesh" keeps the mesh's UVs; "keep" and "footprint" repack
+#: its charts for the texture (:func:`scene.texel.repack`)
+TEXEL_DENSITIES = ("mesh", "keep", "footprint")
+
+
+def _repack_mesh(m: ImportedMesh, side: int, density: str, cameras: list[Camera]) -> dict[str, Any]:
+    """Repack the written ``m.path`` for a ``side``² texture (:func:`scene.texel.repack`) and
+    write it over itself; returns the report's ``texels`` entry."""
+    from scene.mesh import MeshError, load_mesh, write_mesh_ply
+    from scene.texel import repack
+
+    try:
+        mesh = load_mesh(m.path)
+        new, rep = repack(mesh, side, density=density, cameras=cameras)
+    except MeshError as exc:
+        raise BuildError(str(exc)) from None
+    write_mesh_ply(new, m.path, comments=(f"unlight scene build: charts repacked for {side}x{side}, "
+                                          f"texel density {density}",))
+    out = rep.to_dict()
+    out.pop("texel_m", None)
+    out["texel_m"] = {"median": float(np.median(list(rep.texel_m.values()))), "min": min(rep.texel_m.values()),
+                      "max": max(rep.texel_m.values())}
+    return out
+
+
 def _texture_arg(texture: int | None) -> int | None:
     if texture is None:
         return None
@@ -528,7 +553,7 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
                 texture: int | None = None, calibrated: str | os.PathLike[str] | None = None,
                 masks: str | os.PathLike[str] | None = None,
                 max_reprojection_px: float = DEFAULT_MAX_REPROJECTION_PX, probe_yaw_deg: float | None = None,
-                mesh_options: dict[str, Any] | None = None,
+                mesh_options: dict[str, Any] | None = None, texel_density: str = "mesh",
                 progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
     """Build ``out/scene.json`` (see the module docstring); returns the report (``build.json``).
 
@@ -555,6 +580,8 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
                          f"'unlight calibrate session {s_dir}' first")
     read_json(cal_dir / "calibration.json", error=BuildError, what="calibration report")
     tex = _texture_arg(texture)
+    if texel_density not in TEXEL_DENSITIES:
+        raise BuildError(f"--texel-density: expected one of {', '.join(TEXEL_DENSITIES)}, got {texel_density!r}")
     if not (isinstance(max_reprojection_px, (int, float)) and max_reprojection_px > 0):
         raise BuildError(f"--max-reprojection-px: expected a number > 0, got {max_reprojection_px!r}")
     if masks is not None and not Path(masks).is_dir():
@@ -590,7 +617,7 @@ def build_scene(session: str | os.PathLike[str], *, mesh: str | os.PathLike[str]
                              gcp_src=os.fspath(gcp) if gcp else None, icp=icp, tex=tex,
                              masks=Path(masks) if masks is not None else None,
                              max_px=float(max_reprojection_px), probe_yaw_deg=probe_yaw_deg,
-                             mesh_options=mesh_options or {}, tick=tick)
+                             mesh_options=mesh_options or {}, texel_density=texel_density, tick=tick)
         _run_solve_check("scene", tmp / "scene.json")
         report["output"] = str(out_dir)
         atomic_write_json(tmp / BUILD_REPORT, to_jsonable(report))
@@ -650,7 +677,7 @@ def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir:
                 rep: dict, matched: dict[str, SessionPhoto], index: dict[str, SessionPhoto], mesh: Path, gcps,
                 gcp_src, icp: bool,
                 tex: int | None, masks: Path | None, max_px: float, probe_yaw_deg: float | None,
-                mesh_options: dict, tick) -> dict[str, Any]:
+                mesh_options: dict, tick, texel_density: str = "mesh") -> dict[str, Any]:
     from rigs.atomic import atomic_write_json
     from rigs.jsonio import to_jsonable
     from scene.poses import read_points_ply
@@ -739,6 +766,8 @@ def _build_into(tmp: Path, *, state, rig, s_dir: Path, cal_dir: Path, poses_dir:
                       "mask": None if mask_src is None else str(mask_src), **inf}
     tick("photos", len(keep), len(keep))
     side = tex if tex is not None else texture_from_mesh(m, scene_cams)
+    if texel_density != "mesh":
+        report["texels"] = _repack_mesh(m, side, texel_density, scene_cams)
     doc = {"name": Path(s_dir).name, "mesh": m.path.name, "texture": {"width": side, "height": side},
            "bsdf": {"type": "diffuse"}, "photos": photos}
     atomic_write_json(tmp / "scene.json", to_jsonable(doc))

@@ -77,6 +77,10 @@ def register(sub) -> None:
                    "(POSES/points.ply) onto the mesh")
     p.add_argument("--texture", type=_texture, metavar="N", help="texture size N×N texels (default: from the "
                    "mesh's UV density and the photos' resolution on the surface)")
+    p.add_argument("--texel-density", choices=("mesh", "keep", "footprint"), default="mesh",
+                   help="mesh: use the mesh's UVs as they are (default); keep: repack its charts for the "
+                   "texture with 1-texel gutters at that size, each chart's density kept; footprint: repack "
+                   "with each chart's texels per metre from the photos' pixel footprint (docs/scene.md)")
     p.add_argument("--calibrated", metavar="DIR", help="the 'calibrate session' output (default SESSION/calibrated)")
     p.add_argument("--masks", metavar="DIR", help="masks as shot, DIR/<photo stem>.png (non-zero = use the pixel)")
     p.add_argument("--max-reprojection-px", type=_positive_float, default=DEFAULT_MAX_REPROJECTION_PX,
@@ -105,7 +109,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
         rep = build_scene(args.session, mesh=args.mesh, poses=args.poses, out=args.out, gcp=args.gcp,
                           gcp_units=args.gcp_units or args.units, mesh_options=mesh_options(args),
-                          icp=args.icp, texture=args.texture,
+                          icp=args.icp, texture=args.texture, texel_density=args.texel_density,
                           calibrated=args.calibrated, masks=args.masks,
                           max_reprojection_px=args.max_reprojection_px, probe_yaw_deg=args.probe_yaw,
                           progress=progress)
