@@ -256,7 +256,7 @@ def run_budget(out: Path, world, scene_path: Path, solve_dir: Path, stages, prof
         the numbers of :func:`demo.accuracy.albedo_accuracy` (no arrays); ``notes``.
     """
     from calibrate.exr import read_exr
-    from demo.accuracy import _box_down, _visible_texels, albedo_accuracy, truth_reference
+    from demo.accuracy import _box_down, _visible_texels, albedo_accuracy, scene_atlas, truth_reference
     from sim.building import texel_labels
 
     scenes = write_stage_scenes(out, world, scene_path, which)
@@ -276,9 +276,10 @@ def run_budget(out: Path, world, scene_path: Path, solve_dir: Path, stages, prof
         h, w = albedo.shape[:2]
         if visible is None:
             visible = _visible_texels(scene_path, w, h)
-            parts = texel_labels(world.mesh, w, h)
-            truth = truth_reference(world, w, h)
-            box = _box_down(world.albedo.astype(np.float32), w, h)
+            atlas = scene_atlas(world, scene_path)  # the scene's UVs (scene build --texel-density)
+            parts = texel_labels(atlas, w, h)
+            truth = truth_reference(world, w, h, atlas=atlas)
+            box = _box_down(world.albedo.astype(np.float32), w, h) if atlas is world.mesh else truth
         acc = albedo_accuracy(albedo, conf[..., 0], truth, visible, parts)
         acc.pop("_arrays", None)
         # the same solve against the plain box-filtered truth (the reference before issue 15's fix)

@@ -44,6 +44,9 @@ from rigs.errors import DemoError
 
 RIG = Path(__file__).resolve().parents[1] / "rigs" / "virtual.toml"
 
+#: ``scene build --texel-density`` for the demo's scenes (docs/scene.md "Texel size per chart")
+SCENE_TEXEL_DENSITY = "mesh"
+
 # quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores);
 # ``relight``: the lighting preset the recovered albedo is relit under; ``demosaic``: calibrate's
 # demosaicing method — menon-log, because the virtual sensor has no optical low-pass filter and its
@@ -251,7 +254,7 @@ def run_demo(out: Path, *, quick: bool = False, seed: int = 0, keep: bool = Fals
     st.run("scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(truth["mesh"]),
                      "--poses", str(known["poses"]),
                      *(["--gcp", str(known["gcp"])] if known.get("gcp") else []),
-                     "--texture", str(tw), "-o", str(out / "scene")])
+                     "--texture", str(tw), "--texel-density", SCENE_TEXEL_DENSITY, "-o", str(out / "scene")])
     scene_path = out / "scene" / "scene.json"
     scene_info = _scene_info(out / "scene", calibrated)
     solve_dir = out / "solve"
@@ -322,7 +325,10 @@ def _sfm_run(out: Path, world, session: Path, calibrated: Path, mesh: Path, tw: 
     if d.exists():
         shutil.rmtree(d)
     p = POSES["sfm"](session, d, world, stages=st, calibrated=calibrated)
-    st.run("sfm scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(mesh),
+    # a repacked atlas (SCENE_TEXEL_DENSITY): the SfM run solves on the true-pose scene's mesh, so
+    # both runs share the texels their errors are counted on
+    sfm_mesh = mesh if SCENE_TEXEL_DENSITY == "mesh" else out / "scene" / "mesh.ply"
+    st.run("sfm scene", ["scene", "build", str(session), "--calibrated", str(calibrated), "--mesh", str(sfm_mesh),
                          "--poses", str(p["poses"]), "--gcp", str(p["gcp"]), *(["--icp"] if SFM_ICP else []),
                          "--texture", str(tw), "-o", str(d / "scene")])
     st.run("sfm solve", ["solve", str(d / "scene" / "scene.json"), "-o", str(d / "solve"), "--iterations",
