@@ -120,6 +120,11 @@ def cmd_build(args: argparse.Namespace) -> int:
     tw, th = rep["texture"]
     print(f"{Path(args.out) / 'scene.json'}: {rep['n_photos']} photos, texture {tw}x{th}, "
           f"mesh {rep['mesh_faces']} faces")
+    tx = rep.get("texels")
+    if tx:
+        tm = tx["texel_m"]
+        print(f"  charts: {tx['charts']} repacked ({tx['density']}), texel {1000 * tm['min']:.0f}–"
+              f"{1000 * tm['max']:.0f} mm on the surface (median {1000 * tm['median']:.0f} mm)")
     al = rep.get("alignment")
     if al:
         worst = max(al["gcps"], key=lambda g: g["residual_m"])
