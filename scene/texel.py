@@ -164,6 +164,10 @@ def _pack(units: np.ndarray, faces: np.ndarray, size: int, padding_px: int, tpu:
         po.texels_per_unit = float(tpu)
         po.bilinear = False
         po.bruteForce = bool(brute)
+        # charts keep their orientation: rotated charts measured a −4…−8 % albedo bias on the
+        # entablature, cornice and roof (docs/scene.md), unrotated ones ±1.5 %
+        po.rotate_charts = False
+        po.rotate_charts_to_axis = False
         at.generate(xatlas.ChartOptions(), po)
     except Exception as exc:  # noqa: BLE001 - the xatlas binding raises bare RuntimeError/ValueError
         raise TexelError(f"xatlas could not pack the charts ({exc})") from None
