@@ -258,3 +258,25 @@ def test_scene_build_bad_texel_density(session):
     r = _cli("scene", "build", S, "--mesh", mesh, "--poses", poses, "--texel-density", "fine", "-o", root / "BAD")
     assert r.returncode == 2 and "--texel-density" in r.stderr
     assert not (root / "BAD").exists()
+
+
+def test_scene_atlas_follows_the_scene_mesh(tmp_path):
+    from demo.accuracy import scene_atlas
+    from rigs.errors import DemoError
+    from scene.mesh import write_mesh_ply
+    from scene.texel import repack
+
+    m = _mesh(WALLS, [(0.02, 0.02, 0.45, 0.45), (0.52, 0.02, 0.45, 0.45)])
+    world = _World(_sim_mesh(m), np.zeros((64, 64, 3), np.float32))
+    (tmp_path / "scene.json").write_text(json.dumps({"mesh": "mesh.ply"}))
+    write_mesh_ply(m, tmp_path / "mesh.ply")
+    assert scene_atlas(world, tmp_path / "scene.json") is world.mesh  # the world's own UVs
+    out, _ = repack(m, 32, density="keep")
+    write_mesh_ply(out, tmp_path / "mesh.ply")
+    atlas = scene_atlas(world, tmp_path / "scene.json")
+    assert atlas is not world.mesh and np.abs(atlas.uvs[atlas.faces] - out.uv[out.faces]).max() < 1e-6
+    assert np.array_equal(atlas.face_part, world.mesh.face_part)
+    other = _mesh(WALLS[:1], [(0, 0, 0.5, 0.5)])
+    write_mesh_ply(other, tmp_path / "mesh.ply")
+    with pytest.raises(DemoError, match="not the world's mesh"):
+        scene_atlas(world, tmp_path / "scene.json")
