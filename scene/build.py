@@ -28,7 +28,9 @@ anything is written:
 6. **lighting** — per shot, the env and sun in the world frame (:mod:`scene.probe`) →
    ``SCENE/lighting/<shot>/env.exr`` + ``sun.json``;
 7. **scene.json** — mesh, texture size (``--texture``, else from the mesh's UV density and
-   the photos' ground resolution), photos; then ``build.json`` (everything measured).
+   the photos' ground resolution), photos; then ``build.json`` (everything measured). With
+   ``--texel-density keep|footprint`` the mesh's charts are first repacked for that texture
+   (:func:`scene.texel.repack`; docs/scene.md) and ``mesh.ply`` gets the new UVs.
 
 It is all written in a temporary folder beside ``SCENE`` and validated by the solver's own
 loader (``solve.io.load_scene_json``, in a child process: ``scene`` does not import
