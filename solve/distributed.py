@@ -41,7 +41,7 @@ Public objects
 --------------
 - :func:`solve_voxels` → :class:`solve.iterate.SolveResult`
 - :func:`prepare_cells`, :func:`write_inputs`, :func:`run_cell`, :func:`render_blocks`
-- :func:`choose_voxels`, :func:`estimate_voxel_memory`
+- :func:`choose_voxels`, :func:`estimate_voxel_memory`, :func:`compact_texels`, :func:`memory_now`
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ from solve import scene as msc
 from solve.io import SolveInput
 from solve.raycast import tile_camera
 from solve.iterate import (MAX_SEED, SolveResult, SolveSettings, _diffuse, _ls_update, _residual, peak_rss_bytes,
-                           photo_maps, prepare_photos, rss_bytes, solve_timings, stop_rule, windowed_renders)
+                           photo_maps, rss_bytes, solve_timings, stop_rule, windowed_renders)
 from solve.weights import render_valid
 from solve.voxels import (VoxelPlan, auto_voxel_count, bake_proxy, build_voxels, cell_page, load_plan, mesh_triangles,
                           proxy_atlas)
@@ -295,7 +295,8 @@ def _set_albedo(entry: dict, inputs: Path, c: int) -> None:
 def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Path) -> None:
     """One iteration's task inputs in ``folder`` (on the shared work path): every cell's texture
     page (``page_XXX.npy``) and every proxy's coarse bake (``proxies.npz``). ``rho`` (texels, 3)
-    is the atlas albedo."""
+    is the atlas albedo (an array or a memory map). A page is copied from the atlas straight
+    into its memory-mapped file (renamed into place when complete): no page-sized copy in memory."""
     import io
 
     from rigs.atomic import atomic_write_bytes
@@ -303,15 +304,18 @@ def write_inputs(rho: np.ndarray, plan: VoxelPlan, cells: list[int], folder: Pat
     folder.mkdir(parents=True, exist_ok=True)
     tw, th = plan.texture
     atlas = rho.reshape(th, tw, 3)
-
-    def save(name: str, a: np.ndarray) -> None:
-        buf = io.BytesIO()
-        np.save(buf, np.ascontiguousarray(a, dtype=np.float32))
-        atomic_write_bytes(folder / name, buf.getvalue())
-
     exact = [j for j in range(plan.n_cells) if plan.cell_proxy_faces[j] >= plan.cell_faces[j]]
     for c in sorted(set(cells) | set(exact)):
-        save(f"page_{c:03d}.npy", cell_page(atlas, plan.page_rects(c), tuple(int(v) for v in plan.pages[c])))
+        wp, hp = (int(v) for v in plan.pages[c])
+        tmp = folder / f".page_{c:03d}.{os.getpid()}.part"
+        try:
+            page = np.lib.format.open_memmap(tmp, "w+", np.float32, (hp, wp, 3))
+            cell_page(atlas, plan.page_rects(c), (wp, hp), out=page)
+            page.flush()
+            del page
+            os.replace(tmp, folder / f"page_{c:03d}.npy")
+        finally:
+            tmp.unlink(missing_ok=True)
     bakes = {}
     for j in range(plan.n_cells):
         if j not in exact:
@@ -411,7 +415,10 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     plan : a plan of this mesh and texture built earlier (:func:`solve.voxels.build_voxels`; its
         folder is then the work folder), else one of ``voxels`` cells is built in ``workdir``
     """
-    from solve.fill import push_pull_fill
+    import shutil
+
+    from solve.fill import push_pull_fill_banded
+    from solve.iterate import prepare_photo
     from solve.variant import use_variant, variant_info
 
     s = settings or SolveSettings()
@@ -420,38 +427,83 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     note = progress or (lambda ev, info: None)
     variant = use_variant()
     t_all = time.perf_counter()
+    steps: list[dict] = []
+
+    def step(name: str) -> None:  # the driver's memory after each step (solve.json "memory.steps")
+        steps.append(dict(memory_now(), step=name, t=round(time.perf_counter() - t_all, 1)))
+        note("memory", steps[-1])
+
     tw, th = inp.texture_size
     n_tex = tw * th
-    prepared, conf = prepare_photos(inp, s, prepared, note)
-    conf = conf.astype(np.float32)  # (a 16k² atlas: 1 GB, not 2)
-    if not (conf > 0).any():
-        raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
+    if any(ph.image is None for ph in inp.photos):
+        raise msc.SceneError(f"{inp.path}: photos were not loaded (load_scene_json(load_images=True))")
+    if prepared is None:
+        prepared = []
+        for ph in inp.photos:
+            note("prepare", {"photo": ph.index, "n": len(inp.photos)})
+            prepared.append(prepare_photo(inp, ph, s))
+    step("geometry pass")
     t_b = time.perf_counter()
     if plan is None:
         plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
+        plan = load_plan(plan.workdir)  # the texel owners memory-mapped, not in memory
     elif tuple(plan.texture) != (tw, th) or len(plan.face_cell) != mesh_triangles(inp.mesh_path):
         raise msc.SceneError(f"{plan.workdir}: the voxel plan is of another mesh or texture size")
+    step("plan")
     info = prepare_cells(inp, prepared, plan, s)
+    pairs = None
+    if s.ls_smoothing > 0:
+        from solve.iterate import _surface_pairs
+
+        pairs = _surface_pairs(prepared, tw, th)
+    # only the seen texels' state in memory: the photos' footprints on compact texel ids
+    seen, prepared, pairs = compact_texels(prepared, pairs)
+    conf_c = np.zeros(len(seen))
+    for pp in prepared:
+        conf_c += pp.footprint.texel_weight()
+    conf_c = conf_c.astype(np.float32)
+    if not (conf_c > 0).any():
+        raise msc.SceneError(f"{inp.path}: no photo sees the mesh (check the cameras and masks)")
     build_s = time.perf_counter() - t_b
+    step("cells' data")
     plan_id = os.urandom(8).hex()  # a worker's cached scenes are of this plan only
     engine = _InProcess() if client is None else _OnDask(client)
     n = len(prepared)
     widths = [pp.photo.camera.width for pp in prepared]
     cells = [c for c in range(plan.n_cells) if info["cells"][c]]
+    # the atlas albedo (float32; a 16k² atlas: 3.2 GB) and the confidence memory-mapped in a
+    # scratch folder under the work folder, unlinked at the end (the returned maps stay valid)
+    scratch = Path(workdir) / f"scratch-{os.getpid()}-{os.urandom(3).hex()}"
+    scratch.mkdir(parents=True, exist_ok=True)
+    rho = np.lib.format.open_memmap(scratch / "albedo.npy", "w+", np.float32, (n_tex, 3))
+    for a in range(0, n_tex, 1 << 24):
+        rho[a:a + (1 << 24)] = s.init_albedo
+    rho_c = np.asarray(rho[seen])  # the seen texels' albedo, what the update works on
 
     def jobs(it: int, final: bool) -> list[dict]:
         spp = s.spp if final or it >= s.warmup_iterations else max(4, s.spp // 4)
         seeds = [(s.seed * 977 + it * n + k) % MAX_SEED for k in range(n)]
         folder = plan.workdir / f"it_{it:03d}"
         write_inputs(rho, plan, cells, folder)
+        step(f"inputs {it}")
         return [{"workdir": str(plan.workdir), "scene": str(inp.path), "cell": c, "iteration": it,
                  "inputs": str(folder), "spp": spp, "sensor_spp": s.spp, "seeds": seeds, "max_depth": s.max_depth,
                  "filter_type": s.filter_type, "variant": variant, "final": final, "widths": widths,
                  "plan_id": plan_id, "passes": s.passes} for c in cells]
 
-    # the atlas albedo as float32 (a 16k² atlas: 3.2 GB); only the last iterates' seen texels are kept
-    rho = np.full((n_tex, 3), s.init_albedo, dtype=np.float32)
-    seen_idx = np.flatnonzero(conf > 0)
+    def fill(known_ids: np.ndarray) -> None:
+        """The push-pull fill of the atlas file from the texels ``known_ids`` (sorted), in bands."""
+        rows = known_ids // tw
+
+        def known(r0: int, r1: int) -> np.ndarray:
+            a, b = np.searchsorted(rows, [r0, r1])
+            m = np.zeros((r1 - r0) * tw, dtype=bool)
+            m[known_ids[a:b] - r0 * tw] = True
+            return m.reshape(r1 - r0, tw)
+
+        push_pull_fill_banded(rho.reshape(th, tw, 3), known, scratch=scratch)
+
+    seen_pos = np.flatnonzero(conf_c > 0)  # positions (in ``seen``) of the texels with confidence
     history: list[dict] = []
     iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
     workers_rss: dict[int, int] = {}
@@ -459,12 +511,6 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
 
     def mean_res(res: list[float]) -> float:
         return float(np.nanmean(res)) if np.any(np.isfinite(res)) else float("nan")
-
-    pairs = None
-    if s.ls_smoothing > 0:
-        from solve.iterate import _surface_pairs
-
-        pairs = _surface_pairs(prepared, tw, th)
 
     def assemble(results: list[dict]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Every photo's render from its pixels' owner cells, and its render validity."""
@@ -477,76 +523,86 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     # the monolithic update's model: the sun split (diffuse scenes) and the irradiance window
     split = s.sun_split and _diffuse(inp)
     irr_hist: list[deque] = [deque(maxlen=max(1, s.irradiance_window)) for _ in prepared]
-    for it in range(s.iterations):
-        t_it = time.perf_counter()
-        results = []
-        for r in engine.run(jobs(it, False), f"iteration {it + 1}: cells", show):
-            results.append(r)
-            note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
-            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
-        _drop_inputs(plan, it)
-        t1 = time.perf_counter()
-        # the monolithic solve's update on the assembled renders: the cells rendered them (their
-        # own triangles at full resolution, the rest as proxies), the least squares is one
-        # system over every seen texel, as in solve.iterate (small: the texels the photos see)
-        renders, r_oks = assemble(results)
-        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, r_oks)]
-        spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
-        renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
-        new, upd = _ls_update(rho, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf,
-                              s.ls_low_evidence, split)
-        del renders, r_oks
-        # the change before the fill (which writes only the texels not updated), and the old
-        # albedo dropped before it: two atlases at most at any time (a 16k² atlas: 3.2 GB each)
-        change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(float(np.sum(rho[upd])), 1e-30))
-        rho = new
-        del new
-        rho = push_pull_fill(rho.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
-        n_upd = int(upd.sum())
-        del upd
-        iterates.append(rho[seen_idx])
-        residual = mean_res(res)
-        spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
-        rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change, "spp": spp,
-               "updated_texels": n_upd, "render_s": [r["render_s"] for r in results],
-               "cell_s": [r["seconds"] for r in results], "update_s": time.perf_counter() - t1,
-               "render_pixels": int(sum(r.get("render_pixels", 0) for r in results)),
-               "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()}
-        history.append(rec)
-        note("iteration", rec)
-        last = results
-        why = stop_rule(s, it, change, residual, history)
-        if why is not None:
-            stop_reason, converged = why, True
-            break
-    averaged = 1
-    if stop_reason == "residual stopped improving" and s.average_last > 1:
-        averaged = min(s.average_last, len(iterates))
-        rho[seen_idx] = np.mean(list(iterates)[-averaged:], axis=0)
-        if averaged > 1:  # the unseen texels: a fill of the averaged seen ones
-            known = np.zeros(n_tex, dtype=bool)
-            known[seen_idx] = True
-            rho = push_pull_fill(rho.reshape(th, tw, 3), known.reshape(th, tw), inplace=True).reshape(-1, 3)
-            del known
-    iterates.clear()
-    if history:
-        history[-1]["averaged_iterates"] = averaged
-    renders = [np.zeros((pp.photo.camera.height * pp.photo.camera.width, 3), np.float32) for pp in prepared]
-    valid = [np.zeros(pp.photo.camera.height * pp.photo.camera.width, dtype=bool) for pp in prepared]
-    final_res = None
-    if s.final_render:
-        t_it = time.perf_counter()
-        last = list(engine.run(jobs(len(history), True), "final render: cells", show))
-        _drop_inputs(plan, len(history))
-        for r in last:
-            workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
-        renders, valid = assemble(last)
-        res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, valid)]
-        history.append({"iteration": len(history), "final": True, "residual": mean_res(res),
-                        "residual_per_photo": res, "render_s": [r["render_s"] for r in last],
-                        "seconds": time.perf_counter() - t_it})
-        note("iteration", history[-1])
-        final_res = history[-1]["residual"]
+    try:
+        for it in range(s.iterations):
+            t_it = time.perf_counter()
+            results = []
+            for r in engine.run(jobs(it, False), f"iteration {it + 1}: cells", show):
+                results.append(r)
+                note("cell", {"iteration": it, "cell": r["cell"], "done": len(results), "n": len(cells)})
+                workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
+            _drop_inputs(plan, it)
+            step(f"renders {it}")
+            t1 = time.perf_counter()
+            # the monolithic solve's update on the assembled renders: the cells rendered them
+            # (their own triangles at full resolution, the rest as proxies), the least squares
+            # is one system over every seen texel, as in solve.iterate, here on compact ids
+            renders, r_oks = assemble(results)
+            res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, r_oks)]
+            spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
+            renders = windowed_renders(prepared, rho_c, renders, irr_hist, spp_it, split)
+            new, upd = _ls_update(rho_c, prepared, renders, r_oks, s.ls_damping, s.ls_smoothing, pairs, conf_c,
+                                  s.ls_low_evidence, split)
+            del renders, r_oks
+            change = float(np.sum(np.abs(new[upd] - rho_c[upd])) / max(float(np.sum(rho_c[upd])), 1e-30))
+            step(f"update {it}")
+            # into the atlas file, then the fill of every texel not updated (seen ones included,
+            # as the monolithic solve does), and the seen texels read back
+            upd_ids = seen[upd]
+            rho[upd_ids] = new[upd]
+            del new
+            fill(upd_ids)
+            rho_c = np.asarray(rho[seen])
+            n_upd = int(upd.sum())
+            del upd, upd_ids
+            step(f"fill {it}")
+            iterates.append(rho_c[seen_pos])
+            residual = mean_res(res)
+            spp = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
+            rec = {"iteration": it, "residual": residual, "residual_per_photo": res, "change": change, "spp": spp,
+                   "updated_texels": n_upd, "render_s": [r["render_s"] for r in results],
+                   "cell_s": [r["seconds"] for r in results], "update_s": time.perf_counter() - t1,
+                   "render_pixels": int(sum(r.get("render_pixels", 0) for r in results)),
+                   "seconds": time.perf_counter() - t_it, "peak_rss_bytes": peak_rss_bytes()}
+            history.append(rec)
+            note("iteration", rec)
+            last = results
+            why = stop_rule(s, it, change, residual, history)
+            if why is not None:
+                stop_reason, converged = why, True
+                break
+        averaged = 1
+        if stop_reason == "residual stopped improving" and s.average_last > 1:
+            averaged = min(s.average_last, len(iterates))
+            rho[seen[seen_pos]] = np.mean(list(iterates)[-averaged:], axis=0)
+            if averaged > 1:  # the unseen texels: a fill of the averaged seen ones
+                fill(seen[seen_pos])
+        iterates.clear()
+        if history:
+            history[-1]["averaged_iterates"] = averaged
+        renders = [np.zeros((pp.photo.camera.height * pp.photo.camera.width, 3), np.float32) for pp in prepared]
+        valid = [np.zeros(pp.photo.camera.height * pp.photo.camera.width, dtype=bool) for pp in prepared]
+        final_res = None
+        if s.final_render:
+            t_it = time.perf_counter()
+            last = list(engine.run(jobs(len(history), True), "final render: cells", show))
+            _drop_inputs(plan, len(history))
+            for r in last:
+                workers_rss[r["pid"]] = max(workers_rss.get(r["pid"], 0), r["peak_rss_bytes"])
+            renders, valid = assemble(last)
+            res = [_residual(pp, R, ok) for pp, R, ok in zip(prepared, renders, valid)]
+            history.append({"iteration": len(history), "final": True, "residual": mean_res(res),
+                            "residual_per_photo": res, "render_s": [r["render_s"] for r in last],
+                            "seconds": time.perf_counter() - t_it})
+            note("iteration", history[-1])
+            final_res = history[-1]["residual"]
+            step("final render")
+        conf = np.lib.format.open_memmap(scratch / "confidence.npy", "w+", np.float32, (th, tw))
+        conf.reshape(-1)[seen] = conf_c
+    finally:
+        # the scratch files are unlinked: the maps (the returned albedo and confidence) stay
+        # valid until released, and nothing is left on disk
+        shutil.rmtree(scratch, ignore_errors=True)
     residual_maps, out_renders = photo_maps(prepared, renders, valid)
     timings = solve_timings(prepared, history, t_all, build_s)
     timings["voxels"] = dict(plan.summary(), workers=_n_workers(client), engine="dask" if client else "in-process",
@@ -554,14 +610,68 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     albedo = rho.reshape(th, tw, 3)
     memory = {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(),
               "workers_peak_rss_bytes": {str(k): v for k, v in sorted(workers_rss.items())},
-              "photo_pixels": int(sum(len(pp.values) for pp in prepared)),
+              "photo_pixels": int(sum(len(pp.values) for pp in prepared)), "seen_texels": int(len(seen)),
+              "steps": steps,
               "estimate": {k: v.total for k, v in estimate_voxel_memory(
                   inp, plan.n_cells, _n_workers(client), rays_per_axis=s.rays_per_axis, spp=s.spp,
                   tile=s.tile).items()},
               "cells": {"faces": plan.cell_faces.tolist(), "proxy_faces": plan.cell_proxy_faces.tolist(),
                         "page_texels": [int(w) * int(h) for w, h in plan.pages]}}
-    return SolveResult(albedo, conf.reshape(th, tw).astype(np.float32), history, s, residual_maps, out_renders,
+    return SolveResult(albedo, conf, history, s, residual_maps, out_renders,
                        timings, variant_info(), converged, stop_reason, final_res, [], memory)
+
+
+def compact_texels(prepared: list, pairs: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, list, tuple[np.ndarray, np.ndarray] | None]:
+    """The photos' footprints on compact texel ids: (``seen`` — the sorted atlas ids of every
+    texel some photo's footprint or coverage touches —, the photos with their footprint,
+    coverage and model coverage re-indexed into ``seen``, the smoothness pairs re-indexed, those
+    with a texel outside ``seen`` dropped). The update (:func:`solve.iterate._ls_update`) then
+    lives on len(seen) texels, not on the atlas."""
+    from dataclasses import replace as dc_replace
+
+    def fps(pp) -> list:
+        return [f for f in (pp.footprint, pp.coverage, pp.coverage_model) if f is not None]
+
+    seen = np.unique(np.concatenate([f.texel for pp in prepared for f in fps(pp)])) if prepared \
+        else np.zeros(0, np.int64)
+    n = len(seen)
+    out = []
+    for pp in prepared:
+        done: dict[int, np.ndarray] = {}  # footprint and coverage share their texel arrays
+
+        def re(f):
+            if f is None:
+                return None
+            t = done.get(id(f.texel))
+            if t is None:
+                t = done[id(f.texel)] = np.searchsorted(seen, f.texel)
+            return dc_replace(f, texel=t, n_texels=n)
+
+        out.append(dc_replace(pp, footprint=re(pp.footprint), coverage=re(pp.coverage),
+                              coverage_model=re(pp.coverage_model), geometry=None, hits=None))
+    if pairs is not None:
+        a, b = (np.minimum(np.searchsorted(seen, p), max(n - 1, 0)) for p in pairs)
+        ok = (seen[a] == pairs[0]) & (seen[b] == pairs[1]) if n else np.zeros(len(pairs[0]), bool)
+        pairs = (a[ok], b[ok])
+    return seen, out, pairs
+
+
+def memory_now() -> dict:
+    """This process's memory now, bytes: ``rss``, ``anon`` (its own heap: what counts against the
+    machine) and ``file`` (file-backed pages, e.g. of the memory-mapped atlas: the kernel
+    reclaims them under pressure), ``hwm`` (peak RSS); from /proc (Linux), else the RSS only."""
+    out: dict[str, int] = {}
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                key, _, val = line.partition(":")
+                name = {"VmRSS": "rss", "RssAnon": "anon", "RssFile": "file", "VmHWM": "hwm"}.get(key)
+                if name:
+                    out[name] = int(val.split()[0]) * 1024
+    except OSError:
+        out["rss"] = int(rss_bytes() or 0)
+    return out
 
 
 def _drop_inputs(plan: VoxelPlan, it: int) -> None:

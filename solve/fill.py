@@ -9,6 +9,7 @@ coarse averages back up into the holes.
 Public objects
 --------------
 - :func:`push_pull_fill`
+- :func:`push_pull_fill_banded` (the same, in place, in bands: an atlas on disk)
 
 References
 ----------
@@ -17,6 +18,9 @@ SIGGRAPH '96, 43–54. https://doi.org/10.1145/237170.237200
 """
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -93,3 +97,118 @@ def _fill(img: np.ndarray, w: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         base = np.where(w[..., None] > 0, img, 0.0)
     return base * wc + up * (1 - wc)
+
+
+#: a pyramid level of at most this many texels is filled in memory (:func:`_fill`); larger
+#: levels live in memory-mapped scratch files and are swept in bands of rows
+SMALL_LEVEL = 1 << 22
+
+
+def push_pull_fill_banded(image: np.ndarray, known, *, scratch: str | os.PathLike | None = None,
+                          band: int = 1024, small: int = SMALL_LEVEL) -> None:
+    """:func:`push_pull_fill` in place, in bands of rows: the same result, with memory bounded
+    by a band (and the levels of at most ``small`` texels), not by the image.
+
+    Parameters
+    ----------
+    image : (H, W, C) float array, e.g. an ``np.memmap`` of the atlas; filled in place
+    known : (H, W) bool array(-like), or a callable ``known(r0, r1)`` → (r1 − r0, W) bool for
+        rows r0…r1 (so that a caller holding the known texels as sorted ids needs no mask)
+    scratch : folder for the pyramid levels larger than ``small`` texels (float64, memory-
+        mapped; removed before returning); None: the system's temporary folder
+    band : rows of ``image`` read at once (rounded up to even)
+
+    The levels are computed with exactly the operations of :func:`push_pull_fill` (the first
+    level's 2×2 sums of the known texels, then :func:`_fill`'s weighted 2×2 averages, whose
+    weights are 0 or 1 at every level), each on a band of whole 2×2 blocks, so the result is
+    :func:`push_pull_fill`'s (tests/test_voxel_fill.py).
+    """
+    import shutil
+    import tempfile
+
+    h, wd, ch = image.shape
+    band = max(2, band + (band % 2))
+    kfn = known if callable(known) else (lambda r0, r1: np.asarray(known[r0:r1], dtype=bool))
+    ph, pw = (h + 1) // 2, (wd + 1) // 2
+    tmp = Path(tempfile.mkdtemp(prefix="fill-", dir=scratch))
+    try:
+        img1, w1 = _level(tmp, 1, (ph, pw, ch), small)
+        n_known = 0
+        for r0 in range(0, h, band):
+            r1 = min(h, r0 + band)
+            k = kfn(r0, r1)
+            n_known += int(k.sum())
+            img = image[r0:r1]
+            ws = np.zeros(((r1 - r0 + 1) // 2, pw))
+            isum = np.zeros(ws.shape + (ch,))
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    sk = k[dy::2, dx::2]
+                    a, b = sk.shape
+                    ws[:a, :b] += sk
+                    for c in range(ch):
+                        isum[:a, :b, c] += np.where(sk, img[dy::2, dx::2, c], 0.0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                img1[r0 // 2:r0 // 2 + len(ws)] = np.where(ws[..., None] > 0, isum / ws[..., None], 0.0)
+            w1[r0 // 2:r0 // 2 + len(ws)] = np.minimum(ws, 1.0)
+        if n_known == 0 or n_known == h * wd:
+            return
+        _fill_level(img1, w1, tmp, 2, band, small)
+        cols = np.arange(wd) // 2
+        for r0 in range(0, h, band):
+            r1 = min(h, r0 + band)
+            hole = ~kfn(r0, r1)
+            if hole.any():
+                up = np.asarray(img1[r0 // 2:(r1 + 1) // 2])[np.arange(r1 - r0) // 2 + (r0 % 2)][:, cols]
+                blk = image[r0:r1]
+                blk[hole] = up[hole].astype(image.dtype, copy=False)
+                image[r0:r1] = blk
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _level(folder: Path, i: int, shape: tuple[int, int, int], small: int) -> tuple[np.ndarray, np.ndarray]:
+    """A pyramid level's image (float64) and binary weights (float32: 0/1 exact), in memory
+    when it has at most ``small`` texels, else memory-mapped in ``folder``."""
+    if shape[0] * shape[1] <= small:
+        return np.zeros(shape), np.zeros(shape[:2], np.float32)
+    return (np.lib.format.open_memmap(folder / f"level{i}_img.npy", "w+", np.float64, shape),
+            np.lib.format.open_memmap(folder / f"level{i}_w.npy", "w+", np.float32, shape[:2]))
+
+
+def _fill_level(img: np.ndarray, w: np.ndarray, folder: Path, i: int, band: int, small: int) -> None:
+    """:func:`_fill` of one level in place: in memory when small, else in bands (the next level
+    in ``folder``)."""
+    h, wd, ch = img.shape
+    if h * wd <= small:
+        img[:] = _fill(np.asarray(img), np.asarray(w, dtype=np.float64))
+        return
+    if h == 1 and wd == 1:
+        return
+    nh, nw = (h + 1) // 2, (wd + 1) // 2
+    img2, w2 = _level(folder, i, (nh, nw, ch), small)
+    for r0 in range(0, h, band):
+        r1 = min(h, r0 + band)
+        n = r1 - r0
+        pr, pc = n + (n % 2), wd + (wd % 2)
+        wb = np.asarray(w[r0:r1], dtype=np.float64)
+        ip = np.zeros((pr, pc, ch))
+        wp = np.zeros((pr, pc))
+        ip[:n, :wd] = np.asarray(img[r0:r1]) * wb[..., None]
+        wp[:n, :wd] = wb
+        ws = wp.reshape(pr // 2, 2, pc // 2, 2).sum(axis=(1, 3))
+        isum = ip.reshape(pr // 2, 2, pc // 2, 2, -1).sum(axis=(1, 3))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            img2[r0 // 2:r0 // 2 + pr // 2] = np.where(ws[..., None] > 0, isum / ws[..., None], 0.0)
+        w2[r0 // 2:r0 // 2 + pr // 2] = np.minimum(ws, 1.0)
+    _fill_level(img2, w2, folder, i + 1, band, small)
+    for r0 in range(0, h, band):
+        r1 = min(h, r0 + band)
+        c2 = np.asarray(img2[r0 // 2:(r1 + 1) // 2])
+        up = np.repeat(np.repeat(c2, 2, axis=0), 2, axis=1)[:r1 - r0, :wd]
+        wb = np.asarray(w[r0:r1], dtype=np.float64)
+        wc = np.clip(wb, 0, 1)[..., None]
+        blk = np.asarray(img[r0:r1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            base = np.where(wb[..., None] > 0, blk, 0.0)
+        img[r0:r1] = base * wc + up * (1 - wc)

@@ -491,11 +491,16 @@ def pack_rects(sizes: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
     return off, (wp, int(y + shelf))
 
 
-def cell_page(albedo: np.ndarray, rects: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+def cell_page(albedo: np.ndarray, rects: np.ndarray, size: tuple[int, int], out: np.ndarray | None = None
+              ) -> np.ndarray:
     """A cell's texture page (Hp, Wp, 3) float32 from the atlas ``albedo`` (H, W, 3): every
-    chart rectangle of ``rects`` (n, 6: x0 y0 w h X0 Y0) copied to its place in the page."""
+    chart rectangle of ``rects`` (n, 6: x0 y0 w h X0 Y0) copied to its place in the page
+    (into ``out`` when given, e.g. a memory-mapped file; texels outside every rectangle 0.5)."""
     wp, hp = size
-    out = np.full((hp, wp, 3), 0.5, np.float32)
+    if out is None:
+        out = np.empty((hp, wp, 3), np.float32)
+    for a in range(0, hp, 1024):  # in bands: a memory-mapped page is written a band at a time
+        out[a:a + 1024] = 0.5
     for x0, y0, w, h, X0, Y0 in rects:
         out[Y0:Y0 + h, X0:X0 + w] = albedo[y0:y0 + h, x0:x0 + w]
     return out
