@@ -238,6 +238,14 @@ def _cell_scenes(job: dict) -> dict:
     groups: dict[tuple, list[int]] = {}
     for k in photos:
         groups.setdefault(inp.photos[k].lighting.key, []).append(k)
+    # room for the new scenes first: evicting after building them would hold both at the peak
+    need = _scene_bytes(plan, c) * len(groups)
+    if _SCENES and (len(_SCENES) >= SCENE_CACHE or sum(e["bytes"] for e in _SCENES.values()) + need
+                    > SCENE_CACHE_BYTES):
+        while _SCENES and (len(_SCENES) >= SCENE_CACHE
+                           or sum(e["bytes"] for e in _SCENES.values()) + need > SCENE_CACHE_BYTES):
+            _SCENES.popitem(last=False)
+        _release_jit_memory()
     proxies = [j for j in range(plan.n_cells) if j != c]
     # a proxy that could not be decimated within its tolerance is the cell's own mesh: then it
     # carries the full-resolution albedo too (a coarse copy of the same triangles gains nothing)
@@ -265,14 +273,32 @@ def _cell_scenes(job: dict) -> dict:
         sc = msc.load_scene(d)
         entry["scenes"].append((sc, mi.traverse(sc)))
     entry["mi"] = mi
+    entry["bytes"] = need
+    _SCENES[key] = entry
+    return entry
+
+
+def _scene_bytes(plan: VoxelPlan, c: int) -> int:
+    """The bytes of one of cell ``c``'s cached scenes (one per lighting group): its page and the
+    undecimated proxies' pages, its triangles and the proxies'."""
+    proxies = [j for j in range(plan.n_cells) if j != c]
+    exact = [j for j in proxies if plan.cell_proxy_faces[j] >= plan.cell_faces[j]]
     pix = sum(int(plan.pages[j][0]) * int(plan.pages[j][1]) for j in [c, *exact])
     tris = int(plan.cell_faces[c]) + sum(int(plan.cell_proxy_faces[j]) for j in proxies)
-    entry["bytes"] = WORKER_PER_PAGE_TEXEL * pix * len(entry["scenes"]) + 200 * tris * len(entry["scenes"])
-    _SCENES[key] = entry
-    while len(_SCENES) > 1 and (len(_SCENES) > SCENE_CACHE
-                                or sum(e["bytes"] for e in _SCENES.values()) > SCENE_CACHE_BYTES):
-        _SCENES.popitem(last=False)
-    return entry
+    return WORKER_PER_PAGE_TEXEL * pix + 200 * tris
+
+
+def _release_jit_memory() -> None:
+    """Hand Dr.Jit's cached allocations of evicted scenes back to the system."""
+    import gc
+
+    gc.collect()
+    try:
+        import drjit as dr
+
+        dr.flush_malloc_cache()
+    except Exception:  # noqa: BLE001 - an older Dr.Jit without it: the cache is reused instead
+        pass
 
 
 def _set_albedo(entry: dict, inputs: Path, c: int) -> None:
