@@ -71,12 +71,29 @@ TASK_RETRIES = 3
 SCENE_CACHE = int(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE", "32"))
 #: … and at most about this many bytes of them (pages and triangles; the newest is always kept)
 SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", str(1.5 * 2**30))))
-#: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit:
-#: the driver per atlas texel — the float32 albedo and its update (2 × 12), the confidence (4),
-#: the texel owners (4), the push-pull fill's pyramid (14, while the old albedo is gone), masks;
-#: the 10 M-triangle temple with a 16k² atlas measured 15.5 GB in the driver (≈ 48 B a texel
-#: beside the mesh and rays) with a float64 confidence
-DRIVER_PER_TEXEL = 48
+#: the voxel solve's memory model (:func:`estimate_voxel_memory`), bytes per unit. The driver
+#: keeps no atlas-sized array in its own memory: the albedo (float32) and the confidence are
+#: memory-mapped files (file-backed pages the kernel writes back and drops under pressure,
+#: :data:`MAPPED_PER_TEXEL`), the texel owners the plan's memory-mapped ``texel_cell.npy``, and
+#: the update lives on the *seen* texels (compact ids, :func:`compact_texels`): ρ and its
+#: update, the confidence, the atlas ids, the averaged iterates, the CG's float64 vectors
+DRIVER_PER_SEEN_TEXEL = 160
+#: seen texels per footprint sub-ray (a bilinear lookup reads up to 4; neighbours share them)
+SEEN_PER_SUBRAY = 4
+#: the banded push-pull fill (:func:`solve.fill.push_pull_fill_banded`): per texel of a band of
+#: the atlas (the band, its level-1 sums in float64 and their temporaries), plus the levels it
+#: fills in memory (≤ ``SMALL_LEVEL`` texels, ≈ 200 B each: :func:`solve.fill._fill`'s pyramid)
+FILL_PER_BAND_TEXEL = 64
+FILL_SMALL_PER_TEXEL = 200
+#: the plan (:func:`solve.voxels.build_voxels`, when the solve builds it): per triangle (the mesh
+#: arrays, charts, four uv reads per face and their sort in ``_read_owners``, the cells' meshes)
+#: and per atlas texel (the int32 owners, a band's raster and distance transform); the 10 M /
+#: 16k² plan measured 9.2 GB (VmHWM, with the geometry pass's 2.2 GB before it)
+PLAN_PER_TRIANGLE = 600
+PLAN_PER_TEXEL = 4
+PLAN_PER_BAND_TEXEL = 100
+#: file-backed, memory-mapped per atlas texel: the albedo (12), the confidence (4), the owners (4)
+MAPPED_PER_TEXEL = 20
 #: a worker per texel of its cell's page: the page as loaded, its Dr.Jit tensor, Mitsuba's
 #: bitmap and the transient of the next iteration's page
 WORKER_PER_PAGE_TEXEL = 48
@@ -122,36 +139,59 @@ def render_blocks(pix: np.ndarray, width: int, height: int, block: int | None = 
 
 
 def estimate_voxel_memory(inp: SolveInput, cells: int, workers: int, *, rays_per_axis: int, spp: int,
-                          tile: int | None) -> dict:
-    """The voxel solve's memory before it starts: ``{"driver", "worker", "total"}``
-    (:class:`solve.memory.MemoryEstimate` each; total = driver + ``workers`` × worker, the
-    workers on this machine: 0 with ``--scheduler`` elsewhere).
+                          tile: int | None, plan: bool = True) -> dict:
+    """The voxel solve's memory before it starts: ``{"driver", "worker", "total", "mapped"}``
+    (:class:`solve.memory.MemoryEstimate` each; total: all processes on this machine at their
+    peak — the driver's iterations with ``workers`` busy workers, or its plan with them idle —,
+    ``workers`` = 0 with ``--scheduler`` elsewhere; ``mapped``: the driver's memory-mapped
+    files, file-backed and not in the total).
 
-    The driver holds the atlas (:data:`DRIVER_PER_TEXEL`), the geometry pass (one tile's rays,
-    the whole mesh in Mitsuba) and every photo's footprints; a worker holds one cell's scene —
-    its triangles, the other cells' proxies, its texture page (≈ :data:`PAGE_OVERHEAD` × the
-    atlas / cells texels) — and its share of the photos' pixels.
+    The driver's peak is the largest of its phases, beside the photos' state (``pixels``): the
+    geometry pass (the whole mesh in Mitsuba, one tile's rays), the plan when it builds one
+    (``plan``: triangles and atlas texels, :data:`PLAN_PER_TRIANGLE`), and the iterations (the
+    seen texels' state and the banded fill; the atlas itself is on disk). A worker holds one
+    cell's scene — its triangles, the other cells' proxies, its texture page (≈
+    :data:`PAGE_OVERHEAD` × the atlas / cells texels) —, what its scene cache keeps beyond it,
+    and its share of the photos' pixels.
     """
+    from solve.fill import SMALL_LEVEL
     from solve.memory import BASE, PER_LANE, PER_PIXEL, PER_RAY, PER_TRIANGLE, MemoryEstimate, tile_pixels
-    from solve.voxels import PROXY_RATIO, mesh_triangles
+    from solve.voxels import BAND_ROWS, PROXY_RATIO, mesh_triangles
 
     tw, th = inp.texture_size
     n_tex = int(tw) * int(th)
     tris = mesh_triangles(inp.mesh_path)
     k = max(1, int(cells))
+    s2 = int(rays_per_axis) ** 2
     pixels = [int(p.camera.width) * int(p.camera.height) for p in inp.photos]
     tiles = [tile_pixels(p.camera.width, p.camera.height, tile) for p in inp.photos]
-    driver = {"base": BASE, "mesh": PER_TRIANGLE * tris, "texture": DRIVER_PER_TEXEL * n_tex,
-              "rays": PER_RAY * max(tiles, default=0) * int(rays_per_axis) ** 2, "pixels": PER_PIXEL * sum(pixels)}
+    band = min(BAND_ROWS, int(th)) * int(tw)
+    phases = {
+        "geometry pass": {"mesh": PER_TRIANGLE * tris, "rays": PER_RAY * max(tiles, default=0) * s2},
+        "plan": {"plan": PLAN_PER_TRIANGLE * tris + PLAN_PER_TEXEL * n_tex + PLAN_PER_BAND_TEXEL * band}
+        if plan else {},
+        "iterations": {"seen texels": DRIVER_PER_SEEN_TEXEL * min(n_tex, SEEN_PER_SUBRAY * s2 * sum(pixels)),
+                       "fill": FILL_PER_BAND_TEXEL * band + FILL_SMALL_PER_TEXEL * min(n_tex // 4, SMALL_LEVEL)},
+    }
+    fixed = {"base": BASE, "pixels": PER_PIXEL * sum(pixels)}
+    driver = dict(fixed, **max(phases.values(), key=lambda t: sum(t.values())))
     # proxies: PROXY_RATIO of the triangles, up to 4× that where the tolerance asks for more
     cell_tris = tris / k + 4 * PROXY_RATIO * tris * (k - 1) / k
-    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris), "scene_cache": SCENE_CACHE_BYTES,
-              "texture": int(WORKER_PER_PAGE_TEXEL * PAGE_OVERHEAD * n_tex / k),
+    page = int(WORKER_PER_PAGE_TEXEL * PAGE_OVERHEAD * n_tex / k)
+    one_scene = int(PER_TRIANGLE * cell_tris) + page
+    worker = {"base": BASE, "mesh": int(PER_TRIANGLE * cell_tris), "texture": page,
+              "scene_cache": max(0, SCENE_CACHE_BYTES - one_scene),  # the cached scenes beyond the current one
               "pixels": PER_PIXEL * sum(pixels) // k * 2, "render": PER_LANE * max(pixels, default=0) * int(spp)}
     d = MemoryEstimate(sum(driver.values()), driver)
     w = MemoryEstimate(sum(worker.values()), worker)
-    terms = dict(driver, workers=int(workers) * w.total)  # the driver's terms and the local workers'
-    return {"driver": d, "worker": w, "total": MemoryEstimate(sum(terms.values()), terms)}
+    # all processes: the iterations (the workers busy) or the plan (the workers idle), the larger
+    busy = dict(fixed, **max((phases["iterations"], phases["geometry pass"]), key=lambda t: sum(t.values())),
+                workers=int(workers) * w.total)
+    idle = dict(fixed, **phases["plan"], workers=int(workers) * BASE)
+    terms = max((busy, idle), key=lambda t: sum(t.values()))
+    mapped = {"albedo and confidence": 16 * n_tex, "texel owners": (MAPPED_PER_TEXEL - 16) * n_tex}
+    return {"driver": d, "worker": w, "total": MemoryEstimate(sum(terms.values()), terms),
+            "mapped": MemoryEstimate(sum(mapped.values()), mapped)}
 
 
 def choose_voxels(requested: int | None, n_triangles: int, n_texels: int, n_workers: int | None = None) -> int:
@@ -470,6 +510,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
             prepared.append(prepare_photo(inp, ph, s))
     step("geometry pass")
     t_b = time.perf_counter()
+    built = plan is None
     if plan is None:
         plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)
         plan = load_plan(plan.workdir)  # the texel owners memory-mapped, not in memory
@@ -640,7 +681,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
               "steps": steps,
               "estimate": {k: v.total for k, v in estimate_voxel_memory(
                   inp, plan.n_cells, _n_workers(client), rays_per_axis=s.rays_per_axis, spp=s.spp,
-                  tile=s.tile).items()},
+                  tile=s.tile, plan=built).items()},
               "cells": {"faces": plan.cell_faces.tolist(), "proxy_faces": plan.cell_proxy_faces.tolist(),
                         "page_texels": [int(w) * int(h) for w, h in plan.pages]}}
     return SolveResult(albedo, conf, history, s, residual_maps, out_renders,

@@ -540,7 +540,8 @@ def _proxy(vertices: np.ndarray, faces: np.ndarray, ratio: float,
     r = rng.random((n_s, 2))
     r = np.where(r.sum(1, keepdims=True) > 1, 1 - r, r)
     pts = tri[f, 0] + r[:, :1] * (tri[f, 1] - tri[f, 0]) + r[:, 1:] * (tri[f, 2] - tri[f, 0])
-    tree = cKDTree(np.concatenate([pts, V]))
+    # unbalanced, uncompacted trees build faster and answer the same nearest neighbours
+    tree = cKDTree(np.concatenate([pts, V]), balanced_tree=False, compact_nodes=False)
     tol = tolerance * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     while target < len(F):
         PV, PF = _decimate(V, F, target)
@@ -591,7 +592,7 @@ def _transfer_normals(PV: np.ndarray, PF: np.ndarray, V: np.ndarray, F: np.ndarr
     corners = PV[PF].reshape(-1, 3)
     fnc = np.repeat(fn, 3, axis=0)
     kq = min(8, len(V))
-    _, nn = cKDTree(V).query(corners, k=kq)
+    _, nn = cKDTree(V, balanced_tree=False, compact_nodes=False).query(corners, k=kq)
     nn = nn.reshape(len(corners), kq)
     dots = np.einsum("nkd,nd->nk", on[nn], fnc)
     good = dots > 0.5
@@ -665,7 +666,7 @@ def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int,
         col = np.clip(np.floor(fuv[:, 0] * W).astype(np.int64), 0, W - 1)
         row = np.clip(np.floor((1.0 - fuv[:, 1]) * H).astype(np.int64), 0, H - 1)
         samples = np.einsum("sk,fkd->fsd", bw, PV[PF]).reshape(-1, 3)
-        _, nn = cKDTree(V[F].mean(axis=1)).query(samples)
+        _, nn = cKDTree(V[F].mean(axis=1), balanced_tree=False, compact_nodes=False).query(samples)
         gather = (row * W + col)[nn].reshape(len(PF), 4)
         np.save(wd / f"proxy_{c:03d}_bake.npy", gather.astype(np.int64))
     plan = VoxelPlan(K, face_cell, texel_cell, face_chart, cell_faces, cell_texels, proxy_faces, bounds,

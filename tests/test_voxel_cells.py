@@ -256,7 +256,10 @@ def test_voxel_memory_estimate_fits_the_paper_scale_where_the_monolithic_does_no
     mono = estimate_solve_memory(inp, rays_per_axis=2, spp=4)
     vox = estimate_voxel_memory(inp, 16, 2, rays_per_axis=2, spp=4, tile=1024)
     assert mono.total > 40 * 2**30 and mono.largest() == "texture"
-    # the driver keeps the float32 atlas, a worker one cell's page and its scene cache
-    assert vox["total"].total < 23 * 2**30 and vox["total"].total < 0.6 * mono.total, vox["total"].describe()
-    assert vox["worker"].total < vox["driver"].total / 2
-    assert vox["total"].total == vox["driver"].total + 2 * vox["worker"].total
+    # the driver keeps the atlas on disk and the seen texels in memory, a worker one cell's page
+    assert vox["total"].total < 13 * 2**30 and vox["total"].total < 0.3 * mono.total, vox["total"].describe()
+    assert vox["mapped"].total > 16 * 16384**2  # the float32 albedo and the confidence, file-backed
+    reuse = estimate_voxel_memory(inp, 16, 2, rays_per_axis=2, spp=4, tile=1024, plan=False)
+    assert vox["driver"].largest() == "plan" and reuse["driver"].total < vox["driver"].total / 2
+    # all processes: the iterations with two busy workers (the plan runs with them idle)
+    assert vox["total"].total == reuse["total"].total == reuse["driver"].total + 2 * reuse["worker"].total
