@@ -31,7 +31,8 @@ Public objects
 --------------
 - :class:`MeshArrays`, :func:`read_mesh`, :func:`write_ply`
 - :func:`uv_charts`, :func:`rasterize_uv`, :func:`texel_charts`, :func:`split_cells`
-- :class:`VoxelPlan`, :func:`plan_voxels`, :func:`build_voxels`, :func:`load_plan`
+- :class:`VoxelPlan`, :func:`plan_voxels`, :func:`build_voxels` (:func:`build_cell` per cell, on Dask
+  when given a client), :func:`load_plan`
 - :func:`bake_proxy`, :func:`auto_voxel_count`, :func:`mesh_triangles`
 """
 
@@ -608,7 +609,7 @@ def proxy_atlas(n_faces: int) -> tuple[int, int]:
 
 
 def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int, workdir: str | os.PathLike,
-                 *, proxy_ratio: float = PROXY_RATIO) -> VoxelPlan:
+                 *, proxy_ratio: float = PROXY_RATIO, client=None) -> VoxelPlan:
     """Split the mesh into ``k`` cells and write every cell's mesh, texture-page layout and proxy
     into ``workdir``.
 
@@ -619,9 +620,11 @@ def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int,
     reads exactly the texel it read in the atlas. Returns the :class:`VoxelPlan` (also written
     to the folder: ``plan.npz`` and the memory-mapped ``texel_cell.npy``, ``face_cell.npy``,
     ``face_chart.npy``).
-    """
-    from scipy.spatial import cKDTree
 
+    ``client`` (a ``distributed.Client``): the cells' meshes, pages and proxies (the per-cell
+    part, most of the plan's time) are built as Dask tasks on its workers, each from its cell's
+    arrays (:func:`build_cell`; the result is the same as here, one cell after the other).
+    """
     wd = Path(workdir)
     wd.mkdir(parents=True, exist_ok=True)
     mesh = read_mesh(mesh_path)
@@ -633,46 +636,71 @@ def build_voxels(mesh_path: str | os.PathLike, texture: tuple[int, int], k: int,
     proxy_faces = np.zeros(K, dtype=np.int64)
     bounds = np.zeros((K, 2, 3))
     pages = np.zeros((K, 2), np.int64)
-    bw = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
-    for c in range(K):
-        sel = np.flatnonzero(face_cell == c)
-        V, F, U, N = _submesh(mesh, sel)
-        bounds[c] = V.min(axis=0), V.max(axis=0)
-        # the texture page: the cell's chart rectangles, packed
-        fch = face_chart[sel]
-        charts, rects = chart_rects(U, F, fch, W, H)
-        off, (wp, hp) = pack_rects(rects[:, 2:])
-        pages[c] = wp, hp
-        np.save(wd / f"cell_{c:03d}_page.npy", np.concatenate([rects, off], axis=1).astype(np.int64))
-        vchart = np.empty(len(V), np.int64)
-        vchart[F.ravel()] = np.repeat(np.searchsorted(charts, fch), 3)
-        shift = off[vchart] - rects[vchart, :2]  # whole texels: (ΔX, ΔY)
-        PU = np.stack([(U[:, 0] * W + shift[:, 0]) / wp, 1.0 - ((1.0 - U[:, 1]) * H + shift[:, 1]) / hp], axis=1)
-        write_ply(wd / f"cell_{c:03d}.ply", V, F, PU, N)
-        PV, PF = _proxy(V, F, proxy_ratio)
-        proxy_faces[c] = len(PF)
-        pw, ph = proxy_atlas(len(PF))
-        # unshared corners, all three at the triangle's own texel centre (nearest lookup)
-        idx = np.arange(len(PF))
-        u = (idx % pw + 0.5) / pw
-        v = 1.0 - (idx // pw + 0.5) / ph
-        verts = PV[PF].reshape(-1, 3)
-        uv = np.repeat(np.stack([u, v], axis=1), 3, axis=0)
-        normals = _transfer_normals(PV, PF, V, F, N)
-        write_ply(wd / f"proxy_{c:03d}.ply", verts, np.arange(3 * len(PF)).reshape(-1, 3), uv, normals)
-        # bake: at 4 points of each proxy triangle, the atlas texel at the uv centroid of the
-        # nearest of the cell's triangles (by centroid)
-        fuv = U[F].mean(axis=1)
-        col = np.clip(np.floor(fuv[:, 0] * W).astype(np.int64), 0, W - 1)
-        row = np.clip(np.floor((1.0 - fuv[:, 1]) * H).astype(np.int64), 0, H - 1)
-        samples = np.einsum("sk,fkd->fsd", bw, PV[PF]).reshape(-1, 3)
-        _, nn = cKDTree(V[F].mean(axis=1), balanced_tree=False, compact_nodes=False).query(samples)
-        gather = (row * W + col)[nn].reshape(len(PF), 4)
-        np.save(wd / f"proxy_{c:03d}_bake.npy", gather.astype(np.int64))
+    order = np.argsort(face_cell, kind="stable")
+    starts = np.searchsorted(face_cell[order], np.arange(K + 1))
+
+    def args(c: int) -> tuple:
+        sel = order[starts[c]:starts[c + 1]]  # the cell's faces, in mesh order
+        return (str(wd), c, *_submesh(mesh, sel), face_chart[sel], (W, H), proxy_ratio)
+
+    if client is None:
+        done = [build_cell(*args(c)) for c in range(K)]
+    else:
+        from calibrate.cluster import as_completed
+
+        futs = [client.submit(build_cell, *args(c), pure=False, retries=2,
+                              key=f"unlight-plan-cell-{c}-{os.urandom(4).hex()}") for c in range(K)]
+        done = [r for _, r in as_completed(futs, "plan: cells' meshes and proxies", show=False)]
+    for c, box, page, n_proxy in done:
+        bounds[c], pages[c], proxy_faces[c] = box, page, n_proxy
     plan = VoxelPlan(K, face_cell, texel_cell, face_chart, cell_faces, cell_texels, proxy_faces, bounds,
                      (W, H), wd, pages)
     _save_plan(plan)
     return plan
+
+
+def build_cell(workdir: str, c: int, V: np.ndarray, F: np.ndarray, U: np.ndarray, N: np.ndarray | None,
+               fch: np.ndarray, texture: tuple[int, int], proxy_ratio: float = PROXY_RATIO
+               ) -> tuple[int, np.ndarray, tuple[int, int], int]:
+    """One cell of :func:`build_voxels` from its faces' arrays (vertices V, faces F, atlas uvs U,
+    normals N or None, the faces' charts ``fch``): writes ``cell_XXX.ply`` (page uvs),
+    ``cell_XXX_page.npy``, ``proxy_XXX.ply`` and ``proxy_XXX_bake.npy`` into ``workdir``.
+    Returns (c, bounds (2, 3), page size (Wp, Hp), proxy triangles)."""
+    from scipy.spatial import cKDTree
+
+    wd = Path(workdir)
+    W, H = texture
+    bw = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+    box = np.stack([V.min(axis=0), V.max(axis=0)])
+    # the texture page: the cell's chart rectangles, packed
+    charts, rects = chart_rects(U, F, fch, W, H)
+    off, (wp, hp) = pack_rects(rects[:, 2:])
+    np.save(wd / f"cell_{c:03d}_page.npy", np.concatenate([rects, off], axis=1).astype(np.int64))
+    vchart = np.empty(len(V), np.int64)
+    vchart[F.ravel()] = np.repeat(np.searchsorted(charts, fch), 3)
+    shift = off[vchart] - rects[vchart, :2]  # whole texels: (ΔX, ΔY)
+    PU = np.stack([(U[:, 0] * W + shift[:, 0]) / wp, 1.0 - ((1.0 - U[:, 1]) * H + shift[:, 1]) / hp], axis=1)
+    write_ply(wd / f"cell_{c:03d}.ply", V, F, PU, N)
+    PV, PF = _proxy(V, F, proxy_ratio)
+    pw, ph = proxy_atlas(len(PF))
+    # unshared corners, all three at the triangle's own texel centre (nearest lookup)
+    idx = np.arange(len(PF))
+    u = (idx % pw + 0.5) / pw
+    v = 1.0 - (idx // pw + 0.5) / ph
+    verts = PV[PF].reshape(-1, 3)
+    uv = np.repeat(np.stack([u, v], axis=1), 3, axis=0)
+    normals = _transfer_normals(PV, PF, V, F, N)
+    write_ply(wd / f"proxy_{c:03d}.ply", verts, np.arange(3 * len(PF)).reshape(-1, 3), uv, normals)
+    # bake: at 4 points of each proxy triangle, the atlas texel at the uv centroid of the
+    # nearest of the cell's triangles (by centroid)
+    fuv = U[F].mean(axis=1)
+    col = np.clip(np.floor(fuv[:, 0] * W).astype(np.int64), 0, W - 1)
+    row = np.clip(np.floor((1.0 - fuv[:, 1]) * H).astype(np.int64), 0, H - 1)
+    samples = np.einsum("sk,fkd->fsd", bw, PV[PF]).reshape(-1, 3)
+    _, nn = cKDTree(V[F].mean(axis=1), balanced_tree=False, compact_nodes=False).query(samples)
+    gather = (row * W + col)[nn].reshape(len(PF), 4)
+    np.save(wd / f"proxy_{c:03d}_bake.npy", gather.astype(np.int64))
+    return c, box, (int(wp), int(hp)), int(len(PF))
 
 
 def _save_plan(plan: VoxelPlan) -> None:

@@ -263,3 +263,20 @@ def test_voxel_memory_estimate_fits_the_paper_scale_where_the_monolithic_does_no
     assert vox["driver"].largest() == "plan" and reuse["driver"].total < vox["driver"].total / 2
     # all processes: the iterations with two busy workers (the plan runs with them idle)
     assert vox["total"].total == reuse["total"].total == reuse["driver"].total + 2 * reuse["worker"].total
+
+
+def test_plan_on_dask_workers_is_the_serial_plan(plan, temple):
+    """The cells' meshes, pages and proxies built as Dask tasks (two worker processes) are the
+    files the serial plan wrote."""
+    from calibrate.cluster import dask_client
+    from solve.voxels import build_voxels
+
+    tmp, mesh, path = temple
+    with dask_client(2, quiet=True) as client:
+        par = build_voxels(path, (TEX, TEX), 4, tmp / "work-dask", client=client)
+    assert par.n_cells == plan.n_cells
+    for name in ("cell_faces", "cell_proxy_faces", "pages", "bounds"):
+        assert np.array_equal(getattr(par, name), getattr(plan, name)), name
+    for c in range(plan.n_cells):
+        for f in (f"cell_{c:03d}.ply", f"proxy_{c:03d}.ply", f"cell_{c:03d}_page.npy", f"proxy_{c:03d}_bake.npy"):
+            assert (par.workdir / f).read_bytes() == (plan.workdir / f).read_bytes(), f
