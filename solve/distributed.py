@@ -76,10 +76,13 @@ SCENE_CACHE_BYTES = int(float(os.environ.get("UNLIGHT_VOXEL_SCENE_CACHE_BYTES", 
 #: memory-mapped files (file-backed pages the kernel writes back and drops under pressure,
 #: :data:`MAPPED_PER_TEXEL`), the texel owners the plan's memory-mapped ``texel_cell.npy``, and
 #: the update lives on the *seen* texels (compact ids, :func:`compact_texels`): ρ and its
-#: update, the confidence, the atlas ids, the averaged iterates, the CG's float64 vectors
-DRIVER_PER_SEEN_TEXEL = 160
-#: seen texels per footprint sub-ray (a bilinear lookup reads up to 4; neighbours share them)
-SEEN_PER_SUBRAY = 4
+#: update, the confidence, the atlas ids, the averaged iterates, the least squares' sparse
+#: normal equations (three channels) and the CG's float64 vectors — the 10 M / 16k² run:
+#: +1.0 GiB of anonymous memory during the update for 2.2 M seen texels (≈ 490 B each)
+DRIVER_PER_SEEN_TEXEL = 560
+#: seen texels per footprint sub-ray when the atlas is finer than the photos (the 10 M / 16k²
+#: run: 2.2 M seen texels for 2.9 M sub-rays); never more than the atlas
+SEEN_PER_SUBRAY = 1
 #: the banded push-pull fill (:func:`solve.fill.push_pull_fill_banded`): per texel of a band of
 #: the atlas (the band, its level-1 sums in float64 and their temporaries), plus the levels it
 #: fills in memory (≤ ``SMALL_LEVEL`` texels, ≈ 200 B each: :func:`solve.fill._fill`'s pyramid)

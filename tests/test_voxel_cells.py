@@ -261,8 +261,9 @@ def test_voxel_memory_estimate_fits_the_paper_scale_where_the_monolithic_does_no
     assert vox["mapped"].total > 16 * 16384**2  # the float32 albedo and the confidence, file-backed
     reuse = estimate_voxel_memory(inp, 16, 2, rays_per_axis=2, spp=4, tile=1024, plan=False)
     assert vox["driver"].largest() == "plan" and reuse["driver"].total < vox["driver"].total / 2
-    # all processes: the iterations with two busy workers (the plan runs with them idle)
-    assert vox["total"].total == reuse["total"].total == reuse["driver"].total + 2 * reuse["worker"].total
+    # all processes: the iterations with two busy workers, or the plan with them idle
+    assert reuse["total"].total == reuse["driver"].total + 2 * reuse["worker"].total
+    assert vox["total"].total == max(reuse["total"].total, vox["driver"].total + 2 * vox["worker"].terms["base"])
 
 
 def test_plan_on_dask_workers_is_the_serial_plan(plan, temple):
