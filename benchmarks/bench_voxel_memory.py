@@ -137,7 +137,7 @@ def main() -> int:
             try:
                 plan = load_plan(a.plan)
             except Exception:  # noqa: BLE001 - no (or an old) plan there: build it
-                plan = build_voxels(inp.mesh_path, inp.texture_size, k, a.plan, client=client)
+                plan = build_voxels(inp.mesh_path, inp.texture_size, k, a.plan)
             print(f"plan: {plan.n_cells} cells, {time.perf_counter() - t_plan:.0f} s", flush=True)
         r = solve_voxels(inp, s, voxels=k, workdir=out / "voxels", client=client, prepared=prepared,
                          progress=note, show=False, plan=plan)

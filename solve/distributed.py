@@ -515,7 +515,7 @@ def solve_voxels(inp: SolveInput, settings: SolveSettings | None = None, *, voxe
     t_b = time.perf_counter()
     built = plan is None
     if plan is None:
-        plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir, client=client)
+        plan = build_voxels(inp.mesh_path, (tw, th), voxels, workdir)  # serial: see docs/performance.md
         plan = load_plan(plan.workdir)  # the texel owners memory-mapped, not in memory
     elif tuple(plan.texture) != (tw, th) or len(plan.face_cell) != mesh_triangles(inp.mesh_path):
         raise msc.SceneError(f"{plan.workdir}: the voxel plan is of another mesh or texture size")
