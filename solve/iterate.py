@@ -163,6 +163,11 @@ class SolveSettings:
     irradiance_window : "ls": the update's I_p is the spp-weighted mean over the last N
         iterations' renders, each re-lit by the current albedo (exact for the first bounce);
         1: this iteration's render only
+    indirect_predict : "ls": before each update is taken, predict how the light the scene
+        inter-reflects onto each texel changes with it (:func:`predict_indirect`: the first
+        bounce from one direct-light render at the start, the rest scaled by the neighbourhood's
+        albedo change), so that texels lit mostly by inter-reflection converge in a few
+        iterations instead of oscillating toward the fixed point (docs/solve.md)
     tile : side in photo pixels of the image tiles of the geometry pass and the renders
         (memory is bounded by a tile; None: whole photos). A photo that fits one tile is
         processed whole, exactly as without tiling
@@ -193,6 +198,7 @@ class SolveSettings:
     sun_split: bool = True  # "ls", diffuse: the sun's direct term per sub-ray (_ls_update)
     irradiance_window: int = 3  # "ls": the update's irradiance is the spp-weighted mean of the last N renders'
     lens_sigma_px: float = 0.0  # pixel response: the lens blur's Gaussian σ, pixels
+    indirect_predict: bool = True  # "ls": scale the update's inter-reflected light with the albedo (predict_indirect)
 
     def __post_init__(self) -> None:
         def bad(k, v, why):
@@ -221,6 +227,8 @@ class SolveSettings:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 4:
                 raise bad(k, v, "expected a number of pixels in [0, 4]")
+        if not isinstance(self.indirect_predict, bool):  # the indirect prediction
+            raise bad("indirect_predict", self.indirect_predict, "expected True or False")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -487,6 +495,7 @@ class _Renderer:
             self.scenes.append(sc)
             self.params.append(mi.traverse(sc))
         self.mi = mi
+        self.integrators: dict[int, object] = {}
 
     def set_albedo(self, albedo: np.ndarray) -> None:
         t = self.mi.TensorXf(np.ascontiguousarray(albedo, dtype=np.float32))
@@ -504,13 +513,19 @@ class _Renderer:
                 p[key] = float(getattr(params, k))
             p.update()
 
-    def render(self, k: int, spp: int, seed: int, passes: int) -> np.ndarray:
-        """(H, W, 3) float32 render of photo k (tile by tile when it is larger than a tile)."""
+    def render(self, k: int, spp: int, seed: int, passes: int, max_depth: int | None = None) -> np.ndarray:
+        """(H, W, 3) float32 render of photo k (tile by tile when it is larger than a tile);
+        ``max_depth``: another path length than the scenes' (2: direct light only)."""
         g, s = self.where[k]
+        integ = None
+        if max_depth is not None:
+            integ = self.integrators.get(max_depth)
+            if integ is None:
+                integ = self.integrators[max_depth] = self.mi.load_dict({"type": "path", "max_depth": max_depth})
         cam = self.cameras[k]
         tiles = photo_tiles(cam.width, cam.height, self.tile)
         if len(tiles) == 1:
-            return msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes)
+            return msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes, integrator=integ)
         out = np.empty((cam.height, cam.width, 3), dtype=np.float32)
         size = (max(w for _, _, w, _ in tiles), max(h for _, _, _, h in tiles))
         for t, (x0, y0, w, h) in enumerate(tiles):
@@ -521,7 +536,7 @@ class _Renderer:
                 self.tile_sensors[(k, t)] = sensor
             # an independent seed per tile: the same seed would repeat one noise pattern
             tseed = seed + MAX_SEED * (t + 1)
-            img = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed, passes=passes)
+            img = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed, passes=passes, integrator=integ)
             out[y0:y0 + h, x0:x0 + w] = img[y0 - ry:y0 - ry + h, x0 - rx:x0 - rx + w]
         return out
 
@@ -825,6 +840,197 @@ def prepare_photos(inp: SolveInput, settings: SolveSettings, prepared: list[Prep
     return prepared, conf
 
 
+# -- the indirect prediction (issue 15: convergence of the inter-reflection fixed point) ---------------
+#: the neighbourhood of the indirect prediction: a grid of this many cells along the scene's longest
+#: side, smoothed by a Gaussian of INDIRECT_SIGMA cells (what a texel's hemisphere mostly sees)
+INDIRECT_GRID = 16
+INDIRECT_SIGMA = 1.0
+#: safeguards: the neighbourhood's albedo ratio and a texel's correction factor are clipped to
+#: [1/INDIRECT_CLIP, INDIRECT_CLIP] (far from the fixed point the prediction only has to point the way)
+INDIRECT_CLIP = 2.0
+
+
+class Neighbourhood:
+    """How the albedo a texel's surroundings reflect changes between two albedo states.
+
+    The texels' mean hit points (:class:`solve.splat.TexelGeometry` of every photo) are binned
+    into a grid of :data:`INDIRECT_GRID` cells along the scene's longest side; a state's per-cell
+    mean albedo is smoothed by a Gaussian of :data:`INDIRECT_SIGMA` cells. :meth:`ratio` is then,
+    per texel and channel, smoothed(ρ_new) / smoothed(ρ_old) at its cell: the factor by which the
+    light inter-reflected onto it scales to first order (one bounce off its surroundings). Texels
+    without a hit point (never seen) get the ratio of all seen texels.
+    """
+
+    def __init__(self, prepared: list[PreparedPhoto], n_tex: int, grid: int = INDIRECT_GRID,
+                 sigma: float = INDIRECT_SIGMA):
+        tw = th = 0
+        geo = None
+        for pp in prepared:
+            if pp.geometry is None:
+                continue
+            if geo is None:
+                tw, th = pp.geometry.width, pp.geometry.height
+                geo = TexelGeometry(tw, th)
+            geo.merge(pp.geometry)
+        self.n_tex, self.sigma = n_tex, float(sigma)
+        if geo is None or len(geo.keys) == 0:
+            self.texels = np.zeros(0, dtype=np.int64)
+            self.cells = np.zeros(0, dtype=np.int64)
+            self.shape = (1, 1, 1)
+            return
+        pos = geo.sums[:, :3] / np.maximum(geo.sums[:, 6:7], 1)
+        lo, hi = pos.min(axis=0), pos.max(axis=0)
+        step = max(float((hi - lo).max()), 1e-9) / grid
+        ijk = np.minimum(((pos - lo) / step).astype(np.int64), grid - 1)
+        self.shape = tuple(int(v) for v in ijk.max(axis=0) + 1)
+        self.texels = geo.keys.astype(np.int64)
+        self.cells = np.ravel_multi_index(ijk.T, self.shape)
+        self.count = np.bincount(self.cells, minlength=int(np.prod(self.shape))).astype(np.float64)
+
+    def _smoothed(self, rho: np.ndarray) -> np.ndarray:
+        from scipy.ndimage import gaussian_filter
+
+        n = int(np.prod(self.shape))
+        w = gaussian_filter(self.count.reshape(self.shape), self.sigma, mode="constant")
+        out = np.empty((len(self.cells), 3))
+        for c in range(3):
+            s = np.bincount(self.cells, weights=rho[self.texels, c].astype(np.float64), minlength=n)
+            s = gaussian_filter(s.reshape(self.shape), self.sigma, mode="constant")
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[:, c] = (s / w).ravel()[self.cells]
+        return out
+
+    def ratio(self, rho_new: np.ndarray, rho_old: np.ndarray) -> np.ndarray:
+        """(n_tex, 3) float64: the neighbourhood's albedo ratio new / old per texel (clipped)."""
+        g = np.ones((self.n_tex, 3))
+        if len(self.texels):
+            a, b = self._smoothed(rho_new), self._smoothed(rho_old)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                gt = np.where(b > 0, a / b, 1.0)
+            glob = rho_new[self.texels].astype(np.float64).mean(axis=0) / \
+                np.maximum(rho_old[self.texels].astype(np.float64).mean(axis=0), 1e-30)
+            g[:] = glob
+            g[self.texels] = np.where(np.isfinite(gt), gt, glob)
+        return np.clip(g, 1 / INDIRECT_CLIP, INDIRECT_CLIP)
+
+
+def _pixel_ratio(cov: Footprint, g: np.ndarray, n_pix: int) -> np.ndarray:
+    """(P, 3): the coverage-weighted mean of the texels' ratios ``g`` ((n_tex, 3)) per pixel (1: none)."""
+    cw = np.bincount(cov.pixel, weights=cov.weight, minlength=n_pix)
+    gp = np.stack([np.bincount(cov.pixel, weights=cov.weight * g[cov.texel, c], minlength=n_pix)
+                   for c in range(3)], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(cw[:, None] > 0, gp / cw[:, None], 1.0)
+
+
+def relight_window(prepared: list[PreparedPhoto], history: list[deque], sky: list[np.ndarray],
+                   hood: Neighbourhood, rho_new: np.ndarray, rho_old: np.ndarray) -> None:
+    """Bring the irradiance window (:func:`windowed_renders`' ``history``: per photo a deque of
+    (I, spp)) up to the new albedo, in place: each stored I_p keeps its first bounce E_p and its
+    inter-reflected rest scales by the neighbourhood's ratio new / old (:func:`predict_indirect`),
+    so that the renders of earlier, darker or brighter states do not pull the update back."""
+    g = hood.ratio(rho_new, rho_old)
+    for pp, hist, E in zip(prepared, history, sky):
+        gp = _pixel_ratio(pp.coverage, g, len(pp.values)) - 1.0
+        for j, (irr, w) in enumerate(hist):
+            hist[j] = (irr + np.maximum(irr - E, 0.0) * gp, w)
+
+
+def sky_irradiance(prepared: list[PreparedPhoto], rho: np.ndarray, direct_renders: list[np.ndarray],
+                   split: bool) -> list[np.ndarray]:
+    """Each photo's first-bounce irradiance E_p ((P, 3) float32, 0 where the pixel sees no albedo):
+    its direct-light render (max depth 2) under ``rho`` split as R₂ = direct + E · mix
+    (:func:`_first_bounce`; with the sun split E is the sky's direct light, without it sky and sun).
+    E does not depend on the albedo: whatever else a render's irradiance I_p holds, I_p − E_p, is
+    light inter-reflected by the scene, which scales with its albedo (:func:`predict_indirect`)."""
+    out = []
+    for pp, R2 in zip(prepared, direct_renders):
+        direct, mix = _first_bounce(pp, rho, split)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.where(mix > 0, (R2.reshape(-1, 3) - direct) / mix, 0.0)
+        out.append(np.maximum(e, 0.0).astype(np.float32))
+    return out
+
+
+def predict_indirect(prepared: list[PreparedPhoto], rho_old: np.ndarray, rho_step: np.ndarray,
+                     upd_renders: list[np.ndarray], r_oks: list[np.ndarray], sky: list[np.ndarray],
+                     hood: Neighbourhood, split: bool, updated: np.ndarray,
+                     passes: int = 6) -> tuple[np.ndarray, dict]:
+    """Correct an update for the change of the light it inter-reflects (issue 15).
+
+    The update (``rho_step``, from ``rho_old`` and the renders ``upd_renders`` it saw) holds each
+    pixel's irradiance I_p (sky and inter-reflection) fixed, so a texel lit mostly by
+    inter-reflection converges only at the inter-reflection's rate (an albedo too dark makes the
+    surroundings light it too little, so the next update overshoots, and so on). Here
+    I_p = E_p + (I_p − E_p): the first bounce E_p (:func:`sky_irradiance`) does not depend on ρ,
+    the inter-reflected rest scales with the albedo of what the texel sees, predicted by the
+    neighbourhood's ratio g (:class:`Neighbourhood`) of the new state to the old. Each texel's
+    update is then rescaled by D_t / D'_t, its update's weighted model irradiance under the old
+    I_p over that under the predicted I'_p = E_p + (I_p − E_p)·g_p (the ls update's pooled form:
+    exact on a pixel that sees one texel), and g re-evaluated at the corrected state, ``passes``
+    times. No render is added; near the fixed point g → 1 and the correction vanishes, so the
+    converged albedo and its noise are the plain update's.
+
+    Returns the corrected albedo ((n_tex, 3), STATE_DTYPE, only ``updated`` texels changed) and
+    {"indirect_share": the mean I−E share of I over the pixels, "gain": median |g − 1|}.
+    """
+    n_tex = rho_old.shape[0]
+    old = rho_old.astype(np.float64)
+    # per photo: the coverage entries' weights (the ls update's w_p / n_k on each pixel's share)
+    terms = []
+    share_num = share_den = 0.0
+    for pp, R, r_ok, E in zip(prepared, upd_renders, r_oks, sky):
+        cov, fp = pp.coverage, pp.footprint
+        n_pix = len(pp.values)
+        wsum = np.bincount(fp.pixel, weights=fp.weight * r_ok[fp.pixel], minlength=n_pix)
+        csum = np.bincount(cov.pixel, weights=cov.weight, minlength=n_pix)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w_p = np.where(csum > 0, wsum / csum, 0.0) / _photo_norm(pp, R, r_ok)
+        direct, mix = _first_bounce(pp, old, split)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            irr = np.where(mix > 0, (R.reshape(-1, 3) - direct) / mix, 0.0)
+        ind = np.maximum(irr - E, 0.0)
+        m = w_p > 0
+        with np.errstate(divide="ignore", invalid="ignore"):  # all the pixel's irradiance, the sun's included
+            total = np.where(mix > 0, R.reshape(-1, 3) / mix, 0.0)
+        share_num += float(np.sum(ind[m]))
+        share_den += float(np.sum(np.maximum(total[m], 0.0)))
+        dsun = None
+        if split and pp.sun_share is not None:
+            dsun = pp.sun_share.astype(np.float64)[:, None] * np.asarray(pp.photo.lighting.sun.irradiance)[None, :]  # type: ignore[union-attr]
+        terms.append((cov, w_p, irr, ind, dsun, n_pix))
+
+    def denominators(g: np.ndarray | None) -> np.ndarray:
+        den = np.zeros((n_tex, 3))
+        for cov, w_p, irr, ind, dsun, n_pix in terms:
+            i_p = irr if g is None else irr + ind * (_pixel_ratio(cov, g, n_pix) - 1.0)
+            e = cov.weight[:, None] * i_p[cov.pixel] + (dsun if dsun is not None else 0.0)
+            for c in range(3):
+                den[:, c] += np.bincount(cov.texel, weights=w_p[cov.pixel] * e[:, c], minlength=n_tex)
+        return den
+
+    share = share_num / share_den if share_den > 0 else 0.0
+    d0 = denominators(None)
+    step = rho_step.astype(np.float64)
+    cur = step
+    gain = 0.0
+    # the corrected state is itself a fixed point, cur = step · k(g(cur)), as slow as the loop's
+    # own where a texel lights itself: damped (half steps in log ρ), which contracts it by
+    # |1 − (1 + d)/2| a pass where the plain one contracts by d = d ln k / d ln g ∈ (−2, 0]
+    for _ in range(max(1, passes)):
+        g = hood.ratio(cur, old)
+        d1 = denominators(g)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            k = np.where((d0 > 0) & (d1 > 0), d0 / d1, 1.0)
+        k = np.clip(k, 1 / INDIRECT_CLIP, INDIRECT_CLIP)
+        target = np.clip(step * k, LS_FLOOR, 1.0)
+        nxt = cur.copy()
+        nxt[updated] = np.sqrt(cur[updated] * target[updated])
+        cur = nxt
+        gain = float(np.median(np.abs(g[updated] - 1.0))) if updated.any() else 0.0
+    return cur.astype(STATE_DTYPE), {"indirect_share": share, "gain": gain}
+
+
 def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                  progress: Callable[[str, dict], None] | None = None,
                  prepared: list[PreparedPhoto] | None = None,
@@ -912,6 +1118,20 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     iterates: deque[np.ndarray] = deque(maxlen=max(1, s.average_last))
     seen_idx = np.flatnonzero(seen)
     irr_hist: list[deque] = [deque(maxlen=max(1, s.irradiance_window)) for _ in prepared]
+    # the indirect prediction: the first-bounce irradiance from one direct-light render (max depth 2)
+    sky, hood, direct_s, pinfo = None, None, 0.0, {}
+    if s.indirect_predict and s.estimator == "ls" and (s.max_depth > 2 or s.max_depth == -1):
+        t0 = time.perf_counter()
+        spp_d = max(4, s.spp // 4)  # its noise enters the prediction × (g − 1) only, → 0 at the fixed point
+        r2 = []
+        for k, pp in enumerate(prepared):
+            note("render", {"iteration": -1, "photo": k, "n": n, "final": False})
+            r2.append(renderer.render(k, spp_d, (s.seed * 977 + MAX_SEED // 2 + k) % MAX_SEED, s.passes,
+                                      max_depth=2).reshape(-1, 3))
+        sky = sky_irradiance(prepared, rho, r2, split)
+        del r2
+        hood = Neighbourhood(prepared, n_tex)
+        direct_s = time.perf_counter() - t0
     for it in range(s.iterations):
         t_it = time.perf_counter()
         res, render_s = render_all(it, False)
@@ -921,10 +1141,14 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
             upd_renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
             new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs, conf, s.ls_low_evidence, split)
+            if sky is not None and hood is not None:
+                new, pinfo = predict_indirect(prepared, rho, new, upd_renders, r_oks, sky, hood, split, upd)
         else:
             new, upd = _ratio_update(rho, prepared, renders, r_oks, s.estimator)
         # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
         new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
+        if sky is not None and hood is not None and s.estimator == "ls" and s.irradiance_window > 1:
+            relight_window(prepared, irr_hist, sky, hood, new, rho)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
         rho = new
         iterates.append(rho[seen_idx])
@@ -934,6 +1158,8 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
                "updated_texels": int(upd.sum()), "render_s": render_s,
                "update_s": time.perf_counter() - t1, "seconds": time.perf_counter() - t_it,
                "peak_rss_bytes": peak_rss_bytes()}
+        if sky is not None and s.estimator == "ls":
+            rec["indirect"] = pinfo
         history.append(rec)
         note("iteration", rec)
         why = stop_rule(s, it, change, residual, history)
@@ -962,6 +1188,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     residual_maps, out_renders = photo_maps(prepared, renders, r_oks)
     albedo = rho.reshape(th, tw, 3).astype(np.float32, copy=False)
     timings = solve_timings(prepared, history, t_all, build_s)
+    timings["direct_render_s"] = direct_s  # the indirect prediction's direct-light render (0: none)
     final_res = history[-1]["residual"] if history and history[-1].get("final") else None
     stages["iterations"] = max([h.get("peak_rss_bytes", 0) for h in history if not h.get("final")],
                                default=stages["scene_build"])

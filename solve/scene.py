@@ -286,7 +286,7 @@ def load_scene(d: dict):
 
 
 def render(scene, *, sensor: int = 0, spp: int | None = None, seed: int = 0,
-           passes: int = 1) -> np.ndarray:
+           passes: int = 1, integrator=None) -> np.ndarray:
     """Render one sensor; ``passes`` > 1 averages independent passes (``mi.render`` holds
     W·H·spp lanes at once: render high spp in passes).
 
@@ -300,7 +300,8 @@ def render(scene, *, sensor: int = 0, spp: int | None = None, seed: int = 0,
     acc = None
     for p in range(passes):
         # Mitsuba's seed is a uint32: wrap (a no-op for every seed that rendered before)
-        img = mi.render(scene, sensor=sensor, spp=spp or 0, seed=(seed * 1000003 + p) & 0xFFFFFFFF)
+        img = mi.render(scene, sensor=sensor, spp=spp or 0, seed=(seed * 1000003 + p) & 0xFFFFFFFF,
+                        integrator=integrator)  # integrator: None = the scene's own
         a = np.array(img, dtype=np.float64)[..., :3]
         acc = a if acc is None else acc + a
     return (acc / passes).astype(np.float32)

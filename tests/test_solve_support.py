@@ -100,13 +100,15 @@ def _pack(sizes, width: int, gutter: int = 1) -> tuple[list, int]:
 
 
 def build_corner(tmp: Path, texels_per_m: float = 8.0, tex_w: int = 56, subdiv: int = 2,
-                 block=(1.05, 1.0, 0.5)) -> Corner:
+                 block=(1.05, 1.0, 0.5), quads=None, albedo_fn=None) -> Corner:
     """Write the corner mesh (``subdiv``² quads per face) and return its ground truth.
 
     Each face is a texel-aligned chart of ``texels_per_m`` texels per metre (uniform texel
-    density, as the temple's atlas), shelf-packed into a ``tex_w``-wide atlas.
+    density, as the temple's atlas), shelf-packed into a ``tex_w``-wide atlas. ``quads`` and
+    ``albedo_fn`` (name, a, b) → (N, 3) build another scene of planar faces the same way.
     """
-    quads = _faces(block)
+    quads = _faces(block) if quads is None else quads
+    true_albedo = true_albedo_fn if albedo_fn is None else albedo_fn
     sizes = [(max(2, round(np.linalg.norm(q[2]) * texels_per_m)),
               max(2, round(np.linalg.norm(q[3]) * texels_per_m))) for q in quads]
     origins, tex_h = _pack(sizes, tex_w)
@@ -142,7 +144,7 @@ def build_corner(tmp: Path, texels_per_m: float = 8.0, tex_w: int = 56, subdiv: 
         b = ((r0 + h) - (rr + 0.5)) / h  # the chart's bottom row is b ≈ 0 (v up)
         face_of[rr, cc] = k
         pos[rr, cc] = o + a[..., None] * eu + b[..., None] * ev
-        alb[rr, cc] = true_albedo_fn(name, a.ravel(), b.ravel()).reshape(h, w, 3)
+        alb[rr, cc] = true_albedo(name, a.ravel(), b.ravel()).reshape(h, w, 3)
     # gutters: a smooth fill (never looked up with nearest filtering)
     from solve.fill import push_pull_fill
 
