@@ -923,19 +923,6 @@ def _pixel_ratio(cov: Footprint, g: np.ndarray, n_pix: int) -> np.ndarray:
         return np.where(cw[:, None] > 0, gp / cw[:, None], 1.0)
 
 
-def relight_window(prepared: list[PreparedPhoto], history: list[deque], sky: list[np.ndarray],
-                   hood: Neighbourhood, rho_new: np.ndarray, rho_old: np.ndarray) -> None:
-    """Bring the irradiance window (:func:`windowed_renders`' ``history``: per photo a deque of
-    (I, spp)) up to the new albedo, in place: each stored I_p keeps its first bounce E_p and its
-    inter-reflected rest scales by the neighbourhood's ratio new / old (:func:`predict_indirect`),
-    so that the renders of earlier, darker or brighter states do not pull the update back."""
-    g = hood.ratio(rho_new, rho_old)
-    for pp, hist, E in zip(prepared, history, sky):
-        gp = _pixel_ratio(pp.coverage, g, len(pp.values)) - 1.0
-        for j, (irr, w) in enumerate(hist):
-            hist[j] = (irr + np.maximum(irr - E, 0.0) * gp, w)
-
-
 def sky_irradiance(prepared: list[PreparedPhoto], rho: np.ndarray, direct_renders: list[np.ndarray],
                    split: bool) -> list[np.ndarray]:
     """Each photo's first-bounce irradiance E_p ((P, 3) float32, 0 where the pixel sees no albedo):
@@ -1147,8 +1134,6 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
             new, upd = _ratio_update(rho, prepared, renders, r_oks, s.estimator)
         # unseen texels: a smooth guess from the seen ones, so they inter-reflect plausibly
         new = push_pull_fill(new.reshape(th, tw, 3), upd.reshape(th, tw), inplace=True).reshape(-1, 3)
-        if sky is not None and hood is not None and s.estimator == "ls" and s.irradiance_window > 1:
-            relight_window(prepared, irr_hist, sky, hood, new, rho)
         change = float(np.sum(np.abs(new[upd] - rho[upd])) / max(np.sum(rho[upd]), 1e-30))
         rho = new
         iterates.append(rho[seen_idx])
