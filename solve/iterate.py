@@ -62,6 +62,17 @@ Public objects
 --------------
 - :class:`SolveSettings`, :class:`SolveResult`, :class:`PreparedPhoto`
 - :func:`prepare_photo`, :func:`solve_albedo`
+- the indirect prediction (``SolveSettings.indirect_predict``), for both loops:
+  :func:`sky_irradiance`, :class:`Neighbourhood`, :func:`predict_indirect`
+
+Convergence (issue 15)
+----------------------
+The update holds each pixel's irradiance fixed for the step, so a texel lit mostly by light the
+building inter-reflects converges only at the inter-reflection's rate and oscillates toward its
+fixed point. With ``indirect_predict`` the loop renders every photo once with direct light only
+(max depth 2): the first bounce E_p, independent of ρ; each update's result is then corrected
+for the change of the rest, I_p − E_p, which scales with the albedo of the texels' surroundings
+(:func:`predict_indirect`). No render is added per iteration (docs/solve.md, "Convergence").
 
 References
 ----------
