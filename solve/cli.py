@@ -63,9 +63,10 @@ def register(sub) -> None:
                    help="the lens blur's Gaussian σ in pixels, modelled in each pixel's footprint "
                    "(default 0; ≈0.42·λ·N/pitch for a diffraction-limited lens)")
     p.add_argument("--no-falloff", action="store_true", help="disable the boundary falloff weights")
-    p.add_argument("--no-indirect-predict", action="store_true",
-                   help="ls: hold each update's inter-reflected light fixed instead of predicting its change with "
-                   "the albedo (slower convergence where the building lights itself; docs/solve.md)")
+    p.add_argument("--indirect-predict", action="store_true",
+                   help="ls: predict how each update's inter-reflected light changes with the albedo (one extra "
+                   "direct-light render): faster convergence where the scene lights itself, e.g. a closed room "
+                   "(default off: on the temple it helps the cella and the p90, not the median; docs/solve.md)")
     p.add_argument("--tile", type=_positive, default=1024, metavar="PX",
                    help="image tile side (pixels) of the geometry pass and the renders: memory is bounded by "
                    "a tile, not the photo (default 1024; docs/performance.md)")
@@ -226,7 +227,7 @@ def _solve(args) -> int:
                              boundary_falloff=not args.no_falloff,
                              olpf_px=args.olpf, lens_sigma_px=args.lens_blur,
                              ls_low_evidence=args.low_evidence_prior,
-                             seed=args.seed, tile=args.tile, indirect_predict=not args.no_indirect_predict)
+                             seed=args.seed, tile=args.tile, indirect_predict=args.indirect_predict)
     console = Console(stderr=True)
     n = len(inp.photos)
     from solve.iterate import solve_albedo

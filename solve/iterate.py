@@ -178,7 +178,8 @@ class SolveSettings:
         inter-reflects onto each texel changes with it (:func:`predict_indirect`: the first
         bounce from one direct-light render at the start, the rest scaled by the neighbourhood's
         albedo change), so that texels lit mostly by inter-reflection converge in a few
-        iterations instead of oscillating toward the fixed point (docs/solve.md)
+        iterations instead of oscillating toward the fixed point (docs/solve.md). Off by default:
+        on the temple it helps the cella and the p90 but not the median (docs/solve.md)
     tile : side in photo pixels of the image tiles of the geometry pass and the renders
         (memory is bounded by a tile; None: whole photos). A photo that fits one tile is
         processed whole, exactly as without tiling
@@ -209,7 +210,7 @@ class SolveSettings:
     sun_split: bool = True  # "ls", diffuse: the sun's direct term per sub-ray (_ls_update)
     irradiance_window: int = 3  # "ls": the update's irradiance is the spp-weighted mean of the last N renders'
     lens_sigma_px: float = 0.0  # pixel response: the lens blur's Gaussian σ, pixels
-    indirect_predict: bool = True  # "ls": scale the update's inter-reflected light with the albedo (predict_indirect)
+    indirect_predict: bool = False  # "ls": scale the update's inter-reflected light with the albedo (predict_indirect)
 
     def __post_init__(self) -> None:
         def bad(k, v, why):

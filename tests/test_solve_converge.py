@@ -172,3 +172,12 @@ def test_prediction_leaves_an_unchanged_update_alone(court):
     out, info = predict_indirect(prepared, rho, 1.2 * rho, renders, oks, sky, Neighbourhood(prepared, n),
                                  True, upd)
     assert np.median(out[upd, 0]) < 0.6 * 0.999 and np.median(out[upd, 0]) > 0.5
+
+
+def test_setting_is_checked():
+    from solve.iterate import SolveSettings
+    from solve.scene import SceneError
+
+    assert SolveSettings().indirect_predict is False  # opt-in (docs/solve.md)
+    with pytest.raises(SceneError, match="indirect_predict"):
+        SolveSettings(indirect_predict="yes")  # type: ignore[arg-type]
