@@ -50,8 +50,9 @@ RIG = Path(__file__).resolve().parents[1] / "rigs" / "virtual.toml"
 # texture aliases near Nyquist, where menon-log removes ≈ 40 % of the albedo's demosaicing error
 # (docs/hdr.md "Demosaicing"); calibrate's own default stays hue (real cameras with an OLPF).
 # ``iterations``: the full demo's solve is still converging at 4 (stage a 2.41 / 9.90 % median / p90
-# at 4, 2.02 / 8.34 % at 8, where the stop rule ends it with 3 iterates averaged; ≈ +100 s of solve
-# on an idle machine); the quick demo keeps 4 (6 did not help its stage d: docs/solve.md "Convergence")
+# at 4, 2.02 / 8.34 % at 8, where the stop rule ends it with 3 iterates averaged; stage d 3.57 / 11.66 →
+# 3.45 / 10.77 %; ≈ +100 s of solve on an idle machine); the quick demo keeps 4 (6 did not help its
+# stage d: docs/solve.md "Convergence")
 PROFILES: dict[str, dict[str, Any]] = {
     "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25,
               "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "menon-log"},
