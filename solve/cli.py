@@ -56,6 +56,12 @@ def register(sub) -> None:
                    help="ls: extra smoothness prior on texels with little evidence, S × (1 px / (1 px + "
                    "confidence))² × the median data weight (default 0: the uniform --smoothing only; 1 helps "
                    "noisy photos, see docs/solve.md)")
+    p.add_argument("--irradiance-denoise", choices=("off", "pool", "smooth"), default="off",
+                   help="ls: denoise each render's irradiance (render / its albedo AOV) before the update: pool it "
+                   "per texel over the photos under the same lighting (pool), and smooth it along the surface "
+                   "(smooth); default off (docs/solve.md \"Render noise in the update's irradiance\")")
+    p.add_argument("--irradiance-smoothing", type=float, default=2.0, metavar="S",
+                   help="ls, --irradiance-denoise smooth: the surface membrane's strength (default 2)")
     p.add_argument("--olpf", type=float, default=0.0, metavar="PX",
                    help="the camera's optical low-pass filter: its 4-dot split distance in pixels, "
                    "modelled in each pixel's footprint (default 0: none; ≈1 on a Canon 5D Mark II)")
@@ -171,6 +177,9 @@ def _solve(args) -> int:
 
     # every option value first: a bad one costs no Mitsuba start and no scene load
     _check_max_depth("solve", args.max_depth)
+    if not (math.isfinite(args.irradiance_smoothing) and args.irradiance_smoothing >= 0):
+        raise UsageError("solve: --irradiance-smoothing: expected a finite number >= 0, "
+                         f"got {args.irradiance_smoothing}")
     if not (math.isfinite(args.smoothing) and args.smoothing >= 0):
         raise UsageError(f"solve: --smoothing: expected a finite number >= 0, got {args.smoothing}")
     if not (math.isfinite(args.low_evidence_prior) and args.low_evidence_prior >= 0):
@@ -199,6 +208,9 @@ def _solve(args) -> int:
         raise UsageError(f"solve: --tile: expected at least 8 pixels, got {args.tile}")
     if args.estimator != "ls" and _voxels_for(args, shallow, None) > 1:
         raise UsageError(f"solve: the voxel solve runs only the ls estimator, got --estimator {args.estimator}")
+    if args.irradiance_denoise != "off" and _voxels_for(args, shallow, None) > 1:
+        raise UsageError("solve: --irradiance-denoise runs in the whole-scene solve, not in voxels: drop it or "
+                         "--voxels/--workers/--scheduler")
     if fit is not None and _voxels_for(args, shallow, None) > 1:
         raise UsageError("solve: --fit-lobe runs on the whole scene, not in voxels: drop --voxels/--workers/"
                          "--scheduler, or fit the lobe on a sample first (docs/brdf.md)")
@@ -223,6 +235,8 @@ def _solve(args) -> int:
                              boundary_falloff=not args.no_falloff,
                              olpf_px=args.olpf, lens_sigma_px=args.lens_blur,
                              ls_low_evidence=args.low_evidence_prior,
+                             irradiance_denoise=args.irradiance_denoise,
+                             irradiance_smoothing=args.irradiance_smoothing,
                              seed=args.seed, tile=args.tile)
     console = Console(stderr=True)
     n = len(inp.photos)

@@ -83,6 +83,7 @@ import numpy as np
 
 from calibrate.color import REC709_LUMINANCE
 from solve import scene as msc
+from solve.denoise import denoise_renders
 from solve.fill import push_pull_fill
 from solve.io import PhotoInput, SolveInput
 from solve.raycast import (RayHits, back_face_message, cast_photo_rays, geometry_scene, padded_window,
@@ -166,6 +167,12 @@ class SolveSettings:
     tile : side in photo pixels of the image tiles of the geometry pass and the renders
         (memory is bounded by a tile; None: whole photos). A photo that fits one tile is
         processed whole, exactly as without tiling
+    irradiance_denoise : "ls": denoise each render before the update (:mod:`solve.denoise`):
+        "off"; "pool": its irradiance R / albedo (the render's own albedo AOV) pooled per texel over
+        every photo under the same lighting; "smooth": pooled, then an edge-aware membrane along
+        the surface (never across creases; a range term keeps real edges)
+    irradiance_smoothing : the "smooth" membrane's strength (× a median texel's evidence; ≈ the
+        blur's area in texels)
     """
 
     iterations: int = 8
@@ -193,6 +200,8 @@ class SolveSettings:
     sun_split: bool = True  # "ls", diffuse: the sun's direct term per sub-ray (_ls_update)
     irradiance_window: int = 3  # "ls": the update's irradiance is the spp-weighted mean of the last N renders'
     lens_sigma_px: float = 0.0  # pixel response: the lens blur's Gaussian σ, pixels
+    irradiance_denoise: str = "off"  # "ls": the renders' irradiance pooled per texel and lighting (solve.denoise)
+    irradiance_smoothing: float = 2.0  # irradiance_denoise "smooth": the surface membrane's strength
 
     def __post_init__(self) -> None:
         def bad(k, v, why):
@@ -221,6 +230,13 @@ class SolveSettings:
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 4:
                 raise bad(k, v, "expected a number of pixels in [0, 4]")
+        from solve.denoise import MODES as DENOISE_MODES  # the update's irradiance (solve.denoise)
+
+        if self.irradiance_denoise not in DENOISE_MODES:
+            raise bad("irradiance_denoise", self.irradiance_denoise, f"expected one of {', '.join(DENOISE_MODES)}")
+        v = self.irradiance_smoothing
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
+            raise bad("irradiance_smoothing", v, "expected a finite number >= 0")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -482,11 +498,21 @@ class _Renderer:
                                                  materials=inp.materials or None,
                                                  material_map=inp.material_map)},
                 cameras=cams[g], env=light.env, sun=light.sun, max_depth=settings.max_depth,
-                spp=settings.spp, seed=settings.seed)
+                spp=settings.spp, seed=settings.seed, integrator=self.integrator(settings))
             sc = msc.load_scene(d)
             self.scenes.append(sc)
             self.params.append(mi.traverse(sc))
         self.mi = mi
+
+    def integrator(self, settings: SolveSettings) -> dict | None:
+        """The path tracer, wrapped in an ``aov`` integrator with the first hit's albedo when
+        the update denoises the renders (:mod:`solve.denoise`: the same samples give both)."""
+        self.aov = settings.irradiance_denoise != "off" and settings.estimator == "ls"
+        self.albedos: dict[int, np.ndarray] = {}
+        if not self.aov:
+            return None
+        return {"type": "aov", "aovs": "albedo:albedo",
+                "integrator": {"type": "path", "max_depth": int(settings.max_depth), "hide_emitters": False}}
 
     def set_albedo(self, albedo: np.ndarray) -> None:
         t = self.mi.TensorXf(np.ascontiguousarray(albedo, dtype=np.float32))
@@ -509,9 +535,11 @@ class _Renderer:
         g, s = self.where[k]
         cam = self.cameras[k]
         tiles = photo_tiles(cam.width, cam.height, self.tile)
+        nc = 6 if self.aov else 3  # RGB (and the albedo AOV, kept in self.albedos[k])
         if len(tiles) == 1:
-            return msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes)
-        out = np.empty((cam.height, cam.width, 3), dtype=np.float32)
+            img = msc.render(self.scenes[g], sensor=s, spp=spp, seed=seed, passes=passes, channels=nc)
+            return self._split(k, img)
+        out = np.empty((cam.height, cam.width, nc), dtype=np.float32)
         size = (max(w for _, _, w, _ in tiles), max(h for _, _, _, h in tiles))
         for t, (x0, y0, w, h) in enumerate(tiles):
             rx, ry, _, _ = rw = render_window((x0, y0, w, h), size, cam.width, cam.height)
@@ -521,9 +549,15 @@ class _Renderer:
                 self.tile_sensors[(k, t)] = sensor
             # an independent seed per tile: the same seed would repeat one noise pattern
             tseed = seed + MAX_SEED * (t + 1)
-            img = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed, passes=passes)
+            img = msc.render(self.scenes[g], sensor=sensor, spp=spp, seed=tseed, passes=passes, channels=nc)
             out[y0:y0 + h, x0:x0 + w] = img[y0 - ry:y0 - ry + h, x0 - rx:x0 - rx + w]
-        return out
+        return self._split(k, out)
+
+    def _split(self, k: int, img: np.ndarray) -> np.ndarray:
+        """The render's RGB; with the albedo AOV, its last three channels go to ``albedos[k]``."""
+        if img.shape[-1] > 3:
+            self.albedos[k] = np.ascontiguousarray(img[..., -3:]).reshape(-1, 3)
+        return np.ascontiguousarray(img[..., :3])
 
 
 def _residual(pp: PreparedPhoto, R: np.ndarray, r_ok: np.ndarray) -> float:
@@ -862,7 +896,7 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
     # another scene may carry it: it is ignored then)
     split = s.sun_split and _diffuse(inp)
     pairs = None
-    if s.estimator == "ls" and s.ls_smoothing > 0:
+    if s.estimator == "ls" and (s.ls_smoothing > 0 or s.irradiance_denoise == "smooth"):
         pairs = _surface_pairs(prepared, tw, th)
     n_back = sum(pp.back_faces[0] for pp in prepared)
     n_hit = sum(pp.back_faces[1] for pp in prepared)
@@ -918,6 +952,9 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         t1 = time.perf_counter()
         if s.estimator == "ls":
             spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
+            if s.irradiance_denoise != "off":  # solve.denoise: each render's irradiance pooled per texel
+                renders[:] = denoise_renders(prepared, renders, [renderer.albedos[k] for k in range(n)], r_oks,
+                                             pairs, s.irradiance_denoise, s.irradiance_smoothing)
             upd_renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
             new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs, conf, s.ls_low_evidence, split)

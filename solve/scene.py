@@ -286,13 +286,14 @@ def load_scene(d: dict):
 
 
 def render(scene, *, sensor: int = 0, spp: int | None = None, seed: int = 0,
-           passes: int = 1) -> np.ndarray:
+           passes: int = 1, channels: int = 3) -> np.ndarray:
     """Render one sensor; ``passes`` > 1 averages independent passes (``mi.render`` holds
     W·H·spp lanes at once: render high spp in passes).
 
     Returns
     -------
-    (H, W, 3) float32, scene radiance units.
+    (H, W, 3) float32, scene radiance units (``channels``: the film's first ``channels``
+    channels, e.g. 6 for RGB and an ``aov`` integrator's three albedo channels).
     """
     mi = _mi()
     if passes < 1:
@@ -301,6 +302,6 @@ def render(scene, *, sensor: int = 0, spp: int | None = None, seed: int = 0,
     for p in range(passes):
         # Mitsuba's seed is a uint32: wrap (a no-op for every seed that rendered before)
         img = mi.render(scene, sensor=sensor, spp=spp or 0, seed=(seed * 1000003 + p) & 0xFFFFFFFF)
-        a = np.array(img, dtype=np.float64)[..., :3]
+        a = np.array(img, dtype=np.float64)[..., :channels]
         acc = a if acc is None else acc + a
     return (acc / passes).astype(np.float32)
