@@ -1,36 +1,39 @@
-"""A lower-noise irradiance for the "ls" update: pool it in texel space, then smooth it along the surface.
+"""A lower-noise render for the "ls" update: its irradiance pooled per texel, then smoothed along the surface.
 
-The ls update (:func:`solve.iterate._ls_update`) models each pixel as
-R_p = Σ_t ρ_t (E_sun d_pt + c_pt I_p): the sun's direct term exact from the geometry pass, the
-rest — sky and inter-reflection, I_p — read off the path-traced render, one value per pixel.
-At the demo's 16 spp I_p is noisy, and a noisy I_p in the normal equations costs twice: the
-variance of ρ, and a bias (ρ ≈ ΣwP / ΣwI is biased high by ≈ the relative variance of the
-pooled denominator, Jensen). For a diffuse surface the irradiance of a texel does not depend
-on the view, so every pixel of every photo under the same lighting that sees a texel measures
-the same I_t, and I_t varies smoothly over a surface except at creases and occlusion edges.
-This module builds that lower-noise irradiance (:func:`texel_irradiance`):
+The ls update (:func:`solve.iterate._ls_update`) reads each pixel's sky and inter-reflection
+irradiance off the path-traced render (R_p − sun) / Σ_t c_pt ρ_t, one value per pixel, at the
+demo's 16 spp. A noisy render costs twice: the variance of ρ, and a bias (ρ ≈ ΣwP / ΣwR is
+biased high by ≈ the relative variance of the pooled denominator, Jensen). For a diffuse
+surface the irradiance of a texel does not depend on the view, so every pixel of every photo
+under the same lighting that sees a texel measures the same irradiance, and it varies smoothly
+over a surface except at creases and occlusion or shadow edges. :func:`denoise_renders`:
 
-1. **Pool** per lighting: Ĩ_t = Σ_p a_pt I_p / Σ_p a_pt over every fully-seen pixel (all its
-   sub-rays on front faces) of every photo under that lighting, a_pt = c_pt · (c_pt ρ_t / Σ_s c_ps ρ_s):
-   the pixel's share on the texel times the texel's share of the pixel's light, so a pixel
-   that straddles texels counts less for each.
-2. **Smooth** (optional, ``strength`` > 0) with an edge-aware membrane over the surface
+1. The renders come from Mitsuba's ``aov`` integrator around the path tracer
+   (``SolveSettings.irradiance_denoise`` switches it on in :class:`solve.iterate._Renderer`), so
+   each pixel also has A_p, the mean albedo of its first hits, from the same samples. Then
+   I′_p = R_p / A_p is the pixel's irradiance with the albedo's pattern inside the pixel divided
+   out (not R_p / Σ c ρ: the 2×2 sub-rays' coverage is not the pixel's box, that ratio also
+   carries the albedo of the texels the sub-rays missed).
+2. **Pool** per lighting (:func:`pool_irradiance`): Ĩ_t = Σ_p f_pt I′_p / Σ_p f_pt over every
+   fully-seen pixel (all its sub-rays on front faces) of every photo under that lighting, f_pt
+   the footprint's weight (share × cos × the occlusion and shadow falloffs: a pixel across a
+   silhouette or a shadow edge, whose I′_p mixes two irradiances, pools nothing).
+3. **Smooth** ("smooth", :func:`smooth_irradiance`) with an edge-aware membrane over the surface
    neighbours of :meth:`solve.splat.TexelGeometry.neighbours` (4-neighbours in the atlas that
    are neighbours on the surface: never across a crease > 25° or a depth gap): minimise
    Σ_t W_t (x_t − Ĩ_t)² + strength · W̄ · Σ_ab κ_ab (x_a − x_b)², W_t the pooled weight, W̄ its
    median, κ_ab = exp(−½ (Δ_ab / (k·s_ab))²) a range term that switches a pair off where its
-   two pooled values differ by more than the noise can explain (s_ab from a robust estimate of
-   the pairs' own differences, k = :data:`EDGE_K`): a sharp sky-occlusion edge is kept.
-3. Back to pixels through the coverage: the update's model becomes
-   R_p = Σ_t ρ_t (E_sun d_pt + c_pt Ĩ_t) — the irradiance per texel instead of per pixel, which
-   is also the right model for a pixel that straddles texels of different irradiance.
-   A pixel with a sub-ray off the mesh or on a texel without a pooled value keeps its own I_p.
+   two values differ by more than the noise explains (s_ab from a robust estimate over the
+   pairs, k = :data:`EDGE_K`; two passes, the second's range term on the first's result).
+4. Back to pixels: R′_p = A_p · Σ_t c_pt Ĩ_t / Σ_t c_pt where the pixel is whole, valid and its
+   texels pooled, and its own R_p is within :data:`PIXEL_K` noise σ of that; R_p elsewhere.
 
-Measured on the demo's stage a (true radiance and lighting) at quick and full size: see
+It cuts the renders' noise (tests/test_solve_denoise_render.py) but measured worse on the
+albedo than the per-pixel irradiance, at quick and at full size, so it is off by default:
 docs/solve.md "Render noise in the update's irradiance".
 
 Public objects: :data:`MODES`, :func:`pool_irradiance`, :func:`smooth_irradiance`,
-:func:`texel_irradiance`.
+:func:`denoise_renders`.
 """
 
 from __future__ import annotations
