@@ -55,3 +55,28 @@ def test_bad_denoise_mode_is_a_usage_error(scene, capsys):
         unlight_cli.main(["solve", str(path), "-o", str(tmp / "bad2"), "--irradiance-denoise", "median"])
     assert e.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_tiled_renders_keep_the_albedo_aov(scene):
+    """A photo rendered in tiles gives the same (P, 3) albedo AOV as a whole one (values in [0, 1],
+    the tiles assembled where they belong: equal to the whole photo's within the sampling noise)."""
+    import numpy as np
+
+    from solve.io import load_scene_json
+    from solve.iterate import SolveSettings, _Renderer
+
+    tmp, path = scene
+    inp = load_scene_json(path)
+    albedo = np.full((inp.texture_height, inp.texture_width, 3), 0.5, np.float32)
+    albedo[..., 0] = 0.25
+    out = {}
+    for tile in (None, 16):
+        ren = _Renderer(inp, SolveSettings(irradiance_denoise="pool", tile=tile), albedo)
+        R = ren.render(0, 16, 3, 1)
+        out[tile] = ren.albedos[0]
+        assert R.shape[-1] == 3 and out[tile].shape == (R.shape[0] * R.shape[1], 3)
+    full = out[None][:, 1] > 0.499  # pixels wholly on the mesh (the rest see the sky in part)
+    assert full.mean() > 0.2
+    assert np.allclose(out[None][full], [0.25, 0.5, 0.5], atol=1e-3)
+    # the same pixels, tiled (other sample positions: a silhouette pixel may lose a sample or two)
+    assert float(np.mean(np.abs(out[16][full] - [0.25, 0.5, 0.5]))) < 0.005
