@@ -952,10 +952,11 @@ def solve_albedo(inp: SolveInput, settings: SolveSettings | None = None, *,
         t1 = time.perf_counter()
         if s.estimator == "ls":
             spp_it = s.spp if it >= s.warmup_iterations else max(4, s.spp // 4)
-            if s.irradiance_denoise != "off":  # solve.denoise: each render's irradiance pooled per texel
-                renders[:] = denoise_renders(prepared, renders, [renderer.albedos[k] for k in range(n)], r_oks,
-                                             pairs, s.irradiance_denoise, s.irradiance_smoothing)
-            upd_renders = windowed_renders(prepared, rho, renders, irr_hist, spp_it, split)
+            upd_in = renders  # solve.denoise: each render's irradiance pooled per texel (the outputs keep R)
+            if s.irradiance_denoise != "off":
+                upd_in = denoise_renders(prepared, renders, [renderer.albedos[k] for k in range(n)], r_oks,
+                                         pairs, s.irradiance_denoise, s.irradiance_smoothing)
+            upd_renders = windowed_renders(prepared, rho, upd_in, irr_hist, spp_it, split)
             new, upd = _ls_update(rho, prepared, upd_renders, r_oks, s.ls_damping, s.ls_smoothing,
                                   pairs, conf, s.ls_low_evidence, split)
         else:
