@@ -51,15 +51,7 @@ def push_pull_fill(image: np.ndarray, known: np.ndarray, *, inplace: bool = Fals
     ch = img.shape[2]
     ph, pw = (h + 1) // 2, (wd + 1) // 2
     # push: 2×2 sums of the known texels (odd sizes: the missing row/column has weight 0)
-    ws = np.zeros((ph, pw))
-    isum = np.zeros((ph, pw, ch))
-    for dy in (0, 1):
-        for dx in (0, 1):
-            sk = k[dy::2, dx::2]
-            a, b = sk.shape
-            ws[:a, :b] += sk
-            for c in range(ch):
-                isum[:a, :b, c] += np.where(sk, img[dy::2, dx::2, c], 0.0)
+    ws, isum = _known_sums(k, img, (ph, pw))
     with np.errstate(invalid="ignore", divide="ignore"):
         coarse = np.where(ws[..., None] > 0, isum / ws[..., None], 0.0)
     del isum
@@ -74,6 +66,21 @@ def push_pull_fill(image: np.ndarray, known: np.ndarray, *, inplace: bool = Fals
             up = coarse[np.arange(r0, r1) // 2][:, cols]
             out[r0:r1][hole] = up[hole].astype(out.dtype, copy=False)
     return out
+
+
+def _known_sums(k: np.ndarray, img: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The first level's push: per 2×2 block, the count of known texels and the sum of their
+    values (odd sizes: the missing row/column counts 0), as float64 arrays of ``shape``."""
+    ws = np.zeros(shape)
+    isum = np.zeros(shape + (img.shape[2],))
+    for dy in (0, 1):
+        for dx in (0, 1):
+            sk = k[dy::2, dx::2]
+            a, b = sk.shape
+            ws[:a, :b] += sk
+            for c in range(img.shape[2]):
+                isum[:a, :b, c] += np.where(sk, img[dy::2, dx::2, c], 0.0)
+    return ws, isum
 
 
 def _fill(img: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -139,15 +146,7 @@ def push_pull_fill_banded(image: np.ndarray, known, *, scratch: str | os.PathLik
             k = kfn(r0, r1)
             n_known += int(k.sum())
             img = image[r0:r1]
-            ws = np.zeros(((r1 - r0 + 1) // 2, pw))
-            isum = np.zeros(ws.shape + (ch,))
-            for dy in (0, 1):
-                for dx in (0, 1):
-                    sk = k[dy::2, dx::2]
-                    a, b = sk.shape
-                    ws[:a, :b] += sk
-                    for c in range(ch):
-                        isum[:a, :b, c] += np.where(sk, img[dy::2, dx::2, c], 0.0)
+            ws, isum = _known_sums(k, img, ((r1 - r0 + 1) // 2, pw))
             with np.errstate(invalid="ignore", divide="ignore"):
                 img1[r0 // 2:r0 // 2 + len(ws)] = np.where(ws[..., None] > 0, isum / ws[..., None], 0.0)
             w1[r0 // 2:r0 // 2 + len(ws)] = np.minimum(ws, 1.0)
