@@ -418,7 +418,10 @@ def test_relight_out_checked_before_rendering(tmp_path, capsys):
 
 # ------------------------------------------------------------------ memory estimate
 @pytest.mark.parametrize("edit, extra, term", [
-    (lambda d: d.__setitem__("texture", {"width": 16384, "height": 16384}), [], "texture"),
+    # the whole-scene solve (--voxels 1): its texture term; the voxel solve (picked by default for a
+    # 16k² atlas) keeps the atlas on disk, its largest term is the workers' cells
+    (lambda d: d.__setitem__("texture", {"width": 16384, "height": 16384}), ["--voxels", "1"], "texture"),
+    (lambda d: d.__setitem__("texture", {"width": 16384, "height": 16384}), ["--workers", "2"], "workers"),
     (lambda d: [ph["camera"].update(width=4000, height=3000) for ph in d["photos"]], ["--rays-per-pixel", "100"],
      "rays"),
 ])
