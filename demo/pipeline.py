@@ -49,20 +49,21 @@ SCENE_TEXEL_DENSITY = "mesh"
 
 # quick: everything small (the CI end-to-end test); default: the full demo (< 15 min, 2 cores);
 # ``relight``: the lighting preset the recovered albedo is relit under; ``demosaic``: calibrate's
-# demosaicing method — mlri-log, because the virtual sensor has no optical low-pass filter and its
-# texture aliases near Nyquist, where menon-log removes ≈ 40 % of the albedo's demosaicing error and
-# mlri-log (menon-log's green, residual-interpolated R and B) a further ≈ 0.17 points full, 0.3 quick,
-# for ≈ 2.1× menon-log's demosaic CPU (docs/hdr.md "Demosaicing"); calibrate's own default stays hue
-# (real cameras with an OLPF: on the real Canon DNG hue is best).
+# demosaicing method — menon-log, because the virtual sensor has no optical low-pass filter and its
+# texture aliases near Nyquist, where menon-log removes ≈ 40 % of the albedo's demosaicing error
+# (docs/hdr.md "Demosaicing"); calibrate's own default stays hue (real cameras with an OLPF).
+# mlri-log takes a further 0.3 points off the full demo's albedo median (3.57 → 3.24 % with 8
+# iterations) but costs the held-out ColorChecker 1.66 → 2.23 ΔE2000 (quick 7.1 → 13.0: its
+# residual interpolation smears saturated patches a few pixels wide), so the demo stays on menon-log.
 # ``iterations``: the full demo's solve is still converging at 4 (stage a 2.41 / 9.90 % median / p90
 # at 4, 2.02 / 8.34 % at 8, where the stop rule ends it with 3 iterates averaged; stage d 3.57 / 11.66 →
 # 3.45 / 10.77 %; ≈ +100 s of solve on an idle machine); the quick demo keeps 4 (6 did not help its
 # stage d: docs/solve.md "Convergence")
 PROFILES: dict[str, dict[str, Any]] = {
     "quick": {"quality": "quick", "iterations": 4, "spp": 16, "relight_spp": 64, "texture_scale": 0.25,
-              "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "mlri-log"},
+              "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "menon-log"},
     "default": {"quality": "default", "iterations": 8, "spp": 16, "relight_spp": 64, "texture_scale": 0.5,
-                "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "mlri-log"},
+                "relight": "sunset", "low_evidence_prior": 1.0, "demosaic": "menon-log"},
 }
 
 
