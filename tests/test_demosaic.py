@@ -192,16 +192,22 @@ def test_constant_hue_edges(angle):
 
 # -- HDR safety, scale, phases, chunks -------------------------------------------------------------
 
+#: the log-domain methods' HDR guards: (method, 5×5 range slack, same-colour 3×3 clamp contrast)
+LOG_GUARDS = [("menon-log", 1.0, HDR_CONTRAST), ("mlri-log", D.RI_RANGE_SLACK, D.RI_HDR_CONTRAST)]
+LOG = [g[0] for g in LOG_GUARDS]
+
+
+@pytest.mark.parametrize("method, slack, contrast", LOG_GUARDS)
 @pytest.mark.parametrize("name", list(PATTERNS))
 @pytest.mark.parametrize("shape", ["photosite", "disk"])
-def test_sun_of_1e5_no_negatives_no_ringing(name, shape):
+def test_sun_of_1e5_no_negatives_no_ringing(name, shape, method, slack, contrast):
     m = np.full((48, 48), 1.0, np.float32)
     if shape == "photosite":
         m[24, 25] = 1e5
     else:
         yy, xx = np.mgrid[0:48, 0:48]
         m[(yy - 23.5) ** 2 + (xx - 24.2) ** 2 < 2.5 ** 2] = 1e5
-    out = demosaic(m, PATTERNS[name])
+    out = demosaic(m, PATTERNS[name], method)
     assert np.all(np.isfinite(out)) and out.min() >= 1 - 1e-6
     assert out.max() <= 1e5 * (1 + 1e-6)
     # no ringing: beyond the photosites next to the sun the background is untouched (the
@@ -211,8 +217,9 @@ def test_sun_of_1e5_no_negatives_no_ringing(name, shape):
     dist = cv2.distanceTransform((m <= 1).astype(np.uint8), cv2.DIST_C, 3)
     assert np.max(np.abs(out[dist >= 2] - 1)) < 1e-5
     # next to it, every value lies within the range of the photosites in its 5×5 neighbourhood
-    lo = cv2.erode(m, np.ones((5, 5), np.uint8))
-    hi = cv2.dilate(m, np.ones((5, 5), np.uint8))
+    # (mlri-log: widened by its slack below the HDR contrast)
+    lo = cv2.erode(m, np.ones((5, 5), np.uint8)) / slack
+    hi = cv2.dilate(m, np.ones((5, 5), np.uint8)) * slack
     assert np.all(out >= lo[..., None] * (1 - 1e-6)) and np.all(out <= hi[..., None] * (1 + 1e-6))
     # and where its same-colour neighbours hold the sun, within their 3×3 range (the HDR clamp)
     c = np.asarray(PATTERNS[name])
@@ -220,7 +227,7 @@ def test_sun_of_1e5_no_negatives_no_ringing(name, shape):
     for ch in range(3):
         for yy, xx in zip(*np.nonzero((dist == 1) & (col != ch))):
             nb = [m[a, b] for a in range(yy - 1, yy + 2) for b in range(xx - 1, xx + 2) if col[a, b] == ch]
-            if max(nb) > HDR_CONTRAST * min(nb):
+            if max(nb) > contrast * min(nb):
                 assert min(nb) * (1 - 1e-5) <= out[yy, xx, ch] <= max(nb) * (1 + 1e-5)
 
 
@@ -233,22 +240,24 @@ def test_without_the_clamp_the_log_domain_would_overshoot():
     assert HDR_CONTRAST <= 16
 
 
+@pytest.mark.parametrize("method", LOG)
 @pytest.mark.parametrize("k", [1e-4, 37.0, 1e5])
-def test_scale_equivariance(k):
+def test_scale_equivariance(k, method):
     img = zone_plate(64, 80, fmax=0.35) * np.float32(3.0)
     m = mosaic_of(img, PATTERNS["BGGR"])
-    a = demosaic(m, PATTERNS["BGGR"])
-    b = demosaic((m * np.float32(k)).astype(np.float32), PATTERNS["BGGR"])
+    a = demosaic(m, PATTERNS["BGGR"], method)
+    b = demosaic((m * np.float32(k)).astype(np.float32), PATTERNS["BGGR"], method)
     assert np.max(np.abs(b / (a * np.float32(k)) - 1)) < 2e-5
 
 
+@pytest.mark.parametrize("method", LOG)
 @pytest.mark.parametrize("name", list(PATTERNS))
-def test_phases_keep_samples_and_channels(name):
+def test_phases_keep_samples_and_channels(name, method):
     """Each Bayer phase: measured photosites kept exactly, every channel right (a phase or channel
     mix-up fails by tens of %)."""
     img = zone_plate(64, 64, fmax=0.2)
     m = mosaic_of(img, PATTERNS[name])
-    out = demosaic(m, PATTERNS[name])
+    out = demosaic(m, PATTERNS[name], method)
     c = np.tile(np.asarray(PATTERNS[name]), (32, 32))
     for ch in range(3):
         assert np.array_equal(out[..., ch][c == ch], m[c == ch])
@@ -270,13 +279,14 @@ def test_chunks_tile_the_image_exactly():
     assert np.array_equal(np.moveaxis(whole, 0, -1), threaded)
 
 
-def test_dark_and_negative_photosites():
+@pytest.mark.parametrize("method", LOG)
+def test_dark_and_negative_photosites(method):
     """Noise below the black level (≤ 0) does not break the log domain: finite, interpolated
     values ≥ 0 (measured photosites are kept, negative or not), and a flat grey stays grey."""
     rng = np.random.default_rng(5)
     m = (0.02 + 0.05 * rng.standard_normal((40, 40))).astype(np.float32)
     m[:20] = 5.0
-    out = demosaic(m, PATTERNS["RGGB"])
+    out = demosaic(m, PATTERNS["RGGB"], method)
     site = np.tile(np.asarray(PATTERNS["RGGB"]), (20, 20))[..., None] == np.arange(3)
     assert np.all(np.isfinite(out)) and out[~site].min() >= 0
     assert np.allclose(out[4:16, 4:-4], 5.0, rtol=1e-5)

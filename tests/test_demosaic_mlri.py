@@ -126,62 +126,14 @@ def test_constant_hue_edges(angle):
     assert np.max(np.abs(ratio / 0.5 - 1)) < 0.05
 
 
-# -- HDR safety, scale, phases, chunks -------------------------------------------------------------
-
-@pytest.mark.parametrize("name", list(PATTERNS))
-@pytest.mark.parametrize("shape", ["photosite", "disk"])
-def test_sun_of_1e5_no_negatives_no_ringing(name, shape):
-    import cv2
-
-    m = np.full((48, 48), 1.0, np.float32)
-    if shape == "photosite":
-        m[24, 25] = 1e5
-    else:
-        yy, xx = np.mgrid[0:48, 0:48]
-        m[(yy - 23.5) ** 2 + (xx - 24.2) ** 2 < 2.5 ** 2] = 1e5
-    out = demosaic(m, PATTERNS[name], M)
-    assert np.all(np.isfinite(out)) and out.min() >= 1 - 1e-6
-    assert out.max() <= 1e5 * (1 + 1e-6)
-    dist = cv2.distanceTransform((m <= 1).astype(np.uint8), cv2.DIST_C, 3)
-    assert np.max(np.abs(out[dist >= 2] - 1)) < 1e-5
-    s = D.RI_RANGE_SLACK
-    lo = cv2.erode(m, np.ones((5, 5), np.uint8)) / s
-    hi = cv2.dilate(m, np.ones((5, 5), np.uint8)) * s
-    assert np.all(out >= lo[..., None] * (1 - 1e-6)) and np.all(out <= hi[..., None] * (1 + 1e-6))
-    c = np.asarray(PATTERNS[name])
-    col = np.tile(c, (24, 24))
-    for ch in range(3):
-        for yy, xx in zip(*np.nonzero((dist == 1) & (col != ch))):
-            nb = [m[a, b] for a in range(yy - 1, yy + 2) for b in range(xx - 1, xx + 2) if col[a, b] == ch]
-            if max(nb) > D.RI_HDR_CONTRAST * min(nb):
-                assert min(nb) * (1 - 1e-5) <= out[yy, xx, ch] <= max(nb) * (1 + 1e-5)
-
+# -- HDR clamp, chunks (the sun, scale, phase and dark-photosite tests run for every log method in
+# test_demosaic.py) -------------------------------------------------------------
 
 def test_without_the_clamp_the_log_domain_would_overshoot():
     m = np.ones((32, 32), np.float32)
     m[14:19, 14:19] = 1e5
     assert demosaic_MLRI_log(m, PATTERNS["RGGB"], clamp=False).max() > 2e5
     assert demosaic_MLRI_log(m, PATTERNS["RGGB"]).max() <= 1e5 * (1 + 1e-6)
-
-
-@pytest.mark.parametrize("k", [1e-4, 37.0, 1e5])
-def test_scale_equivariance(k):
-    img = zone_plate(64, 80, fmax=0.35) * np.float32(3.0)
-    m = mosaic_of(img, PATTERNS["BGGR"])
-    a = demosaic(m, PATTERNS["BGGR"], M)
-    b = demosaic((m * np.float32(k)).astype(np.float32), PATTERNS["BGGR"], M)
-    assert np.max(np.abs(b / (a * np.float32(k)) - 1)) < 2e-5
-
-
-@pytest.mark.parametrize("name", list(PATTERNS))
-def test_phases_keep_samples_and_channels(name):
-    img = zone_plate(64, 64, fmax=0.2)
-    m = mosaic_of(img, PATTERNS[name])
-    out = demosaic(m, PATTERNS[name], M)
-    c = np.tile(np.asarray(PATTERNS[name]), (32, 32))
-    for ch in range(3):
-        assert np.array_equal(out[..., ch][c == ch], m[c == ch])
-        assert np.median(rel_err(out[..., ch], img[..., ch])) < 0.01, (name, ch)
 
 
 def test_chunks_tile_the_image_exactly():
@@ -195,16 +147,6 @@ def test_chunks_tile_the_image_exactly():
     assert np.array_equal(whole, parts)
     threaded = demosaic_MLRI_log(m, PATTERNS["GBRG"], rows=16, threads=3)
     assert np.array_equal(np.moveaxis(whole, 0, -1), threaded)
-
-
-def test_dark_and_negative_photosites():
-    rng = np.random.default_rng(5)
-    m = (0.02 + 0.05 * rng.standard_normal((40, 40))).astype(np.float32)
-    m[:20] = 5.0
-    out = demosaic(m, PATTERNS["RGGB"], M)
-    site = np.tile(np.asarray(PATTERNS["RGGB"]), (20, 20))[..., None] == np.arange(3)
-    assert np.all(np.isfinite(out)) and out[~site].min() >= 0
-    assert np.allclose(out[4:16, 4:-4], 5.0, rtol=1e-5)
 
 
 def test_registered():
