@@ -88,7 +88,9 @@ def uv_charts(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
 
     F = np.asarray(faces, np.int64)
     M = len(F)
-    g = sp.coo_matrix((np.ones(F.size), (np.repeat(np.arange(M), 3), F.ravel())), shape=(M, n_vertices)).tocsr()
+    # int8 data: only the structure matters (a 10 M-triangle mesh: 30 MB, not 240)
+    g = sp.coo_matrix((np.ones(F.size, np.int8), (np.repeat(np.arange(M), 3), F.ravel())),
+                      shape=(M, n_vertices)).tocsr()
     n, lab = connected_components(sp.bmat([[None, g], [g.T, None]]).tocsr(), directed=False)
     face_lab = lab[:M]
     uniq, face_chart = np.unique(face_lab, return_inverse=True)

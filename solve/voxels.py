@@ -6,7 +6,7 @@ voxel's reflectance using low resolution representations of the other voxels for
 illumination calculation". This module builds that subdivision once per solve:
 
 1. **Charts** — the connected components of the mesh's UV connectivity (faces that share a
-   vertex, hence a uv): a chart is one island of the atlas (:func:`uv_charts`).
+   vertex, hence a uv): a chart is one island of the atlas (:func:`scene.texel.uv_charts`).
 2. **Texel owners** — the atlas is rasterised (texel centres in uv triangles); a texel
    outside every triangle (a gutter, a border texel a ``nearest`` lookup still reads) takes
    the chart of the nearest covered texel (:func:`rasterize_uv`, :func:`texel_charts`).
@@ -30,7 +30,7 @@ be on a path every worker sees (docs/solve.md, "Voxels on Dask").
 Public objects
 --------------
 - :class:`MeshArrays`, :func:`read_mesh`, :func:`write_ply`
-- :func:`uv_charts`, :func:`rasterize_uv`, :func:`texel_charts`, :func:`split_cells`
+- :func:`rasterize_uv`, :func:`texel_charts`, :func:`split_cells`
 - :class:`VoxelPlan`, :func:`plan_voxels`, :func:`build_voxels` (:func:`build_cell` per cell, on Dask
   when given a client), :func:`load_plan`
 - :func:`bake_proxy`, :func:`auto_voxel_count`, :func:`mesh_triangles`
@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scene.texel import uv_charts  # the atlas's islands, shared with scene build's repack
 from solve.scene import SceneError
 
 #: the automatic voxel count: one cell (the monolithic solve) up to this many triangles …
@@ -123,23 +124,6 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarr
     fdata["i"] = faces
     atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + vdata.tobytes() + fdata.tobytes())
     return path
-
-
-def uv_charts(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(M,) chart index of each face: connected components of faces sharing a vertex (a vertex
-    carries one uv, so faces that share one are joined in the atlas too)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    m = len(faces)
-    rows = np.repeat(np.arange(m), 3)
-    inc = sp.csr_matrix((np.ones(3 * m, dtype=np.int8), (rows, faces.ravel())), shape=(m, n_vertices))
-    # faces ↔ vertices bipartite graph: components over faces and vertices together
-    g = sp.bmat([[None, inc], [inc.T, None]], format="csr")
-    _, lab = connected_components(g, directed=False)
-    face_lab = lab[:m]
-    _, chart = np.unique(face_lab, return_inverse=True)
-    return chart.astype(np.int64)
 
 
 def _texel_triangles(uvs: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -366,7 +350,7 @@ def plan_voxels(mesh: MeshArrays, texture: tuple[int, int], k: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Charts, texel owners and cells: (face_chart, face_cell, texel_cell int32)."""
     W, H = texture
-    face_chart = uv_charts(mesh.faces, len(mesh.vertices))
+    _, face_chart = uv_charts(mesh.faces, len(mesh.vertices))
     tchart = atlas_charts(mesh.uvs, mesh.faces, face_chart, W, H)
     n_ch = int(face_chart.max()) + 1
     v = mesh.vertices[mesh.faces]

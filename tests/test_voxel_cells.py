@@ -39,11 +39,12 @@ def plan(temple):
 
 
 def test_charts_from_uv_connectivity_are_the_built_charts(temple):
-    from solve.voxels import read_mesh, uv_charts
+    from scene.texel import uv_charts
+    from solve.voxels import read_mesh
 
     _, mesh, path = temple
     m = read_mesh(path)
-    found = uv_charts(m.faces, len(m.vertices))
+    _, found = uv_charts(m.faces, len(m.vertices))
     built = mesh.face_chart
     # the same partition of the faces: a bijection between labels
     pairs = np.unique(np.stack([found, built], axis=1), axis=0)
@@ -187,11 +188,12 @@ def test_crop_window_is_the_same_pixels(temple, mitsuba_variant):
 
 
 def test_banded_texel_owners_are_the_whole_atlas_ones(temple):
-    from solve.voxels import atlas_charts, rasterize_uv, read_mesh, texel_charts, uv_charts
+    from scene.texel import uv_charts
+    from solve.voxels import atlas_charts, rasterize_uv, read_mesh, texel_charts
 
     _, _, path = temple
     m = read_mesh(path)
-    fc = uv_charts(m.faces, len(m.vertices))
+    _, fc = uv_charts(m.faces, len(m.vertices))
     tri, _ = rasterize_uv(m.uvs, m.faces, TEX, TEX)
     whole = texel_charts(tri, fc, TEX, TEX)
     banded = atlas_charts(m.uvs, m.faces, fc, TEX, TEX, band=16, margin=4)
